@@ -1,0 +1,18 @@
+"""Normal solvers: one signature, one registry.
+
+Every solver is ``fn(stack, **params) -> NormalResult`` and is registered by
+name with :func:`register`. Call :func:`solve` with a method name::
+
+    from algorithms.normals import solve
+    result = solve(stack, "l2")
+
+Importing this package imports every solver module, so the registry is full.
+"""
+
+from __future__ import annotations
+
+from algorithms.normals._registry import NormalResult, available, get_solver, register, solve
+
+from algorithms.normals import l2  # noqa: E402,F401  (registers "l2")
+
+__all__ = ["NormalResult", "available", "get_solver", "register", "solve"]
