@@ -1,0 +1,1 @@
+"""``relief analyze`` and ``relief render`` (filled in by the foundation work)."""
