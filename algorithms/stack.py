@@ -34,7 +34,7 @@ from algorithms.errors import (
 )
 from algorithms.lights import DistantLights, LightModel, light_model_from_dict, load_lights_txt
 
-__all__ = ["ImageStack", "load_stack", "read_image", "IMAGE_SUFFIXES", "list_frames"]
+__all__ = ["ImageStack", "load_stack", "save_stack", "read_image", "IMAGE_SUFFIXES", "list_frames"]
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".tga", ".jpg", ".jpeg")
 _SPECIAL = {"mask", "dark", "ambient", "foil_gt", "albedo_gt", "depth_gt"}
@@ -296,3 +296,67 @@ def load_stack(
     meta["source"] = str(folder)
     meta["files"] = [f.name for f in files]
     return ImageStack(frames, model, mask_arr, dark, ambient if ambient is None else ambient, meta)
+
+
+def _encode_png(img: np.ndarray, bits: int) -> bytes:
+    import cv2
+
+    scale = 255 if bits == 8 else 65535
+    q = np.clip(np.rint(img * scale), 0, scale).astype(np.uint8 if bits == 8 else np.uint16)
+    if q.ndim == 3:
+        q = np.ascontiguousarray(q[..., ::-1])  # RGB -> BGR for OpenCV
+    ok, buf = cv2.imencode(".png", q)
+    if not ok:
+        raise StackError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    import os
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_meta: dict | None = None) -> list[Path]:
+    """Write ``stack`` in the folder layout :func:`load_stack` reads.
+
+    Frames go to ``00.png``, ``01.png``, ... as ``bits``-bit PNG (8 or 16) of
+    the linear values in [0, 1]; the mask to ``mask.png``; distant lights to
+    ``lights.txt`` (and near-field ones as a light-model dict in
+    ``meta.json``); ``stack.meta`` plus ``extra_meta`` to ``meta.json``. Each
+    file is written atomically. Returns the paths written.
+    """
+    from algorithms.lights import DistantLights, save_lights_txt
+
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    width = max(2, len(str(stack.k - 1)))
+    written = []
+    for i in range(stack.k):
+        p = folder / f"{i:0{width}d}.png"
+        _write_atomic(p, _encode_png(stack.frames[i], bits))
+        written.append(p)
+    if stack.mask is not None:
+        p = folder / "mask.png"
+        _write_atomic(p, _encode_png(stack.mask.astype(np.float32), 8))
+        written.append(p)
+    meta = {k: v for k, v in stack.meta.items() if k not in ("source", "files")}
+    meta.update(extra_meta or {})
+    if isinstance(stack.lights, DistantLights):
+        save_lights_txt(folder / "lights.txt", stack.lights)
+        written.append(folder / "lights.txt")
+    elif stack.lights is not None:
+        meta["lights"] = stack.lights.to_dict()
+    if stack.pixel_size_mm is not None:
+        meta.setdefault("pixel_size_mm", stack.pixel_size_mm)
+    p = folder / "meta.json"
+    _write_atomic(p, json.dumps(meta, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)).encode())
+    written.append(p)
+    return written

@@ -1,0 +1,275 @@
+"""One path from an image stack to every result.
+
+``relief analyze`` and the daemon's workers both call :func:`run`, so what the
+CLI tests is what the line gets. ``run`` is a pure function of its inputs
+(safe in a worker process); ``Options`` and ``PipelineResult`` pickle.
+
+Artifact names (``<m>`` is a normal method)::
+
+    normal-<m>.png  normal-<m>.npy  sobel-<m>.png  curvature-<m>.png
+    depth-<m>.png   depth-<m>.npy   relief-<m>.png
+    albedo.png      stack.gif       foil-mask.png  foil-overlay.png
+    report.json
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from algorithms import encode, integrate, views
+from algorithms.normals import available, solve
+from algorithms.stack import ImageStack
+
+__all__ = ["Options", "Artifact", "PipelineResult", "run", "ARTIFACT_KINDS", "MEDIA_TYPES"]
+
+#: artifact kinds a caller can ask for in ``Options.outputs``
+ARTIFACT_KINDS = ("normal", "normal-npy", "sobel", "curvature", "albedo", "depth", "depth-npy", "relief", "gif", "foil")
+
+MEDIA_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class Options:
+    """Processing options.
+
+    Attributes
+    ----------
+    methods : tuple of str
+        Normal solvers to run (see ``algorithms.normals.available()``); the
+        first is the primary one (albedo, foil overlay, verdict metrics).
+    params : dict
+        Per-method solver parameters, ``{"l2": {"shadow_threshold": 0.05}}``.
+    foil : bool
+        Extract the foil mask and measure its misalignment.
+    foil_method : str
+        ``"stack"`` (whole-stack statistics) or ``"seed"`` (seed report 4.2.2).
+    depth : bool
+        Integrate normals to depth (``depth-<m>.*``, ``relief-<m>.png``).
+    gif : bool
+        Encode the stack as an animated GIF.
+    dehighlight : bool
+        Remove specular highlights from a colour stack before solving.
+    outputs : tuple of str, optional
+        Artifact kinds to produce (see ``ARTIFACT_KINDS``); ``None`` = all.
+    """
+
+    methods: tuple[str, ...] = ("l2",)
+    params: dict = field(default_factory=dict)
+    foil: bool = False
+    foil_method: str = "stack"
+    depth: bool = True
+    gif: bool = True
+    dehighlight: bool = False
+    outputs: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "methods", tuple(self.methods))
+        if not self.methods:
+            raise ValueError("at least one normal method is required")
+        unknown = [m for m in self.methods if m not in available()]
+        if unknown:
+            raise ValueError(f"unknown normal method(s) {unknown}; available: {', '.join(available())}")
+        extra = set(self.params) - set(self.methods)
+        if extra:
+            raise ValueError(f"parameters given for method(s) not run: {sorted(extra)}")
+        if self.outputs is not None:
+            object.__setattr__(self, "outputs", tuple(self.outputs))
+            bad = set(self.outputs) - set(ARTIFACT_KINDS)
+            if bad:
+                raise ValueError(f"unknown output kind(s) {sorted(bad)}; choose from {', '.join(ARTIFACT_KINDS)}")
+
+    def wants(self, kind: str) -> bool:
+        return self.outputs is None or kind in self.outputs
+
+
+@dataclass
+class Artifact:
+    """One encoded output file."""
+
+    name: str
+    media_type: str
+    data: bytes
+
+    @property
+    def nbytes(self) -> int:
+        return len(self.data)
+
+
+@dataclass
+class PipelineResult:
+    """Encoded artifacts (``report.json`` included) and the report as a dict."""
+
+    artifacts: dict[str, Artifact]
+    report: dict
+
+
+def _media_type(name: str) -> str:
+    return MEDIA_TYPES[name[name.rfind("."):]]
+
+
+class _Collector:
+    def __init__(self):
+        self.artifacts: dict[str, Artifact] = {}
+        self.timings: dict[str, float] = {}
+
+    def add(self, name: str, data: bytes) -> None:
+        self.artifacts[name] = Artifact(name, _media_type(name), data)
+
+    def timed(self, key: str):
+        col = self
+
+        class _T:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                col.timings[key] = col.timings.get(key, 0.0) + time.perf_counter() - self.t0
+
+        return _T()
+
+
+def _angles_summary(normals: np.ndarray, mask: np.ndarray) -> dict:
+    """Slope statistics (deg from +z) over the valid pixels: what an inspector reads first."""
+    nz = normals[..., 2][mask]
+    if nz.size == 0:
+        return {"valid_pixels": 0}
+    slope = np.degrees(np.arccos(np.clip(nz, -1, 1)))
+    return {
+        "valid_pixels": int(nz.size),
+        "slope_deg_mean": float(slope.mean()),
+        "slope_deg_p95": float(np.percentile(slope, 95)),
+    }
+
+
+def run(
+    stack: ImageStack,
+    options: Options = Options(),
+    *,
+    progress: Progress | None = None,
+    timings: dict[str, float] | None = None,
+) -> PipelineResult:
+    """Solve normals with every method and encode every view.
+
+    Parameters
+    ----------
+    stack : ImageStack
+        Frames with a light model. Colour stacks are solved on grey unless
+        ``options.dehighlight`` asks for highlight removal first.
+    options : Options
+    progress : callable, optional
+        Called as ``progress(step, fraction_done)``.
+    timings : dict, optional
+        Earlier stage times (e.g. ``{"load": 0.4}`` or ``{"capture": 2.1}``, s)
+        recorded in the report alongside the pipeline's own.
+
+    Returns
+    -------
+    PipelineResult
+        ``report["timings"]`` has ``solve`` (normal solves only, s), per-step
+        times and ``total``.
+    """
+    t_start = time.perf_counter()
+    col = _Collector()
+    col.timings.update(timings or {})
+    say = progress or (lambda step, frac: None)
+    report: dict = {
+        "method": options.methods[0],
+        "methods": list(options.methods),
+        "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(options).items()},
+        "inputs": {
+            "frames": stack.k,
+            "height": stack.shape[0],
+            "width": stack.shape[1],
+            "colour": stack.is_colour,
+            "light_model": stack.lights.kind if stack.lights is not None else None,
+            "pixel_size_mm": stack.pixel_size_mm,
+            "mask_pixels": int(stack.solve_mask().sum()),
+            "source": stack.meta.get("source"),
+        },
+        "stats": {},
+    }
+    if options.dehighlight:
+        from algorithms.highlights import dehighlight_stack
+
+        say("dehighlight", 0.0)
+        with col.timed("dehighlight"):
+            stack = dehighlight_stack(stack)
+    grey = stack.as_grey()
+    mask = grey.solve_mask()
+    pixel_size = grey.pixel_size_mm
+    n_steps = len(options.methods) + 2
+    primary = None
+    for mi, method in enumerate(options.methods):
+        say(f"solve {method}", mi / n_steps)
+        res = solve(grey, method, **options.params.get(method, {}))
+        col.timings["solve"] = col.timings.get("solve", 0.0) + res.stats["timings"]["solve"]
+        col.timings[f"solve_{method}"] = res.stats["timings"]["solve"]
+        valid = mask & (res.albedo > 0)
+        report["stats"][method] = {**res.stats, **_angles_summary(res.normals, valid)}
+        with col.timed("views"):
+            if options.wants("normal"):
+                col.add(f"normal-{method}.png", encode.png(views.normal_rgb(res.normals, mask=valid)))
+            if options.wants("normal-npy"):
+                col.add(f"normal-{method}.npy", encode.npy(res.normals.astype(np.float32)))
+            if options.wants("sobel"):
+                col.add(f"sobel-{method}.png", encode.png(views.sobel_view(res.normals, mask=valid)))
+            if options.wants("curvature"):
+                col.add(f"curvature-{method}.png", encode.png(views.curvature_view(res.normals, mask=valid, pixel_size_mm=pixel_size)))
+        if options.depth and (options.wants("depth") or options.wants("depth-npy") or options.wants("relief")):
+            with col.timed("depth"):
+                depth = integrate.depth_from_normals(res.normals, mask=valid, pixel_size_mm=pixel_size)
+            report["stats"][method]["depth_range"] = float(np.ptp(depth[valid])) if valid.any() else 0.0
+            report["stats"][method]["depth_unit"] = "mm" if pixel_size else "px"
+            with col.timed("views"):
+                if options.wants("depth"):
+                    col.add(f"depth-{method}.png", encode.png(views.depth_view(depth, mask=valid)))
+                if options.wants("depth-npy"):
+                    col.add(f"depth-{method}.npy", encode.npy(depth.astype(np.float32)))
+                if options.wants("relief"):
+                    col.add(f"relief-{method}.png", encode.png(views.shaded_relief(depth, mask=valid, pixel_size_mm=pixel_size)))
+        if primary is None:
+            primary = res
+            if options.wants("albedo"):
+                with col.timed("views"):
+                    col.add("albedo.png", encode.png(views.albedo_view(res.albedo, mask=valid)))
+    if options.foil and options.wants("foil"):
+        from algorithms import foil
+
+        say("foil", (n_steps - 2) / n_steps)
+        with col.timed("foil"):
+            fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
+            mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
+            overlay = foil.foil_overlay(views.normal_rgb(primary.normals, mask=mask & (primary.albedo > 0)), fres.mask)
+        col.add("foil-mask.png", encode.png((fres.mask * np.uint8(255)).astype(np.uint8)))
+        col.add("foil-overlay.png", encode.png(overlay))
+        report["foil"] = {
+            "method": options.foil_method,
+            "area_px": int(fres.area_px),
+            "area_mm2": fres.area_mm2,
+            "misalignment": mis.to_dict(),
+            "stats": fres.stats,
+        }
+    if options.gif and options.wants("gif"):
+        say("gif", (n_steps - 1) / n_steps)
+        with col.timed("gif"):
+            col.add("stack.gif", views.stack_gif(stack.frames))
+    col.timings["pipeline"] = time.perf_counter() - t_start
+    report["timings"] = col.timings
+    col.add("report.json", json.dumps(report, indent=2, default=_json_default).encode())
+    say("done", 1.0)
+    return PipelineResult(col.artifacts, json.loads(col.artifacts["report.json"].data))
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
