@@ -326,7 +326,13 @@ def load_lights_txt(path: str | Path, k: int | None = None) -> DistantLights:
 
 
 def save_lights_txt(path: str | Path, lights: DistantLights) -> None:
-    """Write unit directions in the uw-psm layout (count first)."""
+    """Write lights in the uw-psm layout (count first).
+
+    Equal intensities give unit directions; otherwise each vector's length is
+    its intensity relative to the brightest, which :func:`load_lights_txt`
+    reads back as the intensities.
+    """
     path = Path(path)
-    lines = [str(lights.k)] + [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in lights.directions]
+    vec = lights.directions * (lights.intensities / lights.intensities.max())[:, None]
+    lines = [str(lights.k)] + [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vec]
     path.write_text("\n".join(lines) + "\n")
