@@ -305,8 +305,8 @@ def chrome_sphere_lights(
     >>> disc = (xx - 32) ** 2 + (yy - 32) ** 2 <= 20 ** 2
     >>> img = np.exp(-((xx - 32) ** 2 + (yy - 32) ** 2) / 4.0)[None]  # highlight at the centre
     >>> res = chrome_sphere_lights(img, disc)
-    >>> np.round(res.lights.directions[0], 3).tolist()
-    [0.0, 0.0, 1.0]
+    >>> bool(np.allclose(res.lights.directions[0], [0, 0, 1], atol=1e-6))
+    True
     """
     frames, mask = _frames_and_mask(images, mask)
     if mask is None:
