@@ -1,1 +1,140 @@
-"""``relief analyze`` and ``relief render`` (filled in by the foundation work)."""
+"""``relief analyze`` (offline processing of a dataset folder) and ``relief render``."""
+
+from __future__ import annotations
+
+import json
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from server.cli._app import app
+from server.cli._common import fail, progress_bar
+
+
+def _parse_params(items: list[str]) -> dict[str, dict]:
+    """``["l2.shadow_threshold=0.05", ...]`` -> ``{"l2": {"shadow_threshold": 0.05}}``."""
+    out: dict[str, dict] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        method, dot, name = key.partition(".")
+        if not sep or not dot or not method or not name:
+            raise typer.BadParameter(f"{item!r}: expected METHOD.NAME=VALUE, e.g. l2.shadow_threshold=0.05", param_hint="--param")
+        try:
+            parsed = json.loads(value)
+        except ValueError:
+            parsed = value
+        out.setdefault(method, {})[name] = parsed
+    return out
+
+
+@app.command()
+def analyze(
+    folder: Path = typer.Argument(..., help="Dataset folder: NN.png frames in light order, optional lights.txt, mask.png, dark.png, meta.json."),
+    out: Path = typer.Option(None, "--out", "-o", help="Output folder (default: FOLDER/relief-out)."),
+    lights: Optional[Path] = typer.Option(None, "--lights", help="Light directions file (k x 3, or uw-psm layout with the count first); overrides the folder's."),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="Mask image (object = non-zero); overrides FOLDER/mask.png."),
+    method: list[str] = typer.Option(["l2"], "--method", "-m", help="Normal solver; repeat for several (first is primary)."),
+    param: list[str] = typer.Option([], "--param", "-p", help="Solver parameter METHOD.NAME=VALUE (JSON value), repeatable."),
+    foil: bool = typer.Option(False, "--foil", help="Extract the foil mask and measure its misalignment to the embossing."),
+    foil_method: str = typer.Option("stack", "--foil-method", help="Foil extraction method: 'stack' (whole-stack statistics) or 'seed' (seed report 4.2.2)."),
+    depth: bool = typer.Option(True, "--depth/--no-depth", help="Integrate the normals to a depth map."),
+    gif: bool = typer.Option(True, "--gif/--no-gif", help="Write stack.gif, an animation of the frames."),
+    dehighlight: bool = typer.Option(False, "--dehighlight", help="Remove specular highlights from a colour stack before solving."),
+) -> None:
+    """Compute normal maps and inspection views for a folder of images.
+
+    Writes into OUT: normal-<m>.png/.npy, sobel-<m>.png, curvature-<m>.png,
+    depth-<m>.png/.npy, relief-<m>.png, albedo.png, stack.gif, report.json
+    (and foil-mask.png, foil-overlay.png with --foil).
+    """
+    from algorithms.encode import write_atomic
+    from algorithms.errors import ReliefError
+    from algorithms.pipeline import Options, run
+    from algorithms.stack import load_stack
+
+    out = out or folder / "relief-out"
+    try:
+        options = Options(methods=tuple(method), params=_parse_params(param), foil=foil, foil_method=foil_method,
+                          depth=depth, gif=gif, dehighlight=dehighlight)
+    except ValueError as exc:
+        fail(str(exc))
+    t0 = time.perf_counter()
+    try:
+        stack = load_stack(folder, lights=lights, mask=mask, colour=dehighlight)
+    except ReliefError as exc:
+        fail(str(exc))
+    load_s = time.perf_counter() - t0
+    if stack.lights is None:
+        fail(f"{folder}: no light model: add lights.txt (or meta.json 'lights'), pass --lights, or run 'relief calibrate'")
+    with progress_bar() as bar:
+        task = bar.add_task("analyze", total=1.0)
+        try:
+            result = run(stack, options, timings={"load": load_s},
+                         progress=lambda step, frac: bar.update(task, completed=frac, description=step))
+        except ReliefError as exc:
+            fail(str(exc))
+    out.mkdir(parents=True, exist_ok=True)
+    t1 = time.perf_counter()
+    for art in result.artifacts.values():
+        write_atomic(out / art.name, art.data)
+    typer.echo(f"wrote {len(result.artifacts)} files to {out} in {time.perf_counter() - t1:.2f} s")
+    for m in options.methods:
+        st = result.report["stats"][m]
+        typer.echo(f"  {m}: solve {st['timings']['solve']:.3f} s, {st.get('valid_pixels', 0)} valid pixels")
+    if "foil" in result.report:
+        mis = result.report["foil"]["misalignment"]
+        typer.echo(f"  foil: {result.report['foil']['area_px']} px, misalignment {mis}")
+
+
+class SceneName(str, Enum):
+    carton = "carton"
+    sphere = "sphere"
+    chrome = "chrome"
+
+
+@app.command()
+def render(
+    name: SceneName = typer.Argument(..., help="Scene: carton (print, embossing, creases, foil), sphere (Lambertian) or chrome (mirror sphere)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output dataset folder."),
+    size: int = typer.Option(512, "--size", help="Image size in pixels (square)."),
+    lights: str = typer.Option("ring24", "--lights", help="Rig: ring24, quad4, scanner4 (near-field) or distant12/distant24/distant50."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (print texture, noise)."),
+    pixel_size_mm: float = typer.Option(0.05, "--pixel-size", help="Pixel size on the part, mm."),
+    foil_shape: str = typer.Option("rect", "--foil-shape", help="Foil/emboss shape: rect, circle, ring, star, text."),
+    foil_offset: str = typer.Option("0,0", "--foil-offset", help="Foil misalignment DX,DY in mm (x right, y up)."),
+    noise: float = typer.Option(0.0, "--noise", help="Sensor noise sigma (linear units of full scale)."),
+    specular: bool = typer.Option(True, "--specular/--no-specular", help="Render the glossy foil's specular lobe."),
+    shadows: bool = typer.Option(True, "--shadows/--no-shadows", help="Render cast shadows."),
+    bits: int = typer.Option(16, "--bits", help="PNG bit depth of the frames (8 or 16)."),
+) -> None:
+    """Render a synthetic dataset with ground truth (normals_gt.npy, depth_gt.npy, foil_gt.png)."""
+    from algorithms import render as rnd
+    from algorithms.encode import png, write_atomic
+    from algorithms.stack import save_stack
+
+    try:
+        dx, dy = (float(v) for v in foil_offset.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{foil_offset!r}: expected DX,DY in mm, e.g. 0.3,0", param_hint="--foil-offset") from None
+    if bits not in (8, 16):
+        raise typer.BadParameter("must be 8 or 16", param_hint="--bits")
+    try:
+        if name is SceneName.carton:
+            scene = rnd.carton(size, rig=lights, pixel_size_mm=pixel_size_mm, foil_shape=foil_shape, foil_offset_mm=(dx, dy),
+                               specular=specular, cast_shadows=shadows, noise_sigma=noise, seed=seed)
+        else:
+            model = rnd.rig_lights(lights, (size, size), pixel_size_mm)
+            make = rnd.lambertian_sphere if name is SceneName.sphere else rnd.chrome_sphere
+            scene = make(size, model)
+    except ValueError as exc:
+        fail(str(exc))
+    save_stack(scene.stack, out, bits=bits, extra_meta={"scene": name.value, "seed": seed, "foil_offset_mm": [dx, dy]})
+    np.save(out / "normals_gt.npy", scene.normals.astype(np.float32))
+    np.save(out / "depth_gt.npy", scene.surface.depth_mm.astype(np.float32))
+    if scene.foil_mask is not None:
+        write_atomic(out / "foil_gt.png", png(scene.foil_mask.astype(np.uint8) * np.uint8(255)))
+    typer.echo(f"wrote {scene.stack.k} frames ({size}x{size}, {lights}) and ground truth to {out}")
