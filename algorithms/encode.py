@@ -1,0 +1,156 @@
+"""Encode view arrays to file bytes, and write files atomically.
+
+Pure functions: arrays in, ``bytes`` out, so the daemon can serve or store
+them and the CLI can write them with :func:`write_atomic`.
+
+- :func:`png` -- 8- or 16-bit grey / RGB / RGBA PNG (OpenCV's libpng).
+- :func:`npy` -- NumPy ``.npy`` bytes (any dtype, shape preserved).
+- :func:`gif` -- animated GIF of ``uint8`` frames (Pillow).
+- :func:`write_atomic` -- temp file in the target folder, fsync, rename.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+__all__ = ["png", "npy", "gif", "write_atomic"]
+
+
+def png(img: np.ndarray, *, compression: int = 3) -> bytes:
+    """PNG bytes of a ``uint8`` or ``uint16`` image.
+
+    Parameters
+    ----------
+    img : (h, w), (h, w, 3) or (h, w, 4) uint8 or uint16 ndarray
+        Grey, RGB or RGBA (channel order R, G, B[, A]). ``bool`` is written as
+        0 / 255 grey.
+    compression : int
+        zlib level 0-9 (0 fastest, 9 smallest). The default 3 is about 3x
+        faster than 9 and only a few percent larger on normal maps.
+
+    Returns
+    -------
+    bytes
+        A complete PNG file; 16-bit input gives a 16-bit PNG.
+
+    Raises
+    ------
+    ValueError
+        Wrong dtype, shape or compression level.
+    """
+    a = np.asarray(img)
+    if a.dtype == bool:
+        a = a.astype(np.uint8) * np.uint8(255)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"png needs uint8 or uint16 pixels, got dtype {a.dtype}")
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3, 4))) or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"png needs a non-empty (h, w), (h, w, 3) or (h, w, 4) image, got shape {a.shape}")
+    if not 0 <= int(compression) <= 9:
+        raise ValueError(f"png compression must be 0-9, got {compression}")
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    elif a.ndim == 3 and a.shape[2] == 4:
+        a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    if not ok:  # pragma: no cover - libpng refuses only on out-of-memory
+        raise ValueError(f"PNG encoding failed for shape {a.shape}, dtype {a.dtype}")
+    return buf.tobytes()
+
+
+def npy(arr: np.ndarray) -> bytes:
+    """``.npy`` file bytes of ``arr`` (``np.load(io.BytesIO(b))`` reads it back).
+
+    Object arrays are refused (they would need pickle to load).
+    """
+    a = np.asarray(arr)
+    if a.dtype == object:
+        raise ValueError("npy refuses object arrays (they cannot be loaded without pickle)")
+    bio = io.BytesIO()
+    np.save(bio, a, allow_pickle=False)
+    return bio.getvalue()
+
+
+def gif(frames, *, duration_ms: int = 200, loop: int = 0) -> bytes:
+    """Animated GIF bytes of a sequence of ``uint8`` frames.
+
+    Parameters
+    ----------
+    frames : (k, h, w) or (k, h, w, 3) uint8 ndarray, or a sequence of such frames
+        Grey frames are stored with a grey palette; RGB frames are quantised to
+        an adaptive 256-colour palette each.
+    duration_ms : int
+        Display time of each frame in milliseconds (GIF resolution is 10 ms).
+    loop : int
+        Number of loops, 0 = forever.
+
+    Raises
+    ------
+    ValueError
+        No frames, frames of different shapes, non-uint8 data, bad timing.
+    """
+    a = np.asarray(frames)
+    if a.dtype != np.uint8:
+        raise ValueError(f"gif needs uint8 frames, got dtype {a.dtype}")
+    if not (a.ndim == 3 or (a.ndim == 4 and a.shape[3] == 3)) or min(a.shape[:3]) < 1:
+        raise ValueError(f"gif needs (k, h, w) or (k, h, w, 3) frames with k >= 1, got shape {a.shape}")
+    if int(duration_ms) < 10:
+        raise ValueError(f"gif duration_ms must be >= 10, got {duration_ms}")
+    if int(loop) < 0:
+        raise ValueError(f"gif loop must be >= 0, got {loop}")
+    images = [Image.fromarray(np.ascontiguousarray(f)) for f in a]
+    if a.ndim == 4:
+        images = [im.quantize(256, method=Image.Quantize.MEDIANCUT) for im in images]
+    bio = io.BytesIO()
+    images[0].save(
+        bio,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=int(duration_ms),
+        loop=int(loop),
+        optimize=False,
+        disposal=1,
+    )
+    return bio.getvalue()
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so readers see the old file or the whole new one.
+
+    The bytes go to a temporary file in the same folder, are flushed and
+    fsynced, then renamed over ``path`` (atomic on POSIX); the folder is
+    fsynced so the rename survives a crash. Missing parent folders are created.
+
+    Returns
+    -------
+    Path
+        The written path.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"write_atomic needs bytes, got {type(data).__name__}")
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        os.fchmod(fd, 0o644)  # mkstemp makes 0600; artifacts are meant to be read
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(target.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return target
