@@ -7,5 +7,7 @@ from server.cli._app import app
 
 # command modules (import for their registration side effect)
 from server.cli import analyze  # noqa: F401,E402
+from server.cli import calibrate  # noqa: F401,E402
+from server.cli import serve  # noqa: F401,E402
 
 __all__ = ["app"]

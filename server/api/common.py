@@ -1,0 +1,85 @@
+"""Helpers shared by the route modules: job row -> public model, request -> pipeline options."""
+
+from __future__ import annotations
+
+from server.errors import ApiError
+from server.metrics import timings
+from server.models import ArtifactPublic, InspectionAccepted, InspectionPublic, Links, Timings
+
+__all__ = ["links", "public", "accepted", "build_options", "get_job"]
+
+
+def links(job_id: str) -> Links:
+    return Links(self=f"/v1/inspections/{job_id}", artifacts=f"/v1/inspections/{job_id}/artifacts")
+
+
+def public(job: dict) -> InspectionPublic:
+    base = f"/v1/inspections/{job['id']}/artifacts/"
+    return InspectionPublic(
+        id=job["id"], kind=job["kind"], part_id=job["part_id"], profile=job["profile"], state=job["state"],
+        error=job["error"], created_at=job["created_at"], timings=Timings(**timings(job)),
+        verdict=job["verdict"], metrics=job["metrics"] or {}, options=job["options"] or {},
+        artifacts=[ArtifactPublic(name=a["name"], media_type=a["media_type"], bytes=a["bytes"], href=base + a["name"])
+                   for a in job["artifacts"] or []],
+        links=links(job["id"]),
+    )
+
+
+def accepted(job: dict) -> InspectionAccepted:
+    return InspectionAccepted(id=job["id"], state=job["state"], links=links(job["id"]))
+
+
+def get_job(daemon, job_id: str) -> dict:
+    """The job, or a 404."""
+    job = daemon.store.get(job_id)
+    if job is None:
+        raise ApiError(404, "not_found", f"no inspection {job_id!r}")
+    return job
+
+
+def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
+    """Pipeline options from a request and a profile's ``[processing]``.
+
+    Parameters
+    ----------
+    body : InspectionCreate or AnalysisParams
+    station_only : bool
+        The request must use the station's own profile (hardware captures).
+
+    Returns
+    -------
+    profile_name, options : str, dict
+        ``options`` are validated keyword arguments of ``algorithms.pipeline.Options``.
+
+    Raises
+    ------
+    ApiError
+        422 for an unknown or foreign profile or invalid options.
+    """
+    from algorithms.pipeline import Options
+
+    profile = daemon.profile
+    if body.profile is not None and body.profile != profile.name:
+        if station_only:
+            raise ApiError(422, "invalid_request",
+                           f"this station runs profile {profile.name!r}; it cannot capture with {body.profile!r}")
+        from server.profiles import ProfileError, load_profile
+
+        try:
+            profile = load_profile(body.profile)
+        except ProfileError as exc:
+            raise ApiError(422, "invalid_request", f"profile: {exc.reason}") from None
+    proc = profile.processing
+    opts = {
+        "methods": list(body.methods or proc.methods),
+        "foil": proc.foil if body.foil is None else body.foil,
+        "foil_method": proc.foil_method,
+        "depth": proc.depth if getattr(body, "depth", None) is None else body.depth,
+        "gif": getattr(body, "gif", True),
+        "outputs": body.outputs,
+    }
+    try:
+        Options(**opts)
+    except (ValueError, TypeError) as exc:
+        raise ApiError(422, "invalid_request", str(exc)) from None
+    return profile.name, opts

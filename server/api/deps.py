@@ -1,0 +1,66 @@
+"""FastAPI dependencies: the running daemon and the two access levels.
+
+``DaemonDep`` gives handlers the :class:`server.app.Daemon`. ``WriteAuth``
+requires a valid ``Authorization: Bearer <token>``; ``ReadAuth`` does too
+unless the daemon runs with ``open_reads``. Reads also accept the
+``relief_token`` cookie that ``GET /login?token=`` sets, so a browser can
+open a token-protected status page. Missing credentials -> 401, wrong ones
+-> 403.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated, Any
+
+from fastapi import Depends, Request
+
+from server.errors import ApiError
+
+__all__ = ["DaemonDep", "WriteAuth", "ReadAuth", "token_ok", "COOKIE"]
+
+COOKIE = "relief_token"
+
+
+def get_daemon(request: Request):
+    return request.app.state.daemon
+
+
+DaemonDep = Annotated[Any, Depends(get_daemon)]  # a server.app.Daemon
+
+
+def token_ok(daemon, token: str) -> bool:
+    """Constant-time check of ``token`` against every configured token."""
+    return any(hmac.compare_digest(token.encode(), t.encode()) for t in daemon.settings.tokens)
+
+
+def _check(request: Request, *, allow_cookie: bool) -> None:
+    daemon = request.app.state.daemon
+    header = request.headers.get("authorization")
+    token = None
+    if header:
+        scheme, _, value = header.partition(" ")
+        if scheme.lower() != "bearer" or not value.strip():
+            raise ApiError(401, "unauthorized", "Authorization header must be 'Bearer <token>'",
+                           {"WWW-Authenticate": "Bearer"})
+        token = value.strip()
+    elif allow_cookie:
+        token = request.cookies.get(COOKIE)
+    if token is None:
+        raise ApiError(401, "unauthorized", "this endpoint needs an API token (Authorization: Bearer <token>)",
+                       {"WWW-Authenticate": "Bearer"})
+    if not token_ok(daemon, token):
+        raise ApiError(403, "forbidden", "the API token is not valid")
+
+
+def require_write(request: Request) -> None:
+    _check(request, allow_cookie=False)
+
+
+def require_read(request: Request) -> None:
+    if not request.app.state.daemon.settings.open_reads:
+        _check(request, allow_cookie=True)
+
+
+WriteAuth = Depends(require_write)
+ReadAuth = Depends(require_read)

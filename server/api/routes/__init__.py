@@ -1,0 +1,1 @@
+"""One router per resource: inspections, analyses, station, events, health, ui (status page)."""

@@ -1,0 +1,37 @@
+"""``/healthz`` (process up), ``/readyz`` (able to inspect), ``/metrics`` (Prometheus)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from server.api.deps import DaemonDep, ReadAuth
+from server.models import Ready
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+def healthz():
+    """Always ``200 {"status": "ok"}`` while the process serves requests."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", response_model=Ready, responses={503: {"model": Ready}})
+def readyz(daemon: DaemonDep):
+    """``200`` when devices are ready, the store is writable and the workers are alive; else ``503``."""
+    st = daemon.station
+    checks = {
+        "devices": st.ready,
+        "store": daemon.store.writable(),
+        "workers": daemon.pool.alive(),
+        "station": st.fault_reason or st.state,
+    }
+    ok = checks["devices"] and checks["store"] and checks["workers"]
+    return JSONResponse(Ready(ready=ok, checks=checks).model_dump(), 200 if ok else 503)
+
+
+@router.get("/metrics", dependencies=[ReadAuth])
+def metrics(daemon: DaemonDep):
+    return Response(daemon.metrics.render(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,63 @@
+"""The status page (``/``, ``/inspections/{id}``) and its live fragments (``/ui/...``).
+
+With ``open_reads`` off, a browser authenticates once with
+``/login?token=...``, which sets the ``relief_token`` cookie the read
+endpoints accept.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query
+from fastapi.responses import HTMLResponse, RedirectResponse
+
+from server import ui
+from server.api.common import get_job, public
+from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
+from server.api.routes.station import station_public
+from server.errors import ApiError
+
+router = APIRouter(include_in_schema=False)
+
+_RECENT = 20
+
+
+def _recent(daemon) -> list[dict]:
+    return [public(j).model_dump() for j in daemon.store.list(limit=_RECENT)]
+
+
+@router.get("/", response_class=HTMLResponse, dependencies=[ReadAuth])
+def index(daemon: DaemonDep):
+    body = (f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
+            f'<div id="inspections">{ui.inspections_fragment(_recent(daemon))}</div>')
+    return ui.page("Station", body)
+
+
+@router.get("/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
+def detail(job_id: str, daemon: DaemonDep):
+    job = public(get_job(daemon, job_id)).model_dump()
+    return ui.page(f"Part {job['part_id']}", f'<div id="detail">{ui.detail_fragment(job)}</div>', watch=job_id)
+
+
+@router.get("/ui/station", response_class=HTMLResponse, dependencies=[ReadAuth])
+def station_fragment(daemon: DaemonDep):
+    return ui.station_fragment(station_public(daemon).model_dump())
+
+
+@router.get("/ui/inspections", response_class=HTMLResponse, dependencies=[ReadAuth])
+def inspections_fragment(daemon: DaemonDep):
+    return ui.inspections_fragment(_recent(daemon))
+
+
+@router.get("/ui/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
+def detail_fragment(job_id: str, daemon: DaemonDep):
+    return ui.detail_fragment(public(get_job(daemon, job_id)).model_dump())
+
+
+@router.get("/login")
+def login(daemon: DaemonDep, token: str = Query(min_length=1, max_length=512)):
+    """Check ``token`` and keep it in an HttpOnly cookie for the status page."""
+    if not token_ok(daemon, token):
+        raise ApiError(403, "forbidden", "the API token is not valid")
+    resp = RedirectResponse("/", status_code=303)
+    resp.set_cookie(COOKIE, token, httponly=True, samesite="strict")
+    return resp

@@ -1,0 +1,395 @@
+"""The station: one thread owns the rig, captures queued inspections, and
+hands each stack to the worker pool while it captures the next one.
+
+Lifecycle of an inspection here::
+
+    queued --(station thread: rig.capture)--> capturing
+           --(frames saved atomically)-----> processing  (submitted to the pool;
+                                                          the thread moves on)
+           --(pool callback: verdict)------> done | failed
+
+Only the station thread calls the rig (capture, light tests, calibration
+captures, device polls). Other threads ask for hardware work through
+:meth:`Station.call`, which queues a function for the station thread and
+waits for its result.
+
+Station states: ``idle``, ``capturing``, ``processing`` (rig idle, pool busy),
+``fault`` (the rig could not be opened or a device reports unhealthy; the
+thread retries opening every ``reopen_s`` seconds and new inspections are
+refused with 503 meanwhile).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import threading
+import time
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Callable
+
+from server.events import EventBroker
+from server.metrics import Metrics
+from server.store import JobStore
+from server.verdict import evaluate
+from server.workers import BrokenProcessPool, WorkerPool
+
+__all__ = ["Station", "StationBusy"]
+
+log = logging.getLogger("relief.station")
+
+
+class StationBusy(Exception):
+    """A hardware command could not run in time (the rig is busy or faulted)."""
+
+
+def _device_dict(d) -> dict:
+    if is_dataclass(d):
+        return asdict(d)
+    if hasattr(d, "model_dump"):
+        return d.model_dump()
+    return dict(d)
+
+
+class Station:
+    """The station thread, its rig and the processing pipeline.
+
+    Parameters
+    ----------
+    profile : server.profiles.StationProfile
+    store : JobStore
+    pool : WorkerPool
+    broker : EventBroker
+    metrics : Metrics
+    rig_factory : callable
+        ``profile -> Rig`` (``server.station_factory.build_rig``).
+    pipelined : bool
+        Capture the next part while the previous one is processed.
+    retention : int
+        Finished jobs kept (oldest deleted first).
+    reopen_s : float
+        Seconds between attempts to reopen a faulted rig.
+    """
+
+    def __init__(self, profile, store: JobStore, pool: WorkerPool, broker: EventBroker, metrics: Metrics,
+                 *, rig_factory: Callable, pipelined: bool = True, retention: int = 500, reopen_s: float = 5.0):
+        self.profile = profile
+        self.store = store
+        self.pool = pool
+        self.broker = broker
+        self.metrics = metrics
+        self.pipelined = pipelined
+        self.retention = retention
+        self.reopen_s = reopen_s
+        self._rig_factory = rig_factory
+        self._rig = None
+        self._fault: str | None = "starting"
+        self._capturing: str | None = None
+        self._cancel = threading.Event()
+        self._inflight: dict[str, Future] = {}
+        self._inflight_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._commands: list[tuple[Callable, Future]] = []
+        self._cmd_lock = threading.Lock()
+        self._devices: list[dict] = []
+        self._last_state: str | None = None
+        self._cycle_s: float | None = None
+        self._thread = threading.Thread(target=self._run, name="relief-station", daemon=True)
+
+    # -- public ----------------------------------------------------------
+    @property
+    def state(self) -> str:
+        if self._fault is not None:
+            return "fault"
+        if self._capturing is not None:
+            return "capturing"
+        return "processing" if self._inflight else "idle"
+
+    @property
+    def fault_reason(self) -> str | None:
+        return self._fault
+
+    @property
+    def devices(self) -> list[dict]:
+        return list(self._devices)
+
+    @property
+    def inflight(self) -> int:
+        return len(self._inflight)
+
+    @property
+    def ready(self) -> bool:
+        return self._fault is None and bool(self._devices) and all(d.get("healthy") for d in self._devices)
+
+    def retry_after(self, queued: int) -> int:
+        """Seconds until a queue slot is likely free (one capture cycle per queued part)."""
+        cycle = self._cycle_s or 2.0
+        return max(1, int(round(cycle)))
+
+    def start(self, reprocess: list[str] = ()) -> None:
+        """Start the thread; resubmit recovered ``processing`` jobs first."""
+        for job_id in reprocess:
+            job = self.store.get(job_id)
+            if job is not None:
+                self.process(job)
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self._cancel.set()
+        self._wake.set()
+        self._thread.join(timeout)
+
+    def wake(self) -> None:
+        """A new inspection was queued."""
+        self._wake.set()
+
+    def cancel(self, job_id: str) -> dict | None:
+        """Cancel a queued, capturing or processing job; returns it, or ``None`` if already final."""
+        now = time.time()
+        job = self.store.transition(job_id, ("queued",), "cancelled", error="cancelled", finished_at=now)
+        if job is None and self._capturing == job_id:
+            self._cancel.set()
+            job = self.store.transition(job_id, ("capturing",), "cancelled", error="cancelled", finished_at=now)
+        if job is None:
+            job = self.store.transition(job_id, ("processing",), "cancelled", error="cancelled", finished_at=now)
+            with self._inflight_lock:
+                fut = self._inflight.pop(job_id, None)
+            if fut is not None:
+                fut.cancel()
+        if job is not None:
+            self._announce(job)
+        return job
+
+    def call(self, fn: Callable, timeout: float = 30.0):
+        """Run ``fn(rig)`` on the station thread and return its result.
+
+        Raises
+        ------
+        StationBusy
+            The station is faulted or did not get to it within ``timeout`` s.
+        Exception
+            Whatever ``fn`` raised.
+        """
+        if self._fault is not None:
+            raise StationBusy(f"station faulted: {self._fault}")
+        fut: Future = Future()
+        with self._cmd_lock:
+            self._commands.append((fn, fut))
+        self._wake.set()
+        try:
+            return fut.result(timeout)
+        except FutureTimeout:
+            fut.cancel()
+            raise StationBusy(f"the station did not run the command within {timeout:g} s") from None
+
+    def process(self, job: dict) -> None:
+        """Submit a job whose frames are on disk to the pool (state ``processing``)."""
+        job_id = job["id"]
+        now = time.time()
+        upd = self.store.transition(job_id, ("processing", "capturing", "queued"), "processing",
+                                    process_started=now, attempts=job.get("attempts", 0) + 1)
+        if upd is None:
+            return
+        try:
+            fut = self.pool.submit(self.store.job_dir(job_id), job["options"])
+        except Exception as exc:  # pool cannot accept work at all
+            self._finish_failed(job_id, f"worker pool unavailable: {exc}")
+            return
+        with self._inflight_lock:
+            self._inflight[job_id] = fut
+        self._announce(upd)
+        fut.add_done_callback(lambda f, j=job_id: self._processed(j, f))
+
+    # -- station thread --------------------------------------------------
+    def _run(self) -> None:
+        last_open = 0.0
+        while not self._stop.is_set():
+            if self._fault is not None:
+                if time.monotonic() - last_open >= self.reopen_s or self._fault == "starting":
+                    last_open = time.monotonic()
+                    self._open_rig()
+                if self._fault is not None:
+                    self._fail_commands()
+                    self._wake.wait(0.2)
+                    self._wake.clear()
+                    continue
+            self._run_commands()
+            job = self.store.next_queued("inspection")
+            if job is None:
+                self._publish_state()
+                self._wake.wait(0.5)
+                self._wake.clear()
+                continue
+            self._capture(job)
+        self._close_rig()
+
+    def _open_rig(self) -> None:
+        try:
+            if self._rig is None:
+                self._rig = self._rig_factory(self.profile)
+            self._rig.open()
+            self._refresh_devices()
+            bad = [d for d in self._devices if not d.get("healthy")]
+            self._fault = (f"{bad[0]['kind']} {bad[0]['name']}: {bad[0].get('error') or 'unhealthy'}"
+                           if bad else None)
+        except Exception as exc:  # any driver/factory failure is a fault with its reason
+            self._fault = f"cannot open the rig: {exc}"
+            self.metrics.device_errors.labels("rig").inc()
+            self._close_rig()
+        self._publish_state()
+
+    def _close_rig(self) -> None:
+        if self._rig is not None:
+            try:
+                self._rig.close()
+            except Exception as exc:  # closing a broken rig must not stop the daemon
+                log.warning("closing the rig failed: %s", exc)
+            self._rig = None
+
+    def _refresh_devices(self) -> None:
+        devices = [_device_dict(d) for d in self._rig.devices()] if self._rig is not None else []
+        if devices != self._devices:
+            self._devices = devices
+            self.broker.publish("devices", {"devices": devices})
+
+    def _run_commands(self) -> None:
+        with self._cmd_lock:
+            cmds, self._commands = self._commands, []
+        for fn, fut in cmds:
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(self._rig))
+            except Exception as exc:  # handed to the caller
+                fut.set_exception(exc)
+
+    def _fail_commands(self) -> None:
+        with self._cmd_lock:
+            cmds, self._commands = self._commands, []
+        for _, fut in cmds:
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(StationBusy(f"station faulted: {self._fault}"))
+
+    def _capture(self, job: dict) -> None:
+        job_id = job["id"]
+        t0 = time.time()
+        started = self.store.transition(job_id, ("queued",), "capturing", capture_started=t0)
+        if started is None:  # cancelled meanwhile
+            return
+        self._cancel.clear()
+        self._capturing = job_id
+        self._announce(started)
+        tmp = self.store.job_dir(job_id) / "frames.tmp"
+        try:
+            stack = self._rig.capture(cancel=self._cancel)
+            if self._cancel.is_set():
+                return
+            from algorithms.stack import save_stack
+
+            shutil.rmtree(tmp, ignore_errors=True)
+            save_stack(stack, tmp, extra_meta={"part_id": job["part_id"], "inspection": job_id})
+            _fsync_dir(tmp)
+            os.replace(tmp, self.store.frames_dir(job_id))
+            _fsync_dir(self.store.job_dir(job_id))
+        except Exception as exc:  # a failed capture fails this part, and may fault the station
+            shutil.rmtree(tmp, ignore_errors=True)
+            if self._cancel.is_set():
+                return
+            step = getattr(exc, "step", None)
+            kind = getattr(exc, "kind", None) or (step.split()[0] if isinstance(step, str) and step else "rig")
+            self.metrics.device_errors.labels(kind).inc()
+            self._finish_failed(job_id, f"capture failed{f' at {step}' if step else ''}: {exc}", state="capturing")
+            self._check_health()
+            return
+        finally:
+            self._capturing = None
+        t1 = time.time()
+        self._cycle_s = t1 - t0 if self._cycle_s is None else 0.8 * self._cycle_s + 0.2 * (t1 - t0)
+        job = self.store.transition(job_id, ("capturing",), "processing", capture_ended=t1, process_started=t1)
+        if job is None:
+            return
+        self.process(job)
+        if not self.pipelined:
+            with self._inflight_lock:
+                fut = self._inflight.get(job_id)
+            if fut is not None:
+                try:
+                    fut.exception()
+                except Exception:  # noqa: BLE001 - cancelled; the callback records the outcome
+                    pass
+                while job_id in self._inflight and not self._stop.is_set():
+                    time.sleep(0.01)
+
+    def _check_health(self) -> None:
+        try:
+            self._refresh_devices()
+        except Exception as exc:  # the rig cannot even report: treat as faulted
+            self._fault = f"rig not responding: {exc}"
+        else:
+            bad = [d for d in self._devices if not d.get("healthy")]
+            if bad:
+                self._fault = f"{bad[0]['kind']} {bad[0]['name']}: {bad[0].get('error') or 'unhealthy'}"
+        if self._fault is not None:
+            self._close_rig()
+        self._publish_state()
+
+    # -- pool callbacks (worker-pool thread) -----------------------------
+    def _processed(self, job_id: str, fut: Future) -> None:
+        with self._inflight_lock:
+            self._inflight.pop(job_id, None)
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        if isinstance(exc, BrokenProcessPool):
+            job = self.store.get(job_id)
+            self.pool.restart()
+            if job is not None and job["state"] == "processing" and job["attempts"] < 2:
+                self.process(job)
+            else:
+                self._finish_failed(job_id, "worker process died while processing (twice)")
+            return
+        if exc is not None:
+            self._finish_failed(job_id, f"processing failed: {exc}")
+            return
+        res = fut.result()
+        verdict, metrics = evaluate(res["report"], self.profile.verdict)
+        metrics["timings"] = res["report"].get("timings", {})
+        job = self.store.transition(job_id, ("processing",), "done", finished_at=time.time(), verdict=verdict,
+                                    metrics=metrics, artifacts=res["artifacts"], error=None)
+        if job is not None:
+            self._finished(job)
+
+    def _finish_failed(self, job_id: str, reason: str, state: str = "processing") -> None:
+        job = self.store.transition(job_id, (state,), "failed", error=reason, finished_at=time.time())
+        if job is not None:
+            self._finished(job)
+
+    def _finished(self, job: dict) -> None:
+        self.metrics.observe_job(job)
+        self._announce(job)
+        for gone in self.store.enforce_retention(self.retention):
+            self.broker.publish("inspection", {"id": gone, "state": "deleted"})
+
+    def _announce(self, job: dict) -> None:
+        self.broker.publish("inspection", {k: job.get(k) for k in ("id", "part_id", "kind", "state", "verdict", "error")})
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        state = self.state
+        if state != self._last_state:
+            self._last_state = state
+            self.broker.publish("station", {"state": state, "reason": self._fault})
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

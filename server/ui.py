@@ -1,0 +1,112 @@
+"""The status page: server-rendered HTML from ``server/templates`` (``string.Template``).
+
+Pages: ``/`` (station, devices, queue, recent inspections with thumbnails
+and verdicts) and ``/inspections/{id}`` (every view, the GIF, the report).
+Each page is assembled from fragments that ``/ui/...`` also serves on their
+own; ``static/relief.js`` listens on ``/v1/events`` and swaps fresh fragments
+in, so the page stays live without a build step or a client framework.
+All values are HTML-escaped here.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+from html import escape
+from pathlib import Path
+from string import Template
+
+__all__ = ["page", "station_fragment", "inspections_fragment", "detail_fragment"]
+
+_TEMPLATES = Path(__file__).parent / "templates"
+
+
+@lru_cache(maxsize=None)
+def _template(name: str) -> Template:
+    return Template((_TEMPLATES / name).read_text())
+
+
+def _e(v) -> str:
+    return escape("" if v is None else str(v))
+
+
+def _ago(t: float | None) -> str:
+    if t is None:
+        return ""
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+
+
+def _secs(v: float | None) -> str:
+    return "" if v is None else f"{v:.2f} s"
+
+
+def page(title: str, body: str, *, watch: str = "") -> str:
+    """A whole HTML page; ``watch`` is the inspection id a detail page follows."""
+    return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch))
+
+
+def station_fragment(st: dict) -> str:
+    """Station panel from a ``StationPublic`` dict."""
+    rows = "".join(
+        f'<tr class="{"ok" if d.get("healthy") else "bad"}"><td>{_e(d.get("kind"))}</td><td>{_e(d.get("name"))}</td>'
+        f'<td>{_e(d.get("identity"))}</td><td>{"healthy" if d.get("healthy") else "FAULT"}</td>'
+        f'<td>{_e(d.get("error"))}</td></tr>'
+        for d in st["devices"]
+    ) or '<tr><td colspan="5">no devices reported yet</td></tr>'
+    return _template("station.html").substitute(
+        state=_e(st["state"]), reason=_e(st["reason"] or ""), profile=_e(st["profile"]),
+        queue_depth=st["queue_depth"], queue_size=st["queue_size"], processing=st["processing"],
+        workers=st["workers"], pool=_e(st["worker_pool"]), devices=rows,
+    )
+
+
+def _thumb(job: dict) -> str:
+    arts = {a["name"]: a["href"] for a in job["artifacts"]}
+    method = (job["options"].get("methods") or ["l2"])[0]
+    for name in (f"normal-{method}.png", "foil-overlay.png", "albedo.png"):
+        if name in arts:
+            return f'<img class="thumb" loading="lazy" alt="{_e(name)}" src="{_e(arts[name])}">'
+    return '<span class="nothumb"></span>'
+
+
+def inspections_fragment(jobs: list[dict]) -> str:
+    """Table of recent inspections (``InspectionPublic`` dicts)."""
+    rows = "".join(
+        f'<tr class="job {_e(j["state"])}" data-id="{_e(j["id"])}">'
+        f'<td><a href="/inspections/{_e(j["id"])}">{_thumb(j)}</a></td>'
+        f'<td><a href="/inspections/{_e(j["id"])}">{_e(j["part_id"])}</a><br><small>{_e(j["kind"])}</small></td>'
+        f'<td class="state">{_e(j["state"])}</td>'
+        f'<td class="verdict {_e(j["verdict"] or "none")}">{_e(j["verdict"] or "–")}</td>'
+        f'<td>{_e(_ago(j["created_at"]))}</td><td>{_secs(j["timings"]["total_s"])}</td>'
+        f'<td class="error">{_e(j["error"] or "; ".join(j["metrics"].get("reasons", [])))}</td></tr>'
+        for j in jobs
+    ) or '<tr><td colspan="7">no inspections yet</td></tr>'
+    return _template("inspections.html").substitute(rows=rows)
+
+
+def detail_fragment(job: dict) -> str:
+    """Everything about one inspection: timings, verdict, every image view, the GIF, downloads."""
+    arts = job["artifacts"]
+    views = "".join(
+        f'<figure><a href="{_e(a["href"])}"><img alt="{_e(a["name"])}" src="{_e(a["href"])}"></a>'
+        f'<figcaption>{_e(a["name"])}</figcaption></figure>'
+        for a in arts if a["media_type"] in ("image/png", "image/gif") and not a["name"].startswith("frames/")
+    ) or "<p>no views yet</p>"
+    files = "".join(
+        f'<li><a href="{_e(a["href"])}">{_e(a["name"])}</a> <small>{_e(a["media_type"])}, {a["bytes"]} bytes</small></li>'
+        for a in arts
+    )
+    m = job["metrics"]
+    checks = "".join(
+        f'<tr class="{"skip" if c.get("skipped") else ("ok" if c.get("ok") else "bad")}"><td>{_e(c["rule"])}</td>'
+        f'<td>{_e(c["value"])}</td><td>{_e(c["limit"])}</td>'
+        f'<td>{"skipped" if c.get("skipped") else ("ok" if c.get("ok") else "FAIL")}</td></tr>'
+        for c in m.get("checks", [])
+    )
+    t = job["timings"]
+    return _template("detail.html").substitute(
+        id=_e(job["id"]), part_id=_e(job["part_id"]), kind=_e(job["kind"]), state=_e(job["state"]),
+        verdict=_e(job["verdict"] or "–"), verdict_class=_e(job["verdict"] or "none"), error=_e(job["error"] or ""),
+        created=_e(_ago(job["created_at"])), queue=_secs(t["queue_s"]), capture=_secs(t["capture_s"]),
+        process=_secs(t["process_s"]), total=_secs(t["total_s"]), checks=checks, views=views, files=files,
+    )

@@ -1,0 +1,86 @@
+"""Pass/fail from a pipeline report and the profile's ``[verdict]`` rules.
+
+Rules (``server.profiles.VerdictConfig``):
+
+``max_foil_misalignment_mm``
+    ``report["foil"]["misalignment"]["magnitude_mm"]`` must not exceed it.
+``foil_area_mm2 = [min, max]``
+    ``report["foil"]["area_mm2"]`` must lie within (inclusive).
+``min_valid_fraction``
+    valid (solved, non-zero-albedo) pixels of the primary method over the
+    mask pixels must reach it.
+
+A rule whose measurement is missing from the report (no foil requested, no
+pixel size known) is listed as ``skipped``, not failed. The verdict is
+``pass`` when at least one rule was checked and all passed, ``fail`` when any
+failed, and ``None`` when nothing could be checked.
+"""
+
+from __future__ import annotations
+
+__all__ = ["evaluate"]
+
+
+def _get(d: dict | None, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or d.get(k) is None:
+            return None
+        d = d[k]
+    return d
+
+
+def evaluate(report: dict, rules) -> tuple[str | None, dict]:
+    """Apply ``rules`` to ``report``.
+
+    Parameters
+    ----------
+    report : dict
+        ``algorithms.pipeline.run(...).report``.
+    rules : VerdictConfig or None
+        The profile's ``[verdict]`` table; ``None`` checks nothing.
+
+    Returns
+    -------
+    verdict : {"pass", "fail"} or None
+    metrics : dict
+        The measured values (``foil_misalignment_mm``, ``foil_area_mm2``,
+        ``valid_fraction``, ...), ``checks`` (one entry per rule: ``rule``,
+        ``value``, ``limit``, ``ok``) and ``reasons`` (plain-words failures).
+    """
+    method = report.get("method")
+    mask_px = _get(report, "inputs", "mask_pixels")
+    valid_px = _get(report, "stats", method, "valid_pixels")
+    metrics: dict = {
+        "method": method,
+        "valid_fraction": (valid_px / mask_px) if mask_px and valid_px is not None else None,
+        "foil_area_mm2": _get(report, "foil", "area_mm2"),
+        "foil_area_px": _get(report, "foil", "area_px"),
+        "foil_misalignment_mm": _get(report, "foil", "misalignment", "magnitude_mm"),
+        "foil_dx_mm": _get(report, "foil", "misalignment", "dx_mm"),
+        "foil_dy_mm": _get(report, "foil", "misalignment", "dy_mm"),
+        "slope_deg_mean": _get(report, "stats", method, "slope_deg_mean"),
+    }
+    checks, reasons = [], []
+
+    def check(rule: str, value, limit, ok_fn, fail_text: str):
+        if value is None or limit is None:
+            checks.append({"rule": rule, "value": value, "limit": limit, "ok": None, "skipped": True})
+            return
+        ok = bool(ok_fn(value, limit))
+        checks.append({"rule": rule, "value": value, "limit": limit, "ok": ok, "skipped": False})
+        if not ok:
+            reasons.append(fail_text.format(value=value, limit=limit))
+
+    if rules is not None:
+        check("max_foil_misalignment_mm", metrics["foil_misalignment_mm"], rules.max_foil_misalignment_mm,
+              lambda v, lim: v <= lim, "foil misaligned by {value:.3f} mm (tolerance {limit} mm)")
+        area = rules.foil_area_mm2
+        check("foil_area_mm2", metrics["foil_area_mm2"], list(area) if area is not None else None,
+              lambda v, lim: lim[0] <= v <= lim[1], "foil area {value:.1f} mm2 outside {limit} mm2")
+        check("min_valid_fraction", metrics["valid_fraction"], rules.min_valid_fraction,
+              lambda v, lim: v >= lim, "only {value:.1%} of the part solved (minimum {limit:.0%})")
+    metrics["checks"] = checks
+    metrics["reasons"] = reasons
+    evaluated = [c for c in checks if not c["skipped"]]
+    verdict = None if not evaluated else ("fail" if reasons else "pass")
+    return verdict, metrics

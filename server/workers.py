@@ -1,0 +1,181 @@
+"""The worker pool: runs :func:`algorithms.pipeline.run` on stacks stored on disk.
+
+Jobs travel as a folder path, not as arrays: the worker loads
+``<job>/frames/`` with :func:`algorithms.stack.load_stack`, runs the
+pipeline, writes every artifact into ``<job>/out.tmp/`` and renames it to
+``<job>/out/`` (so the output folder is complete or absent), and returns a
+small summary (report + artifact list). Nothing big crosses the process
+boundary.
+
+The pool is a local :class:`concurrent.futures.ProcessPoolExecutor` (spawned
+processes: the daemon has threads, so no ``fork``). When the profile's
+``station.scheduler`` names a Dask scheduler and ``distributed`` is
+installed, the same function is submitted to that cluster instead; the
+cluster's workers must see the data folder at the same path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import os
+import shutil
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+__all__ = ["process_job", "WorkerPool", "BrokenProcessPool"]
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def process_job(job_dir: str, options: dict) -> dict:
+    """Process one stored stack (runs in a worker process).
+
+    Parameters
+    ----------
+    job_dir : str
+        The job folder; its ``frames/`` holds the stack.
+    options : dict
+        Keyword arguments of :class:`algorithms.pipeline.Options`.
+
+    Returns
+    -------
+    dict
+        ``report`` (the pipeline report), ``artifacts`` (list of ``name``,
+        ``media_type``, ``bytes``, ``etag``) and ``process_s`` (seconds spent
+        in this function).
+
+    Raises
+    ------
+    algorithms.errors.ReliefError, ValueError
+        The stack or the options are unusable (the job fails with the message).
+    """
+    from algorithms.pipeline import Options, run
+    from algorithms.stack import load_stack
+
+    t0 = time.perf_counter()
+    job = Path(job_dir)
+    stack = load_stack(job / "frames")
+    t_load = time.perf_counter() - t0
+    result = run(stack, Options(**options), timings={"load": t_load})
+    tmp, out = job / "out.tmp", job / "out"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    listing = []
+    for art in result.artifacts.values():
+        _write_file(tmp / art.name, art.data)
+        listing.append({"name": art.name, "media_type": art.media_type, "bytes": len(art.data),
+                        "etag": hashlib.sha256(art.data).hexdigest()[:32]})
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
+    return {"report": result.report, "artifacts": listing + _frame_listing(job / "frames"),
+            "process_s": time.perf_counter() - t0}
+
+
+def _frame_listing(frames: Path) -> list[dict]:
+    """The stack's frames as ``frames/NN.png`` artifacts (served from ``frames/``)."""
+    out = []
+    for p in sorted(frames.glob("*.png")):
+        if p.stem.isdigit():
+            data = p.read_bytes()
+            out.append({"name": f"frames/{p.name}", "media_type": "image/png", "bytes": len(data),
+                        "etag": hashlib.sha256(data).hexdigest()[:32]})
+    return out
+
+
+def _warm() -> int:
+    """Import the pipeline in a fresh worker so the first job does not pay for it."""
+    import algorithms.pipeline  # noqa: F401
+
+    return os.getpid()
+
+
+class WorkerPool:
+    """Local process pool, or a Dask cluster when a scheduler address is given.
+
+    Parameters
+    ----------
+    workers : int
+        Local processes (ignored with ``scheduler``).
+    scheduler : str, optional
+        Dask scheduler address (``tcp://host:8786``); needs ``distributed``.
+
+    Raises
+    ------
+    RuntimeError
+        ``scheduler`` given but ``distributed`` is not installed.
+    """
+
+    def __init__(self, workers: int, scheduler: str | None = None):
+        self.size = workers
+        self.scheduler = scheduler
+        self._client = None
+        self._pool: ProcessPoolExecutor | None = None
+        if scheduler:
+            try:
+                from distributed import Client
+            except ImportError as exc:
+                raise RuntimeError(
+                    f"profile names Dask scheduler {scheduler!r} but 'distributed' is not installed "
+                    "(pip install 'relief[dask]')"
+                ) from exc
+            self._client = Client(scheduler)
+            self.size = sum(self._client.nthreads().values()) or 1
+        else:
+            self._start_local()
+
+    def _start_local(self) -> None:
+        self._pool = ProcessPoolExecutor(self.size, mp_context=multiprocessing.get_context("spawn"))
+        for _ in range(self.size):
+            self._pool.submit(_warm)
+
+    @property
+    def kind(self) -> str:
+        return "dask" if self._client is not None else "local"
+
+    def submit(self, job_dir: Path, options: dict) -> Future:
+        """Queue one job; the future's result is :func:`process_job`'s dict.
+
+        A pool broken by a killed worker is replaced, and the job retried once
+        on the new pool.
+        """
+        if self._client is not None:
+            return self._client.submit(process_job, str(job_dir), options, pure=False)
+        try:
+            return self._pool.submit(process_job, str(job_dir), options)
+        except BrokenProcessPool:
+            self.restart()
+            return self._pool.submit(process_job, str(job_dir), options)
+
+    def restart(self) -> None:
+        """Replace a broken local pool."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._start_local()
+
+    def alive(self) -> bool:
+        """Whether jobs can be submitted (a local pool whose processes have not died)."""
+        if self._client is not None:
+            return self._client.status == "running"
+        procs = getattr(self._pool, "_processes", None) or {}
+        return not getattr(self._pool, "_broken", False) and all(p.is_alive() for p in procs.values())
+
+    def close(self) -> None:
+        """Stop at once: running jobs are abandoned (they stay ``processing``
+        in the store and are reprocessed by the next start's recovery)."""
+        if self._client is not None:
+            self._client.close()
+        if self._pool is not None:
+            procs = list((getattr(self._pool, "_processes", None) or {}).values())
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                p.join(5)
