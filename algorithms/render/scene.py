@@ -1,0 +1,270 @@
+"""Scene containers and the sensor model.
+
+A :class:`Surface` is geometry + reflectance with ground truth (no lights);
+``Surface.render(lights)`` gives noise-free linear radiance. :func:`render_scene`
+adds the camera (exposure, Gaussian noise, saturation, quantisation) and
+wraps the frames in an :class:`~algorithms.stack.ImageStack`, returning a
+:class:`Scene` = stack + surface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from algorithms.lights import LightModel
+from algorithms.render.shading import shade
+from algorithms.stack import ImageStack
+
+__all__ = ["Surface", "Scene", "normals_from_depth", "render_scene"]
+
+
+def normals_from_depth(depth_mm: np.ndarray, pixel_size_mm: float) -> np.ndarray:
+    """``(h, w, 3)`` float32 unit normals of a height field by central differences.
+
+    ``n = (-dz/dx, -dz/dy, 1) / norm`` with x to the right (columns) and y up
+    (towards row 0), both in mm; one-sided differences on the border.
+    """
+    dz_drow, dz_dcol = np.gradient(depth_mm.astype(np.float64), pixel_size_mm)
+    n = np.stack([-dz_dcol, dz_drow, np.ones_like(dz_dcol)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n.astype(np.float32)
+
+
+def _check_map(name: str, a, shape, dtype) -> np.ndarray:
+    a = np.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    return a.astype(dtype, copy=False)
+
+
+@dataclass
+class Surface:
+    """Geometry and reflectance of a synthetic part, with ground truth.
+
+    Attributes
+    ----------
+    normals : (h, w, 3) float32
+        Unit normals (x right, y up, z towards the camera).
+    depth_mm : (h, w) float32
+        Height above the part plane, mm (z towards the camera).
+    albedo : (h, w) float32
+        Diffuse albedo in [0, 1].
+    mask : (h, w) bool
+        Valid object pixels (all True for a carton).
+    pixel_size_mm : float
+        Size of one pixel on the part, mm.
+    specular : (h, w) float32
+        Blinn-Phong lobe strength ``ks`` (peak radiance relative to a white
+        Lambertian surface facing the light), >= 0.
+    shininess : float or (h, w) float32
+        Blinn-Phong exponent (higher = narrower highlight), > 0.
+    foil_mask, emboss_mask : (h, w) bool or None
+        Where the glossy foil is, and where the embossed relief it should sit
+        on is (the same shape, shifted by ``foil_offset_mm``).
+    foil_offset_mm : (dx, dy)
+        True foil misalignment versus the emboss, mm, x right, y up.
+    meta : dict
+        JSON-able description of how the surface was made (name, parameters).
+    """
+
+    normals: np.ndarray
+    depth_mm: np.ndarray
+    albedo: np.ndarray
+    mask: np.ndarray
+    pixel_size_mm: float
+    specular: np.ndarray
+    shininess: float | np.ndarray = 1.0
+    foil_mask: np.ndarray | None = None
+    emboss_mask: np.ndarray | None = None
+    foil_offset_mm: tuple[float, float] = (0.0, 0.0)
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        d = np.asarray(self.depth_mm)
+        if d.ndim != 2 or min(d.shape) < 1:
+            raise ValueError(f"depth_mm must be a non-empty (h, w) array, got shape {d.shape}")
+        shape = d.shape
+        self.depth_mm = d.astype(np.float32, copy=False)
+        self.normals = _check_map("normals", self.normals, shape + (3,), np.float32)
+        self.albedo = _check_map("albedo", self.albedo, shape, np.float32)
+        self.mask = _check_map("mask", self.mask, shape, bool)
+        self.specular = _check_map("specular", self.specular, shape, np.float32)
+        for name in ("foil_mask", "emboss_mask"):
+            if getattr(self, name) is not None:
+                setattr(self, name, _check_map(name, getattr(self, name), shape, bool))
+        if not np.isscalar(self.shininess):
+            self.shininess = _check_map("shininess", self.shininess, shape, np.float32)
+        if np.any(np.asarray(self.shininess) <= 0):
+            raise ValueError("shininess must be > 0")
+        if not (np.isfinite(self.pixel_size_mm) and self.pixel_size_mm > 0):
+            raise ValueError(f"pixel_size_mm must be > 0, got {self.pixel_size_mm}")
+        self.pixel_size_mm = float(self.pixel_size_mm)
+        self.foil_offset_mm = tuple(float(v) for v in self.foil_offset_mm)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(h, w)`` in pixels."""
+        return self.depth_mm.shape
+
+    def render(self, lights: LightModel, *, index=None, specular: bool = True, cast_shadows: bool = True) -> np.ndarray:
+        """Noise-free linear radiance under each light: ``(m, h, w)`` float32.
+
+        Parameters
+        ----------
+        lights : DistantLights or NearFieldLights
+            Near-field models must have this surface's ``pixel_size_mm``.
+        index : int, slice or sequence of int, optional
+            Which lights to render (default all); ``m`` is their count.
+        specular : bool
+            Include the Blinn-Phong lobe.
+        cast_shadows : bool
+            March the height field for cast shadows (attached shadows are
+            always rendered).
+        """
+        if not lights.is_distant and abs(lights.pixel_size_mm - self.pixel_size_mm) > 1e-9 * self.pixel_size_mm:
+            raise ValueError(
+                f"light model is for {lights.pixel_size_mm} mm pixels, surface has {self.pixel_size_mm} mm pixels"
+            )
+        sel = np.arange(lights.k)
+        try:
+            sel = np.atleast_1d(sel[index if index is not None else slice(None)])
+        except IndexError:
+            raise ValueError(f"light index {index!r} out of range for {lights.k} lights") from None
+        height = (self.depth_mm / np.float32(self.pixel_size_mm)) if cast_shadows else None
+        ks = self.specular if specular and np.any(self.specular > 0) else None
+        out = np.empty((sel.size,) + self.shape, np.float32)
+        for i, j in enumerate(sel):
+            out[i] = shade(self.normals, self.albedo, lights, int(j), ks=ks, shininess=self.shininess, height_px=height)
+        out *= self.mask
+        return out
+
+
+@dataclass
+class Scene:
+    """A rendered stack and the surface (ground truth) it shows."""
+
+    stack: ImageStack
+    surface: Surface
+
+    @property
+    def lights(self) -> LightModel:
+        return self.stack.lights
+
+    @property
+    def normals(self) -> np.ndarray:
+        return self.surface.normals
+
+    @property
+    def depth_mm(self) -> np.ndarray:
+        return self.surface.depth_mm
+
+    @property
+    def albedo(self) -> np.ndarray:
+        return self.surface.albedo
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.surface.mask
+
+    @property
+    def foil_mask(self) -> np.ndarray | None:
+        return self.surface.foil_mask
+
+    @property
+    def emboss_mask(self) -> np.ndarray | None:
+        return self.surface.emboss_mask
+
+    @property
+    def foil_offset_mm(self) -> tuple[float, float]:
+        return self.surface.foil_offset_mm
+
+    @property
+    def pixel_size_mm(self) -> float:
+        return self.surface.pixel_size_mm
+
+
+def render_scene(
+    surface: Surface,
+    lights: LightModel,
+    *,
+    specular: bool = True,
+    cast_shadows: bool = True,
+    noise_sigma: float = 0.0,
+    bits: int | None = None,
+    saturation: float | None = 1.0,
+    exposure: float = 1.0,
+    seed: int = 0,
+    rig: str | None = None,
+    mask: np.ndarray | None = None,
+) -> Scene:
+    """Render ``surface`` under ``lights`` through a simple linear camera.
+
+    ``frame = quantise(clip(exposure * radiance + N(0, noise_sigma), 0, saturation))``
+
+    Parameters
+    ----------
+    surface : Surface
+    lights : DistantLights or NearFieldLights
+    specular, cast_shadows : bool
+        See :meth:`Surface.render`.
+    noise_sigma : float
+        Standard deviation of additive Gaussian read noise, in full-scale units
+        (1.0 = the sensor's white level), >= 0.
+    bits : {None, 8, 10, 12, 14, 16}
+        Quantise to this many bits over [0, 1] (None: keep float).
+    saturation : float or None
+        Clip level (the sensor's full well, 1.0 = white); None: no clipping.
+    exposure : float
+        Gain applied to the radiance, > 0.
+    seed : int
+        Seed of the noise generator (the render is deterministic per seed).
+    rig : str, optional
+        Rig name recorded in ``stack.meta["rig"]`` (default: the model's kind).
+    mask : (h, w) bool, optional
+        Stack mask (default the surface's mask).
+
+    Returns
+    -------
+    Scene
+        ``stack.meta`` holds ``pixel_size_mm``, ``rig``, ``seed``, the camera
+        settings and the surface's own meta (``scene``, ``foil_offset_mm`` ...).
+    """
+    if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
+        raise ValueError(f"noise_sigma must be >= 0, got {noise_sigma}")
+    if bits is not None and bits not in (8, 10, 12, 14, 16):
+        raise ValueError(f"bits must be None or one of 8, 10, 12, 14, 16, got {bits!r}")
+    if saturation is not None and not (np.isfinite(saturation) and saturation > 0):
+        raise ValueError(f"saturation must be > 0 or None, got {saturation}")
+    if not (np.isfinite(exposure) and exposure > 0):
+        raise ValueError(f"exposure must be > 0, got {exposure}")
+    frames = surface.render(lights, specular=specular, cast_shadows=cast_shadows)
+    if exposure != 1.0:
+        frames *= np.float32(exposure)
+    if noise_sigma > 0:
+        rng = np.random.default_rng(seed)
+        frames += np.float32(noise_sigma) * rng.standard_normal(frames.shape, dtype=np.float32)
+    np.maximum(frames, 0, out=frames)
+    if saturation is not None:
+        np.minimum(frames, np.float32(saturation), out=frames)
+    if bits is not None:
+        top = np.float32(2**bits - 1)
+        np.minimum(frames, 1, out=frames)
+        frames = np.round(frames * top) / top
+    meta = dict(surface.meta)
+    meta.update(
+        pixel_size_mm=surface.pixel_size_mm,
+        rig=rig if rig is not None else lights.kind,
+        seed=int(seed),
+        foil_offset_mm=list(surface.foil_offset_mm),
+        specular=bool(specular),
+        cast_shadows=bool(cast_shadows),
+        noise_sigma=float(noise_sigma),
+        bits=bits,
+        saturation=None if saturation is None else float(saturation),
+        exposure=float(exposure),
+        generator="algorithms.render",
+    )
+    stack = ImageStack(frames, lights, surface.mask if mask is None else mask, meta=meta)
+    return Scene(stack, surface)
