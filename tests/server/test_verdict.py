@@ -1,0 +1,43 @@
+"""Verdict rules from the profile's [verdict] table applied to pipeline reports."""
+
+from __future__ import annotations
+
+from server.profiles import VerdictConfig
+from server.verdict import evaluate
+
+
+def _report(mis=None, area=None, valid=950, mask=1000):
+    r = {"method": "l2", "inputs": {"mask_pixels": mask}, "stats": {"l2": {"valid_pixels": valid}}}
+    if mis is not None:
+        r["foil"] = {"area_px": 100, "area_mm2": area,
+                     "misalignment": {"dx_mm": mis, "dy_mm": 0.0, "magnitude_mm": mis, "angle_deg": 0.0}}
+    return r
+
+
+def test_pass_when_every_rule_holds():
+    v, m = evaluate(_report(mis=0.05, area=120.0), VerdictConfig(max_foil_misalignment_mm=0.2,
+                                                                   foil_area_mm2=[100, 150], min_valid_fraction=0.9))
+    assert v == "pass" and m["reasons"] == []
+    assert {c["rule"] for c in m["checks"] if c["ok"]} == {"max_foil_misalignment_mm", "foil_area_mm2",
+                                                           "min_valid_fraction"}
+    assert m["valid_fraction"] == 0.95 and m["foil_misalignment_mm"] == 0.05
+
+
+def test_each_rule_can_fail_with_a_reason():
+    rules = VerdictConfig(max_foil_misalignment_mm=0.2, foil_area_mm2=[100, 150], min_valid_fraction=0.9)
+    v, m = evaluate(_report(mis=0.5, area=200.0, valid=500), rules)
+    assert v == "fail"
+    assert len(m["reasons"]) == 3
+    assert "misaligned by 0.500 mm" in m["reasons"][0]
+    assert "outside" in m["reasons"][1]
+    assert "50.0%" in m["reasons"][2]
+
+
+def test_missing_measurements_are_skipped_not_failed():
+    v, m = evaluate(_report(), VerdictConfig(max_foil_misalignment_mm=0.2))
+    assert v == "pass"  # valid fraction checked, foil rules skipped
+    skipped = {c["rule"] for c in m["checks"] if c["skipped"]}
+    assert skipped == {"max_foil_misalignment_mm", "foil_area_mm2"}
+    v, m = evaluate({"method": "l2", "inputs": {}, "stats": {}}, VerdictConfig())
+    assert v is None and m["reasons"] == []
+    assert evaluate(_report(), None)[0] is None
