@@ -134,9 +134,10 @@ class Surface:
             raise ValueError(f"light index {index!r} out of range for {lights.k} lights") from None
         height = (self.depth_mm / np.float32(self.pixel_size_mm)) if cast_shadows else None
         ks = self.specular if specular and np.any(self.specular > 0) else None
+        planar = np.ascontiguousarray(np.moveaxis(self.normals, -1, 0))
         out = np.empty((sel.size,) + self.shape, np.float32)
         for i, j in enumerate(sel):
-            out[i] = shade(self.normals, self.albedo, lights, int(j), ks=ks, shininess=self.shininess, height_px=height)
+            out[i] = shade(planar, self.albedo, lights, int(j), ks=ks, shininess=self.shininess, height_px=height)
         out *= self.mask
         return out
 

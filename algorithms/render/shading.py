@@ -1,15 +1,16 @@
 """Vectorised shading: Lambertian + Blinn-Phong lobe, attached and cast shadows.
 
 For light ``j`` and pixel ``p`` with scaled light vector ``v = E l`` (``E``
-the irradiance factor, ``l`` the unit direction to the light, exactly what
-``lights.pixel_vectors`` gives the solvers) and view direction ``+z``
+the irradiance factor, ``l`` the unit direction to the light: what
+``lights.pixel_vectors`` gives the solvers, interpolated from an 8-pixel grid
+with relative error < 1e-4) and view direction ``+z``
 (orthographic camera):
 
     I = vis * E * ( albedo * max(0, n.l) + ks * max(0, n.h) ** shininess * [n.l > 0] )
 
 with ``h = (l + z) / |l + z|`` the half vector [2]_ and ``vis`` the cast-shadow
 visibility from horizon marching over the height field. The Lambertian term
-is ``albedo * max(0, n.v)``, so a shadow-free, specular-free render is exactly
+is ``albedo * max(0, n.v)``, so a shadow-free, specular-free render is
 the model the least-squares solver inverts [1]_.
 
 Light vectors are those of the flat part plane (the solvers' assumption); the
@@ -34,21 +35,41 @@ from algorithms.lights import LightModel
 __all__ = ["light_field", "cast_shadow_visibility", "shade"]
 
 
+#: spacing (px) of the grid on which near-field light vectors are evaluated
+#: before bilinear interpolation; the vectors vary on the scale of the
+#: working distance, so the relative interpolation error is below
+#: ``(8 px * pixel size / distance)^2`` (2e-5 at 0.05 mm, 100 mm)
+LIGHT_GRID_PX = 8
+
+
 def _grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     h, w = shape
     return np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
 
 
 def light_field(lights: LightModel, j: int, shape: tuple[int, int]) -> np.ndarray:
-    """``(h, w, 3)`` float32 scaled light vectors of light ``j`` at every pixel."""
+    """``(3, h, w)`` float32 planes of the scaled light vector of light ``j``.
+
+    Distant models give constant planes (a broadcast view). Near-field models
+    are evaluated with ``lights.pixel_vectors`` on a grid every
+    :data:`LIGHT_GRID_PX` pixels and interpolated bilinearly.
+    """
     h, w = shape
     if lights.is_distant:
-        return np.broadcast_to(lights.matrix()[j], (h, w, 3))
-    rows, cols = np.divmod(np.arange(h * w), w)
-    return lights.subset([j]).pixel_vectors(rows, cols, shape)[:, 0, :].reshape(h, w, 3)
+        return np.broadcast_to(lights.matrix()[j][:, None, None], (3, h, w))
+    step = LIGHT_GRID_PX
+    gr = np.arange(0, h - 1 + step, step)
+    gc = np.arange(0, w - 1 + step, step)
+    rr, cc = np.meshgrid(gr, gc, indexing="ij")
+    coarse = lights.subset([j]).pixel_vectors(rr.ravel(), cc.ravel(), shape)[:, 0, :]
+    coarse = coarse.reshape(gr.size, gc.size, 3)
+    my = (np.arange(h, dtype=np.float32) / step)[:, None].repeat(w, 1)
+    mx = (np.arange(w, dtype=np.float32) / step)[None, :].repeat(h, 0)
+    fine = cv2.remap(coarse, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(np.moveaxis(fine, -1, 0))
 
 
-def cast_shadow_visibility(height_px: np.ndarray, l_unit: np.ndarray, *, max_steps: int = 256) -> np.ndarray:
+def cast_shadow_visibility(height_px: np.ndarray, l_unit, *, max_steps: int = 256) -> np.ndarray:
     """``(h, w)`` bool: True where the light is not blocked by the height field.
 
     Horizon marching: from every pixel step along the image-plane direction
@@ -62,20 +83,19 @@ def cast_shadow_visibility(height_px: np.ndarray, l_unit: np.ndarray, *, max_ste
     ----------
     height_px : (h, w) float32
         Height field in pixel units (height in mm / pixel size in mm).
-    l_unit : (3,) or (h, w, 3)
-        Unit direction towards the light (x right, y up, z up).
+    l_unit : (3,) or (3, h, w)
+        Unit direction towards the light (x right, y up, z up), constant or per pixel.
     max_steps : int
         Upper bound on the number of marching steps.
     """
     h, w = height_px.shape
-    l = np.asarray(l_unit, dtype=np.float32)
-    lx, ly, lz = l[..., 0], l[..., 1], l[..., 2]
+    lx, ly, lz = (np.asarray(c, dtype=np.float32) for c in l_unit)
     horiz = np.sqrt(lx * lx + ly * ly)
     flat = horiz < 1e-6
-    safe = np.where(flat, 1, horiz)
-    dcol = np.where(flat, 0, lx / safe).astype(np.float32)
-    drow = np.where(flat, 0, -ly / safe).astype(np.float32)
-    tan_e = np.where(flat, np.inf, lz / safe).astype(np.float32)
+    inv = np.float32(1) / np.where(flat, np.float32(1), horiz)
+    dcol = np.where(flat, np.float32(0), lx * inv)
+    drow = np.where(flat, np.float32(0), -ly * inv)
+    tan_e = np.where(flat, np.float32(np.inf), lz * inv)
     below = tan_e <= 0
     rise = float(height_px.max() - height_px.min())
     positive = tan_e[tan_e > 0]
@@ -89,7 +109,9 @@ def cast_shadow_visibility(height_px: np.ndarray, l_unit: np.ndarray, *, max_ste
         mx = cols + np.float32(s) * dcol
         my = rows + np.float32(s) * drow
         ahead = cv2.remap(height_px, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        np.maximum(excess, ahead - height_px - np.float32(s) * tan_e, out=excess)
+        ahead -= height_px
+        ahead -= np.float32(s) * tan_e
+        np.maximum(excess, ahead, out=excess)
         s += max(1.0, s / 16)
         steps += 1
     return (excess <= 1e-3) & ~below
@@ -107,21 +129,23 @@ def shade(
 ) -> np.ndarray:
     """``(h, w)`` float32 radiance of one light (see module docstring).
 
-    ``ks=None`` leaves out the specular lobe; ``height_px=None`` leaves out
-    cast shadows (attached shadows, ``n.l <= 0``, are always dark).
+    ``normals`` is ``(3, h, w)`` (planar x, y, z). ``ks=None`` leaves out the
+    specular lobe; ``height_px=None`` leaves out cast shadows (attached
+    shadows, ``n.l <= 0``, are always dark).
     """
-    v = light_field(lights, j, albedo.shape)
-    e = np.sqrt(np.einsum("hwc,hwc->hw", v, v))
-    l = v / np.maximum(e, 1e-30)[..., None]
-    ndotl = np.einsum("hwc,hwc->hw", normals, l)
-    lit = ndotl > 0
-    out = albedo * e * np.maximum(ndotl, 0)
+    nx, ny, nz = normals
+    vx, vy, vz = light_field(lights, j, albedo.shape)
+    e = np.sqrt(vx * vx + vy * vy + vz * vz)
+    inv_e = np.float32(1) / np.maximum(e, np.float32(1e-30))
+    lx, ly, lz = vx * inv_e, vy * inv_e, vz * inv_e
+    ndotv = nx * vx + ny * vy + nz * vz  # = E (n . l)
+    out = albedo * np.maximum(ndotv, 0)
     if ks is not None:
-        half = l + np.array([0, 0, 1], np.float32)
-        half /= np.maximum(np.sqrt(np.einsum("hwc,hwc->hw", half, half)), 1e-30)[..., None]
-        ndoth = np.clip(np.einsum("hwc,hwc->hw", normals, half), 0, 1)
+        hz = lz + np.float32(1)
+        inv_h = np.float32(1) / np.sqrt(lx * lx + ly * ly + hz * hz)
+        ndoth = np.clip((nx * lx + ny * ly + nz * hz) * inv_h, 0, 1)
         power = np.float32(shininess) if np.isscalar(shininess) else shininess
-        out += np.where(lit, ks * e * ndoth**power, 0)
+        out += np.where(ndotv > 0, ks * e * ndoth**power, np.float32(0))
     if height_px is not None:
-        out *= cast_shadow_visibility(height_px, l)
+        out *= cast_shadow_visibility(height_px, (lx, ly, lz))
     return out.astype(np.float32, copy=False)

@@ -85,8 +85,9 @@ def sphere_surface(
 def lit_by_all(surface: Surface, lights: LightModel) -> np.ndarray:
     """``(h, w)`` bool: mask pixels that face every light (``n . l > 0`` for all)."""
     ok = surface.mask.copy()
+    planar = np.moveaxis(surface.normals, -1, 0)
     for j in range(lights.k):
-        ok &= np.einsum("hwc,hwc->hw", surface.normals, light_field(lights, j, surface.shape)) > 0
+        ok &= np.einsum("chw,chw->hw", planar, light_field(lights, j, surface.shape)) > 0
     return ok
 
 

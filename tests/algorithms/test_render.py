@@ -142,7 +142,7 @@ def test_foil_highlight_sits_where_the_normal_is_the_half_vector():
     spec = surf.render(lights, index=idx, cast_shadows=False) - surf.render(
         lights, index=idx, specular=False, cast_shadows=False)
     for m, j in enumerate(idx):
-        v = light_field(lights, j, surf.shape)
+        v = np.moveaxis(light_field(lights, j, surf.shape), 0, -1)
         l = v / np.linalg.norm(v, axis=-1, keepdims=True)
         hv = l + np.array([0, 0, 1], np.float32)
         hv /= np.linalg.norm(hv, axis=-1, keepdims=True)
