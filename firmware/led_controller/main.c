@@ -19,6 +19,7 @@
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/sleep.h>
 #include <util/delay.h>
 
 #include "protocol.h"
@@ -187,6 +188,7 @@ int main(void)
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
 
     pwm_init();
+    set_sleep_mode(SLEEP_MODE_IDLE);
     sei();
     proto_init(&proto, RELIEF_SERIAL, millis());
     apply_outputs(&proto);
@@ -203,5 +205,14 @@ int main(void)
         }
         proto_tick(&proto, now);
         apply_outputs(&proto);
+        /* idle until the next byte or the next 1 ms tick (race-free idiom) */
+        cli();
+        if (rx_head == rx_tail) {
+            sleep_enable();
+            sei();
+            sleep_cpu();
+            sleep_disable();
+        }
+        sei();
     }
 }

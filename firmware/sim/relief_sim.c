@@ -164,8 +164,33 @@ static void print_state(void)
     fflush(stdout);
 }
 
+/* Sleep while the simulation is ahead of the wall clock. */
+static void throttle(avr_t *avr)
+{
+    static avr_cycle_count_t last;
+    if (avr->cycle - last < avr->frequency / 5000u)
+        return; /* look at the clock at most every 200 simulated us */
+    last = avr->cycle;
+    struct timespec now;
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    double wall_us = (double)(now.tv_sec - g_wall0.tv_sec) * 1e6 + (double)(now.tv_nsec - g_wall0.tv_nsec) / 1e3;
+    double ahead_us = cycles_to_us(avr->cycle) - wall_us;
+    if (ahead_us > 200.0) {
+        struct timespec ts = {(time_t)(ahead_us / 1e6), (long)(ahead_us * 1000.0) % 1000000000L};
+        nanosleep(&ts, NULL);
+    }
+}
+
+/* Replaces simavr's "raw" sleep, which sleeps the whole simulated idle time
+ * on top of any lag: idle time is skipped, then paced by throttle(). */
+static void on_sleep(avr_t *avr, avr_cycle_count_t how_long)
+{
+    (void)how_long;
+    throttle(avr);
+}
+
 /* Every simulated millisecond: sample the PWM registers, publish changes,
- * and sleep while the simulation is ahead of the wall clock. */
+ * and keep the simulation in step with the wall clock. */
 static avr_cycle_count_t every_ms(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)param;
@@ -178,14 +203,7 @@ static avr_cycle_count_t every_ms(avr_t *avr, avr_cycle_count_t when, void *para
         g_printed = g_state;
         g_printed_once = 1;
     }
-    struct timespec now;
-    clock_gettime(CLOCK_MONOTONIC, &now);
-    double wall_us = (double)(now.tv_sec - g_wall0.tv_sec) * 1e6 + (double)(now.tv_nsec - g_wall0.tv_nsec) / 1e3;
-    double ahead_us = cycles_to_us(avr->cycle) - wall_us;
-    if (ahead_us > 200.0) {
-        struct timespec ts = {0, (long)(ahead_us * 1000.0)};
-        nanosleep(&ts, NULL);
-    }
+    throttle(avr);
     return when + avr->frequency / 1000u;
 }
 
@@ -242,6 +260,7 @@ int main(int argc, char **argv)
     }
     avr_init(g_avr);
     avr_load_firmware(g_avr, &fw);
+    g_avr->sleep = on_sleep;
 
     static uart_pty_t pty;
     uart_pty_init(g_avr, &pty);
