@@ -91,6 +91,13 @@ def lit_by_all(surface: Surface, lights: LightModel) -> np.ndarray:
     return ok
 
 
+def _pixel_size(lights, pixel_size_mm) -> float:
+    """The given pixel size, else a near-field model's own, else the sphere default."""
+    if pixel_size_mm is not None:
+        return pixel_size_mm
+    return getattr(lights, "pixel_size_mm", None) or SPHERE_PIXEL_SIZE_MM
+
+
 def _default_lights(lights, size, ps) -> tuple[LightModel, str | None]:
     if lights is None:
         return rig_lights("distant12", (size, size), ps), "distant12"
@@ -106,7 +113,7 @@ def lambertian_sphere(
     seed: int = 0,
     radius_frac: float = 0.4,
     albedo: float = 0.8,
-    pixel_size_mm: float = SPHERE_PIXEL_SIZE_MM,
+    pixel_size_mm: float | None = None,
 ) -> Scene:
     """A Lambertian sphere rendered under ``lights`` (default ``distant12``).
 
@@ -118,6 +125,8 @@ def lambertian_sphere(
         pixels lit by every light (``n . l > 0``), a shadow-free problem
         on which least squares is exact. Frames are identical either way.
     noise_sigma, seed : see :func:`~algorithms.render.scene.render_scene`.
+    pixel_size_mm : float, optional
+        Default: a near-field model's own pixel size, else 0.1 mm.
 
     Examples
     --------
@@ -125,6 +134,7 @@ def lambertian_sphere(
     >>> scene.stack.frames.shape, bool(scene.mask[16, 16])
     ((12, 32, 32), True)
     """
+    pixel_size_mm = _pixel_size(lights, pixel_size_mm)
     surface = sphere_surface(size, radius_frac=radius_frac, albedo=albedo, pixel_size_mm=pixel_size_mm)
     lights, rig = _default_lights(lights, size, pixel_size_mm)
     mask = None if shadows else lit_by_all(surface, lights)
@@ -140,14 +150,16 @@ def chrome_sphere(
     radius_frac: float = 0.4,
     noise_sigma: float = 0.0,
     seed: int = 0,
-    pixel_size_mm: float = SPHERE_PIXEL_SIZE_MM,
+    pixel_size_mm: float | None = None,
 ) -> Scene:
     """A mirror sphere under ``lights`` (default ``distant12``): one small highlight per light.
 
     The highlight of light ``l`` sits where the normal is the half vector
     ``(l + v) / |l + v|`` with ``v = +z``, which is what chrome-sphere
-    calibration inverts. The stack mask is the sphere's disc.
+    calibration inverts. The stack mask is the sphere's disc. ``pixel_size_mm``
+    defaults as in :func:`lambertian_sphere`.
     """
+    pixel_size_mm = _pixel_size(lights, pixel_size_mm)
     surface = sphere_surface(size, radius_frac=radius_frac, chrome=True, pixel_size_mm=pixel_size_mm)
     lights, rig = _default_lights(lights, size, pixel_size_mm)
     return render_scene(
