@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -104,6 +106,15 @@ def test_deterministic_for_a_seed():
     assert not np.array_equal(a.stack.frames, c.stack.frames)
     assert a.stack.meta["seed"] == 3 and a.stack.meta["rig"] == "quad4"
     assert a.stack.meta["pixel_size_mm"] == 0.05
+    json.dumps(a.stack.meta)  # the dataset writer stores it as meta.json
+
+
+def test_noise_has_the_requested_sigma():
+    clean = carton(128, rig="distant12", saturation=None, seed=5)  # seed sets the print too
+    noisy = carton(128, rig="distant12", saturation=None, noise_sigma=0.02, seed=5)
+    diff = noisy.stack.frames - clean.stack.frames
+    inside = clean.stack.frames > 0.1  # away from the clip at 0
+    assert abs(diff[inside].std() - 0.02) < 0.001 and abs(diff[inside].mean()) < 0.001
 
 
 # ---------------------------------------------------------------- photometric stereo round trips
@@ -130,6 +141,15 @@ def test_l2_on_shadow_free_lambertian_sphere():
     # with the full disc, attached shadows bias least squares near the limb
     full = lambertian_sphere(64)
     assert full.stack.mask.sum() > sc.stack.mask.sum()
+    assert angular_error_deg(solve(full.stack, "l2").normals, full.normals, full.mask).mean() > 1.0
+
+
+def test_sphere_under_near_field_lights_takes_their_pixel_size():
+    lights = rig_lights("ring24", (96, 96), 0.05)
+    sc = lambertian_sphere(96, lights, shadows=False)
+    assert sc.pixel_size_mm == 0.05 and sc.stack.meta["rig"] == "near"
+    res = solve(sc.stack, "l2")
+    assert angular_error_deg(res.normals, sc.normals, sc.stack.mask).mean() < 0.5
 
 
 # ---------------------------------------------------------------- specular lobe and shadows
