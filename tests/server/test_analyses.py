@@ -1,0 +1,126 @@
+"""``POST /v1/analyses`` with the real uw-psm buddha files, over real HTTP; limits and bad uploads."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from tests.server.conftest import BUDDHA
+
+EXPECTED_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
+
+
+def _buddha_files(n=None, params=None):
+    frames = sorted(p for p in BUDDHA.glob("[0-9]*.png"))[:n]
+    files = [("frames", (p.name, p.read_bytes(), "image/png")) for p in frames]
+    files.append(("lights", ("lights.txt", (BUDDHA / "lights.txt").read_bytes(), "text/plain")))
+    files.append(("mask", ("mask.png", (BUDDHA / "mask.png").read_bytes(), "image/png")))
+    data = {"params": json.dumps(params)} if params is not None else {}
+    return files, data
+
+
+@pytest.fixture(scope="module")
+def buddha_job(live):
+    files, data = _buddha_files(params={"part_id": "buddha", "methods": ["l2"], "foil": False})
+    r = live.client.post("/v1/analyses", files=files, data=data)
+    assert r.status_code == 202, r.text
+    body = r.json()
+    assert body["state"] in ("queued", "processing") and body["links"]["self"] == f"/v1/inspections/{body['id']}"
+    return live.wait(body["id"])
+
+
+def test_buddha_analysis_is_done_with_every_artifact(live, buddha_job):
+    job = buddha_job
+    assert job["state"] == "done", job["error"]
+    assert job["kind"] == "analysis" and job["part_id"] == "buddha"
+    names = {a["name"] for a in job["artifacts"]}
+    for n in ("normal-l2.png", "normal-l2.npy", "sobel-l2.png", "albedo.png", "depth-l2.png", "depth-l2.npy",
+              "stack.gif", "report.json", "frames/00.png", "frames/11.png"):
+        assert n in names, n
+    for a in job["artifacts"]:
+        r = live.client.get(a["href"])
+        assert r.status_code == 200, a
+        assert r.headers["content-type"].split(";")[0] == EXPECTED_TYPES[a["name"][a["name"].rfind("."):]]
+        assert int(r.headers["content-length"]) == a["bytes"] == len(r.content)
+        assert r.headers["etag"].strip('"')
+    t = job["timings"]
+    assert t["process_s"] > 0 and t["total_s"] >= t["process_s"]
+
+
+def test_buddha_normals_are_right(live, buddha_job):
+    """The served normal map is the real solve: unit vectors, facing the camera, on the mask."""
+    arr = np.load(io.BytesIO(live.client.get(f"/v1/inspections/{buddha_job['id']}/artifacts/normal-l2.npy").content))
+    assert arr.shape == (340, 512, 3)
+    from algorithms.stack import read_image
+
+    mask = read_image(BUDDHA / "mask.png") > 0
+    n = arr[mask]
+    ok = np.linalg.norm(n, axis=1) > 0.5
+    assert ok.mean() > 0.95
+    assert np.allclose(np.linalg.norm(n[ok], axis=1), 1, atol=1e-3)
+    assert np.median(n[ok, 2]) > 0.6  # mostly facing the camera
+    report = live.client.get(f"/v1/inspections/{buddha_job['id']}/artifacts/report.json").json()
+    assert report["inputs"]["frames"] == 12 and report["inputs"]["width"] == 512
+
+
+def test_etag_and_range_requests(live, buddha_job):
+    href = f"/v1/inspections/{buddha_job['id']}/artifacts/normal-l2.npy"
+    full = live.client.get(href)
+    etag = full.headers["etag"]
+    assert live.client.get(href, headers={"If-None-Match": etag}).status_code == 304
+    part = live.client.get(href, headers={"Range": "bytes=100-199"})
+    assert part.status_code == 206 and part.content == full.content[100:200]
+    assert part.headers["content-range"] == f"bytes 100-199/{len(full.content)}"
+
+
+@pytest.mark.parametrize("name", [
+    "../../jobs.sqlite", "..%2F..%2Fjobs.sqlite", "frames/../out/report.json", "out/report.json",
+    "normal-sbl.png", "frames/mask.png", "frames/meta.json", "/etc/passwd", "",
+])
+def test_unknown_artifacts_and_path_tricks_are_404(live, buddha_job, name):
+    r = live.client.get(f"/v1/inspections/{buddha_job['id']}/artifacts/{name}")
+    assert r.status_code == 404
+    assert r.json()["error"] == "not_found"
+
+
+def test_oversized_upload_is_413(live):
+    big = [("frames", (f"{i:02d}.png", b"\0" * 1_100_000, "image/png")) for i in range(3)]
+    r = live.client.post("/v1/analyses", files=big + [("lights", ("lights.txt", b"1 0 1\n" * 3, "text/plain"))])
+    assert r.status_code == 413 and r.json()["error"] == "too_large"
+    assert "limit" in r.json()["detail"]
+
+
+def test_too_many_frames_is_413(live):
+    many = [("frames", (f"{i:02d}.png", b"x", "image/png")) for i in range(41)]
+    r = live.client.post("/v1/analyses", files=many + [("lights", ("lights.txt", b"0 0 1\n", "text/plain"))])
+    assert r.status_code == 413, r.text
+
+
+@pytest.mark.parametrize("mutate,needle", [
+    (lambda f, d: ([x for x in f if x[0] != "lights"], d), "lights"),
+    (lambda f, d: ([x for x in f if x[0] != "frames"], d), "frames"),
+    (lambda f, d: (f[:3] + f[12:], d), "lights for 3"),  # 3 frames, 12 lights
+    (lambda f, d: ([("frames", ("00.png", b"not a png", "image/png"))] + f[1:], d), "00.png"),
+    (lambda f, d: ([("frames", ("00.exe", b"MZ", "application/octet-stream"))] + f[1:], d), "unsupported type"),
+    (lambda f, d: (f, {"params": "{nope"}), "JSON"),
+    (lambda f, d: (f, {"params": json.dumps({"methods": ["nope"]})}), "unknown normal method"),
+    (lambda f, d: (f, {"params": json.dumps({"pixel_size_mm": -1})}), "pixel_size_mm"),
+])
+def test_bad_uploads_are_422_and_leave_nothing(live, mutate, needle):
+    before = len(live.client.get("/v1/inspections", params={"limit": 500}).json()["items"])
+    jobs_dir = live.daemon.store.jobs_dir
+    dirs_before = set(jobs_dir.iterdir())
+    files, data = mutate(*_buddha_files())
+    r = live.client.post("/v1/analyses", files=files, data=data)
+    assert r.status_code == 422, r.text
+    assert needle in r.json()["detail"]
+    assert len(live.client.get("/v1/inspections", params={"limit": 500}).json()["items"]) == before
+    assert set(jobs_dir.iterdir()) == dirs_before
+
+
+def test_analysis_needs_multipart(live):
+    r = live.client.post("/v1/analyses", json={"frames": []})
+    assert r.status_code == 415 and r.json()["error"] == "unsupported_media_type"

@@ -1,0 +1,72 @@
+"""Crash test: ``kill -9`` the daemon (and its workers) mid-processing, restart, nothing lost.
+
+Runs ``relief serve`` as a subprocess in its own session so the whole
+process group (daemon + spawned workers) dies at once, as on a power cut.
+"""
+
+from __future__ import annotations
+
+import signal
+import sqlite3
+import time
+
+import httpx
+import pytest
+
+from tests.server._daemon import free_port, start, stop, wait_final
+from tests.server._profiles import small_profile
+
+TOKEN = "crash-test-token-42"
+
+
+@pytest.mark.slow
+def test_kill_9_mid_processing_loses_nothing(tmp_path):
+    profile = small_profile(tmp_path, size=128)
+    data = tmp_path / "data"
+    port = free_port()
+    proc = start(profile, data, port, TOKEN, "--workers", "1")
+    c = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
+    try:
+        ids = []
+        for i in range(5):
+            r = c.post("/v1/inspections", json={"part_id": f"crash-{i}"}, headers={"Idempotency-Key": f"k{i}"})
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            states = [c.get(f"/v1/inspections/{i}").json()["state"] for i in ids]
+            if "processing" in states:
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError(f"nothing reached processing: {states}")
+    finally:
+        c.close()
+        banner = stop(proc, signal.SIGKILL)
+    assert TOKEN.encode() in banner and f"http://127.0.0.1:{port}/".encode() in banner
+
+    proc = start(profile, data, port, TOKEN, "--workers", "1")
+    c = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
+    try:
+        # the PLC retries its posts after the crash: idempotency must hold across the restart
+        again = [c.post("/v1/inspections", json={"part_id": f"crash-{i}"},
+                        headers={"Idempotency-Key": f"k{i}"}).json()["id"] for i in range(5)]
+        assert again == ids
+        assert all(c.get(f"/v1/inspections/{i}").status_code == 200 for i in ids), "an accepted inspection vanished"
+        jobs = wait_final(c, ids, 240)
+        assert all(j["state"] in ("done", "failed") for j in jobs), jobs
+        assert any(j["state"] == "done" for j in jobs)
+        for j in jobs:
+            if j["state"] == "failed":
+                assert j["error"], j
+            else:
+                names = {a["name"] for a in j["artifacts"]}
+                assert "report.json" in names and "normal-l2.png" in names
+                assert c.get(f"/v1/inspections/{j['id']}/artifacts/report.json").status_code == 200
+        assert len(c.get("/v1/inspections", params={"limit": 100}).json()["items"]) == 5
+    finally:
+        c.close()
+        stop(proc)
+    db = sqlite3.connect(data / "jobs.sqlite")
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    assert db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 5
