@@ -124,13 +124,13 @@ class LightTest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     channel: int = Field(ge=0, le=255, description="light channel (LED index in capture order)")
-    level: float = Field(1.0, ge=0, le=1, description="brightness, 0..1")
+    level: int = Field(255, ge=0, le=255, description="drive level, 0..255")
     duration_s: float = Field(1.0, gt=0, le=30)
 
 
 class LightTestResult(BaseModel):
     channel: int
-    level: float
+    level: int
     duration_s: float
     result: dict | None = None
 
