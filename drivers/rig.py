@@ -59,8 +59,8 @@ class LightController(Protocol):
     def open(self) -> None: ...
     def close(self) -> None: ...
     def identify(self): ...
-    def set_exclusive(self, channel: int, level: int) -> None: ...
-    def set_level(self, channel: int, level: int) -> None: ...
+    def set_exclusive(self, channel: int, level: float = 1.0) -> None: ...
+    def set_level(self, channel: int, level: float) -> None: ...
     def all_off(self) -> None: ...
 
 
@@ -73,7 +73,7 @@ class SequenceConfig:
     channels : sequence of int
         Controller channel of each light, in light order (``k`` entries).
     level : int
-        Drive level of a lit channel, 1..255.
+        Drive level of a lit channel, 1..255 (sent to the controller as ``level / 255``).
     exposure_ms : float or sequence of float
         Exposure of each light in ms (one value for all).
     settle_ms : float
@@ -289,7 +289,7 @@ class Rig:
             return out
 
     def light_test(self, channel: int, level: int, duration_s: float) -> dict:
-        """Light one channel at ``level`` for ``duration_s`` s, then all off (an operator check).
+        """Light controller channel ``channel`` at ``level`` (0..255) for ``duration_s`` s, then all off.
 
         Raises
         ------
@@ -305,7 +305,7 @@ class Rig:
         with self._lock:
             self._ensure_open()
             try:
-                self.lights.set_exclusive(int(channel), int(level))
+                self.lights.set_exclusive(int(channel), int(level) / 255.0)
                 time.sleep(float(duration_s))
             except Exception as exc:
                 self._errors["lights"] = str(exc)
@@ -343,9 +343,9 @@ class Rig:
             self.lights.all_off()
         elif step.kind == "ambient":
             for ch in seq.channels:
-                self.lights.set_level(ch, seq.level)
+                self.lights.set_level(ch, seq.level / 255.0)
         else:
-            self.lights.set_exclusive(seq.channels[step.index], seq.level)
+            self.lights.set_exclusive(seq.channels[step.index], seq.level / 255.0)
 
     def _run_step(self, step: _Step, deadline: float, cancel: threading.Event | None) -> Frame:
         seq = self.sequence

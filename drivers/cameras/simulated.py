@@ -1,8 +1,8 @@
 """Simulated camera: renders the synthetic carton under whatever the lights show.
 
 Each grab asks the light controller for its channel levels *now* (not the
-rig's intention), sums the per-light renders of :mod:`algorithms.render`
-weighted by ``level / 255`` (light adds linearly), then applies the sensor:
+rig's intention, ``LightController.state()``), sums the per-light renders of
+:mod:`algorithms.render` weighted by the levels in [0, 1] (light adds linearly), then applies the sensor:
 
     value = black_level + gain * exposure_ms / REFERENCE_EXPOSURE_MS * radiance
             + shot noise + read noise,
@@ -32,7 +32,7 @@ __all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS"]
 
 REFERENCE_EXPOSURE_MS = 10.0
 
-LevelSource = Callable[[], Mapping[int, int] | Sequence[int]]
+LevelSource = Callable[[], Mapping[int, float] | Sequence[float]]
 
 
 class SimulatedCamera:
@@ -47,8 +47,8 @@ class SimulatedCamera:
     channels : sequence of int
         Light-controller channel of each light, in light order.
     levels : callable
-        Returns the controller's current channel levels (0..255): a mapping
-        ``channel -> level`` or a sequence indexed by channel.
+        Returns the controller's current channel levels in [0, 1]: a sequence
+        indexed by channel (``LightController.state``) or a mapping ``channel -> level``.
     exposure_ms, gain : float
         Initial sensor settings.
     bits : int
@@ -147,7 +147,7 @@ class SimulatedCamera:
 
     def radiance(self) -> np.ndarray:
         """``(h, w)`` float32 noise-free radiance under the current light levels."""
-        weights = self._current_levels() / 255.0
+        weights = self._current_levels()
         out = np.zeros(self.surface.shape, np.float32)
         for j in np.flatnonzero(weights > 0):
             out += np.float32(weights[j]) * self._light(int(j))

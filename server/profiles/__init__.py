@@ -285,6 +285,8 @@ class SimulationConfig(_Table):
         default_factory=lambda: [0.0, 0.0], description="[dx, dy] misalignment of the foil, mm")
     seed: int = 0
     noise_sigma: NonNegFloat = Field(0.002, description="sensor read noise, fraction of full scale")
+    full_well: NonNegFloat = Field(50000.0, description="electrons at full scale (shot noise); 0: none")
+    black_level: float = Field(0.01, ge=0, lt=1, description="dark offset, fraction of full scale")
 
 
 class StationProfile(_Table):
