@@ -70,9 +70,9 @@ def _smootherstep(t):
     return t * t * t * (t * (t * 6 - 15) + 10)
 
 
-def _fill(img, x0, x1, y0, y1, value, W, H, shape):
-    """Set the field rectangle ``[x0, x1] x [y0, y1]`` (fractions of W, H, y up) to ``value``."""
-    h, w = shape
+def _fill(img, x0, x1, y0, y1, value):
+    """Set the field rectangle ``[x0, x1] x [y0, y1]`` (fractions of W, H from the centre, y up) to ``value``."""
+    h, w = img.shape
     c0, c1 = int(round((x0 + 0.5) * w)), int(round((x1 + 0.5) * w))
     r0, r1 = int(round((0.5 - y1) * h)), int(round((0.5 - y0) * h))
     img[max(r0, 0) : max(r1, 0), max(c0, 0) : max(c1, 0)] = value
@@ -80,7 +80,7 @@ def _fill(img, x0, x1, y0, y1, value, W, H, shape):
 
 def _print_albedo(shape, ps, rng) -> np.ndarray:
     h, w = shape
-    W, H = w * ps, h * ps
+    H = h * ps
     alb = np.full(shape, PAPER_ALBEDO, np.float32)
     # word blocks: rows of random-width words at top and bottom
     line_h = max(0.8 / H, 2.0 / h)  # ~0.8 mm x-height, at least 2 px
@@ -91,18 +91,18 @@ def _print_albedo(shape, ps, rng) -> np.ndarray:
             ink = INK_ALBEDOS[int(rng.integers(len(INK_ALBEDOS)))]
             while x < 0.44:
                 word = float(rng.uniform(0.02, 0.09))
-                _fill(alb, x, min(x + word, 0.44), y - line_h, y, ink, W, H, shape)
+                _fill(alb, x, min(x + word, 0.44), y - line_h, y, ink)
                 x += word + float(rng.uniform(0.012, 0.02))
             y -= 2.2 * line_h
     # a solid ink patch running under the emboss / foil
-    _fill(alb, 0.05, 0.3, -0.14, 0.06, INK_ALBEDOS[1], W, H, shape)
+    _fill(alb, 0.05, 0.3, -0.14, 0.06, INK_ALBEDOS[1])
     # vertical gradient band
     c0, c1 = int(0.84 * w), int(0.93 * w)
     alb[:, c0:c1] = np.linspace(0.8, 0.25, h, dtype=np.float32)[:, None]
     # thin rules (0.1 mm, at least one pixel)
     t = max(0.1 / H, 1.0 / h)
     for y in (0.28, 0.25, -0.18):
-        _fill(alb, -0.3, 0.3, y - t, y, INK_ALBEDOS[0], W, H, shape)
+        _fill(alb, -0.3, 0.3, y - t, y, INK_ALBEDOS[0])
     return alb
 
 

@@ -42,11 +42,6 @@ __all__ = ["light_field", "cast_shadow_visibility", "shade"]
 LIGHT_GRID_PX = 8
 
 
-def _grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    h, w = shape
-    return np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
-
-
 def light_field(lights: LightModel, j: int, shape: tuple[int, int]) -> np.ndarray:
     """``(3, h, w)`` float32 planes of the scaled light vector of light ``j``.
 
@@ -75,7 +70,8 @@ def cast_shadow_visibility(height_px: np.ndarray, l_unit, *, max_steps: int = 25
     Horizon marching: from every pixel step along the image-plane direction
     of the light; the pixel is shadowed when the surface at distance ``s``
     rises above the ray, ``z(p + s d) > z(p) + s tan(elevation)``. All pixels
-    march together (one bilinear ``cv2.remap`` per step); steps are 1 px up to
+    march together (one bilinear ``cv2.remap`` per step) after a dilation of
+    the field has ruled out pixels nothing nearby can overshadow; steps are 1 px up to
     16 px, then grow by 1/16 of the distance, and stop at the distance where
     the ray clears the highest point of the field.
 
@@ -102,19 +98,36 @@ def cast_shadow_visibility(height_px: np.ndarray, l_unit, *, max_steps: int = 25
     if rise <= 0 or positive.size == 0:
         return np.broadcast_to(~below, (h, w)).copy()
     s_max = min(rise / float(positive.min()), float(np.hypot(h, w)))
-    rows, cols = _grid((h, w))
-    excess = np.full((h, w), -np.inf, np.float32)
+    # only pixels with a point within reach higher than one step's rise can be shadowed
+    # (bilinear samples never exceed the maximum of their four neighbours)
+    reach = int(np.ceil(s_max)) + 1
+    top = cv2.dilate(height_px, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * reach + 1, 2 * reach + 1)))
+    tan_full = np.broadcast_to(tan_e, (h, w))
+    idx = np.flatnonzero(top - height_px > tan_full)
+    lit = ~np.broadcast_to(below, (h, w)).copy()
+    if idx.size == 0:
+        return lit
+    # march the candidates, laid out as rows of 1024 (cv2.remap wants 2-D maps < 32767 a side)
+    n = idx.size
+    width = min(n, 1024)
+    pad = -n % width
+    take = np.concatenate([idx, np.full(pad, idx[0])]).reshape(-1, width)
+    rows, cols = np.divmod(take, w)
+    rows, cols = rows.astype(np.float32), cols.astype(np.float32)
+    z0 = height_px.ravel()[take]
+    dc, dr, te = (np.broadcast_to(a, (h, w)).ravel()[take] for a in (dcol, drow, tan_e))
+    excess = np.full(take.shape, -np.inf, np.float32)
     s, steps = 1.0, 0
     while s <= s_max and steps < max_steps:
-        mx = cols + np.float32(s) * dcol
-        my = rows + np.float32(s) * drow
-        ahead = cv2.remap(height_px, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        ahead -= height_px
-        ahead -= np.float32(s) * tan_e
+        ahead = cv2.remap(height_px, cols + np.float32(s) * dc, rows + np.float32(s) * dr,
+                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ahead -= z0
+        ahead -= np.float32(s) * te
         np.maximum(excess, ahead, out=excess)
         s += max(1.0, s / 16)
         steps += 1
-    return (excess <= 1e-3) & ~below
+    lit.ravel()[idx] &= excess.ravel()[:n] <= 1e-3
+    return lit
 
 
 def shade(
