@@ -102,7 +102,7 @@ def test_too_many_frames_is_413(live):
 @pytest.mark.parametrize("mutate,needle", [
     (lambda f, d: ([x for x in f if x[0] != "lights"], d), "lights"),
     (lambda f, d: ([x for x in f if x[0] != "frames"], d), "frames"),
-    (lambda f, d: (f[:3] + f[12:], d), "lights for 3"),  # 3 frames, 12 lights
+    (lambda f, d: (f[:3] + f[12:], d), "for 3 images"),  # 3 frames, 12 lights
     (lambda f, d: ([("frames", ("00.png", b"not a png", "image/png"))] + f[1:], d), "00.png"),
     (lambda f, d: ([("frames", ("00.exe", b"MZ", "application/octet-stream"))] + f[1:], d), "unsupported type"),
     (lambda f, d: (f, {"params": "{nope"}), "JSON"),

@@ -70,3 +70,7 @@ def test_kill_9_mid_processing_loses_nothing(tmp_path):
     db = sqlite3.connect(data / "jobs.sqlite")
     assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 5
+    # the part that was processing at the kill was submitted again after the restart
+    assert db.execute("SELECT MAX(attempts) FROM jobs").fetchone()[0] >= 2
+    interrupted = [j for j in jobs if j["error"] == "interrupted"]
+    assert all(j["state"] == "failed" for j in interrupted)
