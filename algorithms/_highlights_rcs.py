@@ -1,0 +1,194 @@
+"""Kernel: iterative reflection-component separation, vectorised over pixels.
+
+Tan & Ikeuchi (2005) walk the image pixel pair by pair and hand the larger
+maximum chromaticity of a specular pair to the pixel that has the smaller one.
+Here every pixel is visited at once (a Jacobi sweep over flat index arrays);
+after the first sweep only the pixels next to a changed pixel are revisited
+(the convergence mask), so the cost follows the highlight fronts, not the
+image size.
+
+Everything is expressed through three per-pixel quantities of the
+illuminant-normalised image ``I``:
+
+``sigma = max(I) / sum(I)``
+    maximum chromaticity;
+``q = log(3 sigma - 1)``
+    the intensity-logarithmic differential of Sun et al. (2017), eq. (11):
+    ``log(sum I) - log(sum SF) = log(3 Lambda - 1) - q`` for the
+    specular-free image SF of Tan & Ikeuchi, so ``Delta = d log I - d log SF``
+    between two neighbours equals ``-(q_b - q_a)``;
+``sigma_r, sigma_g``
+    chromaticities used by the colour-discontinuity test, eq. (13).
+
+The kernel assumes validated, contiguous float arrays; the public wrapper is
+:func:`algorithms.highlights.separate_reflection`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_THIRD = 1.0 / 3.0
+
+
+def _chroma(I: np.ndarray, noise_sigma: float):
+    """``(sigma, sigma_r, sigma_g, q, u)`` of ``(n, 3)`` pixels (sum > 0 assumed).
+
+    ``u = noise_sigma / sum(I)`` is the standard deviation of ``sigma`` caused
+    by sensor noise of ``noise_sigma`` per channel (first order).
+    """
+    s = I.sum(axis=1)
+    s = np.where(s > 0, s, 1.0)
+    sig = I.max(axis=1) / s
+    q = np.log(np.maximum(3.0 * sig - 1.0, 1e-6))
+    return sig, I[:, 0] / s, I[:, 1] / s, q, noise_sigma / s
+
+
+def shift_max_chroma(I: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Remove white from ``(n, 3)`` pixels so their maximum chromaticity becomes ``target``.
+
+    Dichromatic model with a white (normalised) illuminant: ``I = m_d Lambda + m_s / 3``.
+    ``3 max(I) - sum(I) = m_d (3 Lambda_max - 1)`` does not depend on ``m_s``,
+    hence the diffuse total for a diffuse maximum chromaticity ``target`` is
+    ``(3 max - sum) / (3 target - 1)`` and ``(sum - diffuse) / 3`` is removed
+    from every channel (Tan & Ikeuchi 2005, eq. 9-11). Channels are clipped at 0.
+    """
+    s = I.sum(axis=1)
+    d_total = (3.0 * I.max(axis=1) - s) / (3.0 * target - 1.0)
+    spec = np.maximum((s - d_total) / 3.0, 0.0)
+    return np.maximum(I - spec[:, None], 0.0)
+
+
+def separate(
+    img: np.ndarray,
+    valid: np.ndarray,
+    zone: np.ndarray,
+    *,
+    log_thresholds: tuple[float, ...],
+    chroma_threshold: float,
+    noise_threshold: float,
+    noise_sigma: float,
+    consistency: float | None,
+    source_precision: float,
+    scales: tuple[int, ...],
+    max_iter: int,
+) -> tuple[np.ndarray, dict]:
+    """Diffuse component of an illuminant-normalised ``(h, w, 3)`` image.
+
+    Parameters
+    ----------
+    img : (h, w, 3) float64
+        Normalised image (white illuminant).
+    valid : (h, w) bool
+        Pixels that take part (not saturated, not dark, not achromatic).
+    zone : (h, w) bool
+        Pixels that may be changed (the detected highlight regions, grown);
+        every valid pixel may serve as a source of maximum chromaticity.
+    log_thresholds : decreasing floats
+        Schedule of the log-differential threshold (Tan & Ikeuchi lower it step
+        by step so strong highlights are treated before weak ones).
+    chroma_threshold : float
+        A pair is a colour discontinuity when both ``|d sigma_r|`` and
+        ``|d sigma_g|`` exceed it (0.1 in the paper).
+    noise_threshold, noise_sigma : float
+        A pair whose maximum chromaticities differ by less than
+        ``noise_threshold + 3 (u_a + u_b)`` is noise (the paper's "equal
+        maximum chromaticity" test, widened by the chromaticity noise ``u`` of
+        each pixel for a sensor noise ``noise_sigma``; without it the maximum
+        of the noise of dark pixels floods whole regions).
+    consistency : float or None
+        A source is accepted only when the pixel, shifted to the source's
+        maximum chromaticity, has the source's chromaticity within this
+        (every channel): the dichromatic model says a pixel and its diffuse
+        source of the same ink then coincide. It catches ink edges inside a
+        highlight, where white light pulls both chromaticities together and
+        the discontinuity test of the paper no longer fires. None: off.
+    source_precision : float
+        Only pixels whose chromaticity noise ``u`` is at most this may hand
+        their maximum chromaticity over (the maximum of many noisy dark pixels
+        is an outlier that would be copied into the highlights).
+    scales : tuple of int
+        Pair distances in pixels. Distance 1 is the paper's neighbour pair;
+        longer pairs let the diffuse chromaticity jump over the smooth rim of
+        a well-sampled highlight, where neighbouring pixels differ by less than
+        the noise test and no pair of neighbours would ever qualify.
+    max_iter : int
+        Sweep budget per threshold.
+
+    Returns
+    -------
+    diffuse : (h, w, 3) float64
+    stats : dict
+        ``sweeps`` (total), ``updates`` (pixel updates), ``converged`` (bool).
+    """
+    h, w, _ = img.shape
+    b = max(scales)
+    W = w + 2 * b
+    n = (h + 2 * b) * W
+    # padded flat layout: pair partners are p +- d and p +- d W, the border is invalid
+    I = np.zeros((n, 3))
+    I.reshape(h + 2 * b, W, 3)[b:-b, b:-b] = img
+    ok = np.zeros(n, bool)
+    ok.reshape(h + 2 * b, W)[b:-b, b:-b] = valid
+    upd_ok = np.zeros(n, bool)
+    upd_ok.reshape(h + 2 * b, W)[b:-b, b:-b] = valid & zone
+    sig = np.zeros(n)
+    sr = np.zeros_like(sig)
+    sg = np.zeros_like(sig)
+    q = np.zeros_like(sig)
+    u = np.zeros_like(sig)
+    idx_valid = np.flatnonzero(ok)
+    sig[idx_valid], sr[idx_valid], sg[idx_valid], q[idx_valid], u[idx_valid] = _chroma(I[idx_valid], noise_sigma)
+    # sources must know their chromaticity: in dark pixels quantisation alone moves it by several 0.01
+    src_ok = ok & (u <= source_precision)
+    offsets = tuple(o for d in scales for o in (d, -d, d * W, -d * W))
+    idx_zone = np.flatnonzero(upd_ok)
+
+    sweeps = updates = 0
+    converged = True
+    for eps in log_thresholds:
+        act = idx_zone
+        for _ in range(max_iter):
+            sweeps += 1
+            sp, rp, gp, qp, up = sig[act], sr[act], sg[act], q[act], u[act]
+            best = np.zeros(act.size)  # maximum chromaticity handed over
+            best_lo = np.full(act.size, -np.inf)  # its lower 3-sigma bound: the most reliable larger source wins
+            best_u = np.zeros(act.size)
+            for o in offsets:
+                nb = act + o
+                sn = sig[nb]
+                lo = sn - 3.0 * u[nb]
+                take = (
+                    src_ok[nb]
+                    & (lo - sp > noise_threshold + 3.0 * up)  # not noise: larger beyond both noise levels
+                    & (np.abs(q[nb] - qp) > eps)  # log-differential: a specular pair
+                    & ~((np.abs(sr[nb] - rp) > chroma_threshold) & (np.abs(sg[nb] - gp) > chroma_threshold))
+                    & (lo > best_lo)
+                )
+                if consistency is not None:
+                    # removing white moves the chromaticity away from white on a straight line:
+                    # after the shift, p must have the chromaticity of its source (same ink)
+                    kk = (sn - _THIRD) / np.maximum(sp - _THIRD, 1e-9)
+                    cr = _THIRD + (rp - _THIRD) * kk
+                    cg = _THIRD + (gp - _THIRD) * kk
+                    rn, gn = sr[nb], sg[nb]
+                    db = np.abs((cr + cg) - (rn + gn))  # blue = 1 - r - g
+                    take &= np.maximum(np.maximum(np.abs(cr - rn), np.abs(cg - gn)), db) < consistency
+                best = np.where(take, sn, best)
+                best_lo = np.where(take, lo, best_lo)
+                best_u = np.where(take, u[nb], best_u)
+            upd = best > 0
+            if not upd.any():
+                break
+            p = act[upd]
+            I[p] = shift_max_chroma(I[p], best[upd])
+            sig[p], sr[p], sg[p], q[p], u_new = _chroma(I[p], noise_sigma)
+            # the pixel now carries its source's chromaticity, and with it the source's uncertainty
+            u[p] = np.maximum(u_new, best_u[upd])
+            updates += p.size
+            nbh = np.concatenate([p] + [p + o for o in offsets])
+            act = np.unique(nbh[upd_ok[nbh]])
+        else:
+            converged = False
+    out = I.reshape(h + 2 * b, W, 3)[b:-b, b:-b].copy()
+    return out, {"sweeps": sweeps, "updates": int(updates), "converged": converged}
