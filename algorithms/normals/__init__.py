@@ -14,5 +14,9 @@ from __future__ import annotations
 from algorithms.normals._registry import NormalResult, available, get_solver, register, solve
 
 from algorithms.normals import l2  # noqa: E402,F401  (registers "l2")
+from algorithms.normals import l1  # noqa: E402,F401  (registers "l1")
+from algorithms.normals import sbl  # noqa: E402,F401  (registers "sbl")
+from algorithms.normals import rpca  # noqa: E402,F401  (registers "rpca")
+from algorithms.normals import robust  # noqa: E402,F401  (registers "robust")
 
 __all__ = ["NormalResult", "available", "get_solver", "register", "solve"]

@@ -1,0 +1,163 @@
+"""Sparse Bayesian learning (Ikehata et al., CVPR 2012), vectorised.
+
+Each pixel's observations are modelled as ``i = L g + e + eps``: a dense
+Gaussian noise ``eps ~ N(0, lambda)`` and a sparse non-Lambertian error
+``e_j ~ N(0, gamma_j)`` (shadows, highlights) whose variances ``gamma`` are
+learnt by type-II maximum likelihood with the EM updates of Wipf and Rao. With
+``g`` under a flat prior, marginalising gives ``i ~ N(L g, D)``,
+``D = diag(gamma + lambda)``, and one EM step is
+
+    g      = (L^T D^-1 L)^-1 L^T D^-1 i            (weighted least squares)
+    r      = i - L g,     t = gamma / (gamma + lambda),    q_j = l_j^T (L^T D^-1 L)^-1 l_j
+    gamma <- t^2 (r^2 + q) + lambda t               (= E[e^2] = mu_e^2 + Sigma_e)
+
+so an outlier's variance grows with its residual and its weight ``1 / d``
+falls; inliers' ``gamma`` shrink towards 0. Every step is a batch of 3x3
+systems; converged pixels leave the active set.
+
+References
+----------
+.. [1] S. Ikehata, D. Wipf, Y. Matsushita, K. Aizawa, "Robust photometric
+   stereo using sparse regression", CVPR 2012, pp. 318-325.
+.. [2] D. P. Wipf, B. D. Rao, "Sparse Bayesian learning for basis selection",
+   IEEE Trans. Signal Processing 52(8), 2153-2164, 2004.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from algorithms.normals._common import Block
+from algorithms.normals._registry import NormalResult, register
+from algorithms.normals._robust_common import (
+    ROBUST_CHUNK,
+    BlockOut,
+    PixelLights,
+    check_common,
+    finish_g,
+    inlier_summary,
+    leverage,
+    normalise,
+    relative_step,
+    solve_blocks,
+    sym3_inverse,
+)
+from algorithms.stack import ImageStack
+
+
+def sbl_block(
+    y: np.ndarray, lights: PixelLights, *, max_iter: int, tol: float, noise_variance: float, gamma_min: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """SBL on normalised intensities ``y (k, n)``.
+
+    Returns ``gT (3, n)``, ``ok (n,)``, ``iterations (n,)``, ``converged (n,)``.
+    """
+    n = y.shape[1]
+    lam = np.float32(noise_variance)
+    gmin = np.float32(gamma_min)
+    g = np.zeros((3, n), np.float32)
+    ok = np.ones(n, bool)
+    iters = np.zeros(n, np.int32)
+    conv = np.zeros(n, bool)
+    act = np.arange(n)
+    ya, la, ga = y, lights, g
+    gamma = np.ones_like(y)  # first step: the least-squares solution
+    for it in range(max_iter):
+        if act.size == 0:
+            break
+        d = gamma + lam
+        gn, okn, a = la.solve(np.reciprocal(d), ya, double=True)
+        if it == 0:
+            ok = okn.copy()
+        gn[:, ~okn] = ga[:, ~okn]
+        r = ya - la.predict(gn)
+        u = leverage(la, sym3_inverse(a))
+        u += r * r  # r^2 + q
+        t = np.divide(gamma, d, out=d)
+        u *= t
+        u += lam
+        u *= t  # t (t (r^2 + q) + lambda)
+        np.maximum(u, gmin, out=u)
+        gamma = u
+        step = relative_step(gn, ga) if it else np.full(act.size, np.inf, np.float32)
+        iters[act] += 1
+        g[:, act] = gn
+        done = (step <= tol) | ~okn
+        conv[act[done & okn]] = True
+        if done.any():
+            keep = ~done
+            act, ya, gn, gamma, la = act[keep], ya[:, keep], gn[:, keep], gamma[:, keep], la.take(keep)
+        ga = gn
+    return g, ok, iters, conv
+
+
+@register("sbl")
+def solve_sbl(
+    stack: ImageStack,
+    *,
+    max_iter: int = 100,
+    tol: float = 1e-5,
+    noise_variance: float = 1e-3,
+    gamma_min: float = 1e-8,
+    inlier_threshold: float = 0.05,
+    chunk_pixels: int = ROBUST_CHUNK,
+    workers: int | None = None,
+) -> NormalResult:
+    """Per-pixel sparse Bayesian learning of normals and outlier variances.
+
+    Parameters
+    ----------
+    stack : ImageStack
+        Grey or colour stack; distant or near-field lights (per-pixel light
+        vectors).
+    max_iter : int
+        EM iteration budget per pixel.
+    tol : float
+        A pixel has converged when ``|g_new - g| / |g| <= tol``.
+    noise_variance : float
+        ``lambda``, the dense noise variance, relative to the pixel's mean
+        squared intensity (1e-3: noise and model error RMS about 3 % of
+        the signal RMS, which suits rendered and real cartons; the smaller,
+        the more observations count as outliers).
+    gamma_min : float
+        Floor of the outlier variances (relative, as ``noise_variance``).
+    inlier_threshold : float
+        For ``confidence``: residual at most this fraction of the pixel's RMS
+        intensity.
+    chunk_pixels : int
+        Pixels per block.
+    workers : int, optional
+        Threads over blocks (default: the CPUs available).
+
+    Returns
+    -------
+    NormalResult
+        ``confidence`` = inlier fraction; ``residual`` = RMS inlier residual;
+        ``stats``: ``iterations`` (max), ``mean_iterations``,
+        ``converged_fraction``.
+    """
+    nw = check_common(stack, chunk_pixels=chunk_pixels, workers=workers, max_iter=max_iter, tol=tol)
+    if not (noise_variance > 0 and np.isfinite(noise_variance)):
+        raise ValueError(f"noise_variance must be > 0, got {noise_variance}")
+    if not (gamma_min > 0 and np.isfinite(gamma_min)):
+        raise ValueError(f"gamma_min must be > 0, got {gamma_min}")
+
+    def kernel(blk: Block) -> BlockOut:
+        y, s, valid = normalise(blk.intensities)
+        lights = PixelLights(blk.lights)
+        g, ok, iters, conv = sbl_block(
+            y, lights, max_iter=max_iter, tol=tol, noise_variance=noise_variance, gamma_min=gamma_min
+        )
+        valid &= ok
+        conf, resid = inlier_summary(y, lights.predict(g), s, valid, inlier_threshold)
+        return BlockOut(finish_g(g, s, valid), conf, resid, iters, conv)
+
+    res, summary = solve_blocks(stack, kernel, chunk_pixels=chunk_pixels, workers=nw)
+    res.stats.update(
+        method="sbl",
+        params={"max_iter": max_iter, "tol": tol, "noise_variance": noise_variance, "gamma_min": gamma_min,
+                "inlier_threshold": inlier_threshold, "chunk_pixels": chunk_pixels, "workers": nw},
+        light_model=stack.lights.kind,
+        **summary,
+    )
+    return res
