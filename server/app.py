@@ -48,8 +48,7 @@ class Daemon:
         st = self.profile.station
         self.queue_size = settings.queue_size or st.queue_size
         self.retention = settings.retention or st.retention
-        if rig_factory is None:
-            from server.station_factory import build_rig as rig_factory
+        rig_factory = rig_factory or _build_rig
         self.store = JobStore(settings.data_dir)
         self.broker = EventBroker()
         self.metrics = Metrics(self.store.counts)
@@ -77,6 +76,15 @@ class Daemon:
         import numpy
 
         return {"relief": VERSION, "python": platform.python_version(), "numpy": numpy.__version__}
+
+
+def _build_rig(profile):
+    """``server.station_factory.build_rig``, imported when the station thread opens the rig,
+    so a broken hardware layer faults the station (503 with the reason) instead of
+    stopping the daemon, which can still serve analyses and results."""
+    from server.station_factory import build_rig
+
+    return build_rig(profile)
 
 
 def create_app(settings: Settings, *, rig_factory: Callable | None = None) -> FastAPI:

@@ -179,3 +179,27 @@ def test_protected_reads(tmp_path):
         assert login.status_code == 303
         assert srv.anon.get("/", cookies={"relief_token": TOKEN}).status_code == 200
         assert srv.anon.get("/healthz").status_code == 200
+
+
+def _capture_start(j):
+    return j["created_at"] + j["timings"]["queue_s"]
+
+
+def _finish(j):
+    return j["created_at"] + j["timings"]["total_s"]
+
+
+def test_capture_of_next_part_overlaps_processing(live):
+    ids = [live.client.post("/v1/inspections", json={"part_id": f"pipe-{i}"}).json()["id"] for i in range(2)]
+    a, b = (live.wait(i) for i in ids)
+    assert a["state"] == b["state"] == "done"
+    assert _capture_start(b) < _finish(a)  # part 2 was being captured while part 1 was processed
+
+
+def test_without_pipelining_parts_go_one_at_a_time(tmp_path):
+    with LiveServer(tmp_path / "data", profile=str(small_profile(tmp_path)), workers=1, pipelined=False) as srv:
+        ids = [srv.client.post("/v1/inspections", json={"part_id": f"seq-{i}"}).json()["id"] for i in range(2)]
+        a, b = (srv.wait(i) for i in ids)
+        assert a["state"] == b["state"] == "done"
+        assert _capture_start(b) >= _finish(a) - 1e-3
+        assert srv.client.get("/v1/station").json()["pipelined"] is False
