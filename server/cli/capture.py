@@ -17,8 +17,8 @@ def write_capture(stack, out: Path, profile, imager) -> list[Path]:
 
     Files: ``NN.png`` (16-bit, dark-subtracted), ``meta.json`` (with the light
     model for near-field rigs), ``lights.txt`` (distant rigs), ``ambient.png``,
-    ``profile.toml``; simulated: ``normals_gt.npy``, ``foil_gt.png``,
-    ``emboss_gt.png`` and the true foil offset in ``meta.json``.
+    ``profile.toml``; simulated: ``normals_gt.npy``, ``foil_gt.png`` (the
+    loader skips it), ``emboss_gt.npy`` and the true foil offset in ``meta.json``.
     """
     from algorithms.encode import npy, png, write_atomic
     from algorithms.stack import save_stack
@@ -27,7 +27,7 @@ def write_capture(stack, out: Path, profile, imager) -> list[Path]:
     truth = imager.ground_truth() if hasattr(imager, "ground_truth") else None
     if truth is not None:
         extra["ground_truth"] = {"foil_offset_mm": list(truth["foil_offset_mm"]),
-                                 "files": ["normals_gt.npy", "foil_gt.png", "emboss_gt.png"]}
+                                 "files": ["normals_gt.npy", "foil_gt.png", "emboss_gt.npy"]}
     written = save_stack(stack, out, bits=16, extra_meta=extra)
     if stack.ambient is not None:
         amb = np.round(np.clip(stack.ambient, 0, 1) * 65535).astype(np.uint16)
@@ -35,9 +35,10 @@ def write_capture(stack, out: Path, profile, imager) -> list[Path]:
     written.append(write_atomic(out / "profile.toml", (profile.text or "").encode()))
     if truth is not None:
         written.append(write_atomic(out / "normals_gt.npy", npy(truth["normals"].astype(np.float32))))
-        for name, key in (("foil_gt.png", "foil_mask"), ("emboss_gt.png", "emboss_mask")):
-            mask = truth[key] if truth[key] is not None else np.zeros(stack.shape, bool)
-            written.append(write_atomic(out / name, png(mask)))
+        foil = truth["foil_mask"] if truth["foil_mask"] is not None else np.zeros(stack.shape, bool)
+        written.append(write_atomic(out / "foil_gt.png", png(foil)))
+        emboss = truth["emboss_mask"] if truth["emboss_mask"] is not None else np.zeros(stack.shape, bool)
+        written.append(write_atomic(out / "emboss_gt.npy", npy(emboss)))
     return written
 
 
