@@ -47,7 +47,7 @@ def _fill_roi(img: np.ndarray, hole: np.ndarray, outside: np.ndarray, half: int,
         # confidence term C(p): mean confidence over the patch
         c_mean = cv2.boxFilter(conf, -1, (p, p), normalize=True, borderType=cv2.BORDER_CONSTANT)[fr, fc]
         # data term D(p) = |isophote . n_p| / alpha; isophote taken where the gradient is largest
-        grey = img.mean(axis=2)
+        grey = img[..., 0] + img[..., 1] + img[..., 2]  # 3 x grey: only its gradient direction matters
         gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
         reliable = cv2.erode(known_u8, kernel3, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
@@ -62,7 +62,7 @@ def _fill_roi(img: np.ndarray, hole: np.ndarray, outside: np.ndarray, half: int,
         ny = cv2.Sobel(hm, cv2.CV_32F, 0, 1, ksize=3)[fr, fc]
         nn = np.hypot(nx, ny)
         nn[nn == 0] = 1.0
-        data = np.abs(iso_x * nx + iso_y * ny) / nn / alpha
+        data = np.abs(iso_x * nx + iso_y * ny) / nn / (3.0 * alpha)
         # Criminisi's P = C * D; the small floor keeps the confidence order where D = 0 (flat image)
         prio = c_mean * (data + 1e-3)
         i = int(prio.argmax())
@@ -78,7 +78,7 @@ def _fill_roi(img: np.ndarray, hole: np.ndarray, outside: np.ndarray, half: int,
         while True:
             s0, s1 = max(t0 - radius, 0), min(t1 + radius, H)
             q0, q1 = max(l0 - radius, 0), min(l1 + radius, W)
-            ssd = cv2.matchTemplate(img[s0:s1, q0:q1], tmpl, cv2.TM_SQDIFF, mask=np.repeat(tmask[..., None], 3, axis=2))
+            ssd = cv2.matchTemplate(img[s0:s1, q0:q1], tmpl, cv2.TM_SQDIFF, mask=tmask)
             # a candidate top-left (y, x) is valid when its patch centre is a valid source centre
             cy, cx = s0 + (r0 - t0), q0 + (c0 - l0)
             sub = src_ok[cy : cy + ssd.shape[0], cx : cx + ssd.shape[1]]

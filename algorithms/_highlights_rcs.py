@@ -26,6 +26,7 @@ The kernel assumes validated, contiguous float arrays; the public wrapper is
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 _THIRD = 1.0 / 3.0
@@ -146,47 +147,50 @@ def separate(
 
     sweeps = updates = 0
     converged = True
+    offs = np.asarray(offsets)
+    shape_p = (h + 2 * b, W)
+    reach = cv2.getStructuringElement(cv2.MORPH_CROSS, (2 * b + 1, 2 * b + 1))
     for eps in log_thresholds:
-        act = idx_zone
+        # first sweep only where some source within reach is larger beyond the noise (a superset)
+        lo_map = np.where(src_ok, sig - 3.0 * u, -1.0).astype(np.float32).reshape(shape_p)
+        reach_lo = cv2.dilate(lo_map, reach).ravel()
+        act = idx_zone[reach_lo[idx_zone] - sig[idx_zone] > noise_threshold + 3.0 * u[idx_zone]]
         for _ in range(max_iter):
             sweeps += 1
-            sp, rp, gp, qp, up = sig[act], sr[act], sg[act], q[act], u[act]
-            best = np.zeros(act.size)  # maximum chromaticity handed over
-            best_lo = np.full(act.size, -np.inf)  # its lower 3-sigma bound: the most reliable larger source wins
-            best_u = np.zeros(act.size)
-            for o in offsets:
-                nb = act + o
-                sn = sig[nb]
-                lo = sn - 3.0 * u[nb]
-                take = (
-                    src_ok[nb]
-                    & (lo - sp > noise_threshold + 3.0 * up)  # not noise: larger beyond both noise levels
-                    & (np.abs(q[nb] - qp) > eps)  # log-differential: a specular pair
-                    & ~((np.abs(sr[nb] - rp) > chroma_threshold) & (np.abs(sg[nb] - gp) > chroma_threshold))
-                    & (lo > best_lo)
-                )
-                if consistency is not None:
-                    # removing white moves the chromaticity away from white on a straight line:
-                    # after the shift, p must have the chromaticity of its source (same ink)
-                    kk = (sn - _THIRD) / np.maximum(sp - _THIRD, 1e-9)
-                    cr = _THIRD + (rp - _THIRD) * kk
-                    cg = _THIRD + (gp - _THIRD) * kk
-                    rn, gn = sr[nb], sg[nb]
-                    db = np.abs((cr + cg) - (rn + gn))  # blue = 1 - r - g
-                    take &= np.maximum(np.maximum(np.abs(cr - rn), np.abs(cg - gn)), db) < consistency
-                best = np.where(take, sn, best)
-                best_lo = np.where(take, lo, best_lo)
-                best_u = np.where(take, u[nb], best_u)
-            upd = best > 0
+            if act.size == 0:
+                break
+            nb = act[:, None] + offs[None, :]  # (n, m) pair partners
+            sp, rp, gp, up = sig[act, None], sr[act, None], sg[act, None], u[act, None]
+            sn, rn, gn = sig[nb], sr[nb], sg[nb]
+            lo = sn - 3.0 * u[nb]  # lower 3-sigma bound: the most reliable larger source wins
+            take = (
+                src_ok[nb]
+                & (lo - sp > noise_threshold + 3.0 * up)  # not noise: larger beyond both noise levels
+                & (np.abs(q[nb] - q[act, None]) > eps)  # log-differential: a specular pair
+                & ~((np.abs(rn - rp) > chroma_threshold) & (np.abs(gn - gp) > chroma_threshold))
+            )
+            if consistency is not None:
+                # removing white moves the chromaticity away from white on a straight line:
+                # after the shift, p must have the chromaticity of its source (same ink)
+                kk = (sn - _THIRD) / np.maximum(sp - _THIRD, 1e-9)
+                cr = _THIRD + (rp - _THIRD) * kk
+                cg = _THIRD + (gp - _THIRD) * kk
+                db = np.abs((cr + cg) - (rn + gn))  # blue = 1 - r - g
+                take &= np.maximum(np.maximum(np.abs(cr - rn), np.abs(cg - gn)), db) < consistency
+            lo = np.where(take, lo, -np.inf)
+            j = lo.argmax(axis=1)
+            rows = np.arange(act.size)
+            upd = np.isfinite(lo[rows, j])
             if not upd.any():
                 break
             p = act[upd]
-            I[p] = shift_max_chroma(I[p], best[upd])
+            src = nb[rows[upd], j[upd]]
+            I[p] = shift_max_chroma(I[p], sig[src])
             sig[p], sr[p], sg[p], q[p], u_new = _chroma(I[p], noise_sigma)
             # the pixel now carries its source's chromaticity, and with it the source's uncertainty
-            u[p] = np.maximum(u_new, best_u[upd])
+            u[p] = np.maximum(u_new, u[src])
             updates += p.size
-            nbh = np.concatenate([p] + [p + o for o in offsets])
+            nbh = (p[:, None] + np.concatenate([[0], offs])[None, :]).ravel()
             act = np.unique(nbh[upd_ok[nbh]])
         else:
             converged = False

@@ -149,15 +149,24 @@ def _illuminant_scale(illuminant) -> np.ndarray:
     return 1.0 / (3.0 * gamma)
 
 
+def _cmax(a: np.ndarray) -> np.ndarray:
+    """Largest channel of ``(h, w, 3)`` (channel-wise maxima: much faster than ``max(axis=2)``)."""
+    return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
+
+
+def _csum(a: np.ndarray) -> np.ndarray:
+    return a[..., 0] + a[..., 1] + a[..., 2]
+
+
 def _masks(norm: np.ndarray, raw: np.ndarray, saturation: float, dark_level: float, achromatic: float):
-    """``(saturated, valid, chromatic)`` pixel masks of a normalised image."""
-    saturated = raw.max(axis=2) >= saturation
-    mx = norm.max(axis=2)
-    s = norm.sum(axis=2)
-    sig = np.divide(mx, s, out=np.full(mx.shape, 1.0 / 3.0), where=s > 0)
-    chromatic = 3.0 * sig - 1.0 > achromatic
-    valid = ~saturated & (raw.max(axis=2) >= dark_level) & chromatic
-    return saturated, valid, chromatic
+    """``(saturated, lit, valid, chromatic)`` pixel masks of a normalised image."""
+    raw_max = _cmax(raw)
+    saturated = raw_max >= saturation
+    lit = ~saturated & (raw_max >= dark_level)
+    mx = _cmax(norm)
+    s = _csum(norm)
+    chromatic = 3.0 * mx - s > achromatic * s  # 3 sigma_max - 1 > achromatic
+    return saturated, lit, lit & chromatic, chromatic
 
 
 def _require_chroma(chromatic: np.ndarray, bright: np.ndarray, min_fraction: float) -> None:
@@ -203,8 +212,8 @@ def specular_free(image, *, illuminant=None, max_chroma: float = 0.6) -> np.ndar
 
 def _detect(norm, valid, log_threshold: float, chroma_threshold: float, noise_threshold: float, noise_sigma: float):
     """Highlight pixels among ``valid`` ones of a normalised image (vectorised over pixels)."""
-    mx = norm.max(axis=2)
-    s = np.where(valid, norm.sum(axis=2), 1.0)
+    mx = _cmax(norm)
+    s = np.where(valid, _csum(norm), 1.0)
     sig = np.where(valid, mx / s, 0.0)
     u = noise_sigma / s
     q = np.log(np.maximum(3.0 * sig - 1.0, 1e-6))
@@ -271,7 +280,7 @@ def detect_highlights(
     """
     raw = _as_rgb(image)
     norm = raw * _illuminant_scale(illuminant)
-    saturated, valid, _ = _masks(norm, raw, saturation, dark_level, achromatic)
+    saturated, _, valid, _ = _masks(norm, raw, saturation, dark_level, achromatic)
     return saturated | _detect(norm, valid, log_threshold, chroma_threshold, noise_threshold, noise_sigma)
 
 
@@ -350,8 +359,8 @@ def separate_reflection(
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
     scale = _illuminant_scale(illuminant)
     norm = raw * scale
-    saturated, valid, chromatic = _masks(norm, raw, saturation, dark_level, achromatic)
-    _require_chroma(chromatic, ~saturated & (raw.max(axis=2) >= dark_level), min_chromatic_fraction)
+    saturated, lit, valid, chromatic = _masks(norm, raw, saturation, dark_level, achromatic)
+    _require_chroma(chromatic, lit, min_chromatic_fraction)
     if zone_radius < 0:
         raise ValueError(f"zone_radius must be >= 0, got {zone_radius}")
     scales = tuple(int(d) for d in scales)
@@ -480,7 +489,7 @@ def remove_highlights(
         max_iter=max_iter, min_chromatic_fraction=min_chromatic_fraction,
     )
     t1 = time.perf_counter()
-    hole = raw.max(axis=2) >= saturation
+    hole = _cmax(raw) >= saturation
     if fill_margin and hole.any():
         k = 2 * fill_margin + 1
         hole = cv2.dilate(hole.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
