@@ -1,8 +1,11 @@
-"""Pixel-block iteration and result assembly shared by the solvers."""
+"""Pixel-block iteration, threaded block loops and result assembly shared by the solvers."""
 
 from __future__ import annotations
 
-from typing import Iterator
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -24,6 +27,42 @@ class Block:
         self.lights = lights  # (k, 3) shared or (n, k, 3) per pixel
 
 
+def block_spans(stack: ImageStack, chunk: int = DEFAULT_CHUNK, *, masked: bool = True) -> Iterator[np.ndarray | slice]:
+    """Cheap descriptors of the pixel blocks of ``stack``: flat-index arrays (masked) or slices.
+
+    :func:`make_block` turns one into a :class:`Block`; splitting the two lets
+    a thread pool build blocks (near-field light vectors included) in the
+    workers instead of the caller's thread.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1 pixel, got {chunk}")
+    h, w = stack.shape
+    if masked and stack.mask is not None:
+        idx_all = np.flatnonzero(stack.mask.ravel())
+        for s in range(0, idx_all.size, chunk):
+            yield idx_all[s : s + chunk]
+    else:
+        for s in range(0, h * w, chunk):
+            yield slice(s, min(s + chunk, h * w))
+
+
+def make_block(stack: ImageStack, span: np.ndarray | slice, grey: np.ndarray | None = None) -> Block:
+    """The :class:`Block` of one :func:`block_spans` descriptor (``grey``: ``stack.grey()``, if at hand)."""
+    grey = stack.grey() if grey is None else grey
+    k = stack.k
+    h, w = stack.shape
+    flat = grey.reshape(k, h * w)
+    if isinstance(span, slice):
+        idx = np.arange(span.start, span.stop)
+        inten = flat[:, span]
+    else:
+        idx = span
+        inten = flat[:, idx]
+    lights = stack.lights
+    block_l = lights.matrix() if lights.is_distant else lights.pixel_vectors(idx // w, idx % w, (h, w))
+    return Block(idx, inten, block_l)
+
+
 def iter_blocks(stack: ImageStack, chunk: int = DEFAULT_CHUNK, *, masked: bool = True) -> Iterator[Block]:
     """Yield pixel blocks of ``stack`` (grey), only mask pixels when ``masked``.
 
@@ -31,24 +70,51 @@ def iter_blocks(stack: ImageStack, chunk: int = DEFAULT_CHUNK, *, masked: bool =
     unmasked blocks); lights are ``(k, 3)`` for distant models and
     ``(n, k, 3)`` for near-field ones.
     """
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1 pixel, got {chunk}")
     grey = stack.grey()
-    k = stack.k
-    h, w = stack.shape
-    flat = grey.reshape(k, h * w)
-    lights = stack.lights
-    shared = lights.matrix() if lights.is_distant else None
-    if masked and stack.mask is not None:
-        idx_all = np.flatnonzero(stack.mask.ravel())
-        for s in range(0, idx_all.size, chunk):
-            idx = idx_all[s : s + chunk]
-            yield Block(idx, flat[:, idx], shared if shared is not None else lights.pixel_vectors(idx // w, idx % w, (h, w)))
-    else:
-        for s in range(0, h * w, chunk):
-            idx = np.arange(s, min(s + chunk, h * w))
-            block_l = shared if shared is not None else lights.pixel_vectors(idx // w, idx % w, (h, w))
-            yield Block(idx, flat[:, s : s + idx.size], block_l)
+    for span in block_spans(stack, chunk, masked=masked):
+        yield make_block(stack, span, grey)
+
+
+def default_workers() -> int:
+    """Threads for block loops: the CPUs this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def map_blocks(fn: Callable[[object], None], items: Iterable, workers: int, *, inflight: int | None = None) -> None:
+    """Call ``fn(item)`` for every item on ``workers`` threads; re-raise the first error.
+
+    At most ``inflight`` (default ``2 * workers``) items are pending at once,
+    so a lazy ``items`` iterator bounds the memory. BLAS is limited to one
+    thread meanwhile: the per-block products are small, and OpenBLAS
+    splitting each of them across cores while the blocks already run in
+    parallel only oversubscribes the CPUs. ``fn`` writes its results itself
+    (disjoint output slices), so nothing is returned.
+    """
+    from threadpoolctl import threadpool_limits
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    with threadpool_limits(1, user_api="blas"):
+        if workers == 1:
+            for item in items:
+                fn(item)
+            return
+        limit = inflight or 2 * workers
+        with ThreadPoolExecutor(workers) as pool:
+            pending: deque = deque()
+            try:
+                for item in items:
+                    pending.append(pool.submit(fn, item))
+                    if len(pending) >= limit:
+                        pending.popleft().result()
+                while pending:
+                    pending.popleft().result()
+            finally:
+                for fut in pending:
+                    fut.cancel()
 
 
 class ResultBuilder:

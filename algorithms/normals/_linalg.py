@@ -65,6 +65,19 @@ def weighted_normal_equations(l: np.ndarray, w: np.ndarray, i: np.ndarray) -> tu
     return a, b
 
 
+def interleave3(planar: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Write ``(3, n)`` planar float32 rows into ``out`` ``(n, 3)`` C-contiguous (``out[:, c] = planar[c]``).
+
+    OpenCV's channel merge does this several times faster than numpy's
+    strided copy ``out[:] = planar.T``.
+    """
+    import cv2
+
+    n = planar.shape[1]
+    cv2.merge([planar[0].reshape(n, 1), planar[1].reshape(n, 1), planar[2].reshape(n, 1)], out.reshape(n, 1, 3))
+    return out
+
+
 def predict(l: np.ndarray, g: np.ndarray) -> np.ndarray:
     """``(k, n)`` Lambertian prediction ``l . g`` (no clamping) for ``(n, 3)`` scaled normals ``g``."""
     if l.ndim == 2:

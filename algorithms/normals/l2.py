@@ -1,8 +1,23 @@
-"""Least-squares photometric stereo (Woodham 1980), vectorised and chunked.
+"""Least-squares photometric stereo (Woodham 1980), vectorised, blocked and threaded.
 
 For each pixel solve ``min_g || W (I - L g) ||_2`` with ``g = albedo * n``;
 ``L`` is the ``(k, 3)`` scaled light matrix (distant) or the pixel's own
 ``(k, 3)`` light vectors (near-field).
+
+Two paths:
+
+*Distant lights, no weights* (the common case). ``g = P I`` with the
+``(3, k)`` pseudo-inverse ``P = (L^T L)^-1 L^T``, one small sgemm per block of
+pixels on a view of the frames (no copy of the stack). In the same
+cache-hot block the residual follows from ``||I - L g||^2 = ||I||^2 - g^T M g``
+(``M = L^T L``), the albedo from ``|g|``, and the unit normals are written
+straight into the ``(h, w, 3)`` output. Blocks run on a few threads
+(numpy, BLAS and OpenCV release the GIL) with BLAS itself limited to one
+thread meanwhile.
+
+*Weighted or near-field.* Per pixel normal equations
+``(sum_k w l l^T) g = sum_k w i l`` solved in closed form
+(:func:`~algorithms.normals._linalg.solve_sym3`), blocks on threads too.
 
 References
 ----------
@@ -14,10 +29,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from algorithms.normals._common import DEFAULT_CHUNK, ResultBuilder, iter_blocks
-from algorithms.normals._linalg import outer6, predict, solve_sym3, weighted_normal_equations
+from algorithms.normals._common import DEFAULT_CHUNK, ResultBuilder, block_spans, default_workers, make_block, map_blocks
+from algorithms.normals._linalg import interleave3, predict, solve_sym3, weighted_normal_equations
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
+
+#: pixels per block of the distant fast path: k x 16384 float32 = 1.5 MB for k = 24 (stays in L2)
+FAST_CHUNK = 1 << 14
 
 
 def observation_weights(
@@ -40,6 +58,113 @@ def observation_weights(
     return w
 
 
+def _distant_block(i: np.ndarray, pb: np.ndarray, keep: np.ndarray | None,
+                   normals: np.ndarray, albedo: np.ndarray, conf: np.ndarray, resid: np.ndarray) -> None:
+    """Fill one block's outputs from its ``(k, n)`` intensities (the distant, unweighted kernel).
+
+    ``pb`` stacks the ``(3, k)`` pseudo-inverse ``P`` over ``L^T``: one
+    product gives ``g = P I`` and ``b = L^T I``, and ``||I - L g||^2 =
+    ||I||^2 - b . g`` for the least-squares ``g``. ``keep`` (n,) bool zeroes
+    pixels outside the mask (``None``: keep all). Writes unit ``normals``
+    (n, 3), ``albedo``, ``conf`` and RMS ``resid`` (n,) in place; every step
+    runs on the block while it is in cache.
+    """
+    k = i.shape[0]
+    gb = pb @ i  # (6, n) planar: every following op is on contiguous rows
+    g = gb[:3]
+    ssq = np.einsum("kn,kn->n", i, i)
+    bg = np.einsum("cn,cn->n", gb[3:], g)
+    np.einsum("cn,cn->n", g, g, out=albedo)
+    np.sqrt(albedo, out=albedo)
+    scale = np.maximum(albedo, np.float32(1e-30))  # g = 0 stays 0 below
+    np.divide(1, scale, out=scale)
+    if keep is not None:
+        scale *= keep
+        albedo *= keep
+    g *= scale
+    interleave3(g, normals)
+    inv_k = np.float32(1.0 / k)
+    np.subtract(ssq, bg, out=bg)
+    np.maximum(bg, 0, out=bg)
+    bg *= inv_k
+    np.sqrt(bg, out=resid)
+    ssq *= inv_k
+    rms = np.sqrt(ssq, out=ssq)
+    # confidence 1 - resid / rms, written so an all-dark pixel (rms = 0) gets 0
+    np.minimum(resid, rms, out=conf)
+    np.subtract(rms, conf, out=conf)
+    np.maximum(rms, np.float32(1e-30), out=rms)
+    np.divide(conf, rms, out=conf)
+    if keep is not None:
+        conf *= keep
+        resid *= keep
+
+
+def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) -> NormalResult:
+    """The unweighted distant path (see module docstring)."""
+    lights = stack.lights.matrix().astype(np.float64)
+    m64 = lights.T @ lights
+    if np.linalg.cond(m64) > 1e8:
+        raise ValueError("the light directions are (nearly) coplanar: L^T L is singular")
+    pb = np.vstack([np.linalg.solve(m64, lights.T), lights.T]).astype(np.float32)
+    k = stack.k
+    h, w = stack.shape
+    flat = stack.grey().reshape(k, h * w)
+    mask = None if stack.mask is None else stack.mask.ravel()
+    alloc = np.zeros if gather else np.empty  # the full-frame path writes every pixel
+    normals, albedo = alloc((h * w, 3), np.float32), alloc(h * w, np.float32)
+    conf, resid = alloc(h * w, np.float32), alloc(h * w, np.float32)
+    if gather:
+        index = np.flatnonzero(mask)
+        starts = range(0, index.size, chunk)
+
+        def run(s: int) -> None:
+            idx = index[s : s + chunk]
+            n = idx.size
+            outs = np.empty((n, 3), np.float32), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+            _distant_block(flat[:, idx], pb, None, *outs)
+            normals[idx], albedo[idx], conf[idx], resid[idx] = outs
+    else:
+        starts = range(0, h * w, chunk)
+
+        def run(s: int) -> None:
+            e = min(s + chunk, h * w)
+            _distant_block(flat[:, s:e], pb, None if mask is None else mask[s:e],
+                           normals[s:e], albedo[s:e], conf[s:e], resid[s:e])
+
+    map_blocks(run, starts, workers)
+    stats = {"valid_pixels": int(np.count_nonzero(albedo))}
+    return NormalResult(normals.reshape(h, w, 3), albedo.reshape(h, w), conf.reshape(h, w), resid.reshape(h, w), stats)
+
+
+def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold, min_observations: int,
+                    chunk: int, workers: int, gather: bool) -> NormalResult:
+    """Per-pixel normal equations (weights and/or near-field lights)."""
+    k = stack.k
+    out = ResultBuilder(stack.shape)
+    grey = stack.grey()
+
+    def run(span) -> None:
+        blk = make_block(stack, span, grey)
+        i = blk.intensities
+        w = observation_weights(i, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold)
+        a, b = weighted_normal_equations(blk.lights, w, i)
+        g, ok = solve_sym3(a, b)
+        used = w.sum(axis=0)
+        ok &= used >= min_observations
+        g[~ok] = 0
+        r = (i - predict(blk.lights, g)) * w
+        n_used = np.maximum(used, 1)
+        resid = np.sqrt(np.einsum("kn,kn->n", r, r) / n_used)
+        rms_i = np.sqrt(np.einsum("kn,kn->n", i * w, i) / n_used)
+        fit = 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1)
+        conf = np.where(ok, used / k * fit, 0)
+        out.put(blk.index, g, conf, resid)
+
+    map_blocks(run, block_spans(stack, chunk, masked=gather), workers)
+    return out.finish({}, stack.mask)
+
+
 @register("l2")
 def solve_l2(
     stack: ImageStack,
@@ -47,7 +172,8 @@ def solve_l2(
     shadow_threshold: float | None = None,
     saturation_threshold: float | None = None,
     min_observations: int = 3,
-    chunk_pixels: int = DEFAULT_CHUNK,
+    chunk_pixels: int | None = None,
+    workers: int | None = None,
 ) -> NormalResult:
     """Least-squares normals and albedo.
 
@@ -62,15 +188,24 @@ def solve_l2(
         Drop observations at or above this linear intensity (e.g. 0.98).
     min_observations : int
         Pixels with fewer usable observations are left invalid (normal 0).
-    chunk_pixels : int
-        Pixels per block; bounds the working memory to a few blocks.
+    chunk_pixels : int, optional
+        Pixels per block; bounds the working memory to a few blocks per
+        thread. Default 16384 for the distant path, 32768 otherwise.
+    workers : int, optional
+        Threads for the block loop (default: the CPUs this process may use).
 
     Returns
     -------
     NormalResult
         ``confidence`` is the fraction of observations used times the fit
         quality ``1 - rms_residual / rms_intensity``; ``residual`` is the RMS
-        residual over used observations.
+        residual over used observations (intensity units).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 images, ``min_observations < 3``, bad chunk/worker
+        counts, or (distant, unweighted) coplanar lights.
 
     Examples
     --------
@@ -83,52 +218,38 @@ def solve_l2(
     if min_observations < 3:
         raise ValueError(f"min_observations must be >= 3, got {min_observations}")
     lights = stack.lights
+    if lights is None:
+        raise ValueError("the stack has no light model")
     k = stack.k
     if k < 3:
         raise ValueError(f"photometric stereo needs >= 3 images, got {k}")
+    if chunk_pixels is not None and chunk_pixels < 1:
+        raise ValueError(f"chunk_pixels must be >= 1, got {chunk_pixels}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    workers = workers or default_workers()
     weighted = shadow_threshold is not None or saturation_threshold is not None or not lights.is_distant
-    out = ResultBuilder(stack.shape)
     # a nearly-full mask is cheaper to solve whole and cut afterwards than to gather
     gather = stack.mask is not None and stack.mask.mean() < 0.6
-    if not weighted:
-        l = lights.matrix()
-        m6 = outer6(l).sum(axis=0)[None, :]
-        for blk in iter_blocks(stack, chunk_pixels, masked=gather):
-            i = blk.intensities
-            b = (l.T @ i).T  # (n, 3)
-            g, _ = solve_sym3(np.broadcast_to(m6, (b.shape[0], 6)), b)
-            ssq = np.einsum("kn,kn->n", i, i)
-            r2 = np.maximum(ssq - np.einsum("nc,nc->n", b, g), 0)
-            rms_i = np.sqrt(ssq / k)
-            resid = np.sqrt(r2 / k)
-            conf = np.where(rms_i > 0, 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1), 0)
-            out.put(blk.index, g, conf, resid)
+    if weighted:
+        res = _solve_weighted(
+            stack, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold,
+            min_observations=min_observations, chunk=chunk_pixels or DEFAULT_CHUNK, workers=workers, gather=gather,
+        )
     else:
-        for blk in iter_blocks(stack, chunk_pixels, masked=gather):
-            i = blk.intensities
-            w = observation_weights(i, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold)
-            a, b = weighted_normal_equations(blk.lights, w, i)
-            g, ok = solve_sym3(a, b)
-            used = w.sum(axis=0)
-            ok &= used >= min_observations
-            g[~ok] = 0
-            r = (i - predict(blk.lights, g)) * w
-            n_used = np.maximum(used, 1)
-            resid = np.sqrt(np.einsum("kn,kn->n", r, r) / n_used)
-            rms_i = np.sqrt(np.einsum("kn,kn->n", i * w, i) / n_used)
-            fit = 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1)
-            conf = np.where(ok, used / k * fit, 0)
-            out.put(blk.index, g, conf, resid)
-    stats = {
+        res = _solve_distant(stack, chunk_pixels or FAST_CHUNK, workers, gather)
+    res.stats.update({
         "method": "l2",
         "params": {
             "shadow_threshold": shadow_threshold,
             "saturation_threshold": saturation_threshold,
             "min_observations": min_observations,
             "chunk_pixels": chunk_pixels,
+            "workers": workers,
         },
         "light_model": lights.kind,
+        "path": "weighted" if weighted else "distant-pinv",
         "iterations": 1,
         "converged_fraction": 1.0,
-    }
-    return out.finish(stats, stack.mask)
+    })
+    return res
