@@ -1,0 +1,107 @@
+"""The flatbed scanner against SANE's own ``test`` backend (scanimage + libsane).
+
+A private ``SANE_CONFIG_DIR`` enables only ``test`` (dll.conf) with one
+device (test.conf); the rig drives the simulated LED controller's strips.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from drivers.errors import DeviceNotFound
+from drivers.lights import SimulatedLightController
+from drivers.rig import CaptureError
+from drivers.scanner.sane import SaneScanner, ScannerError, list_sane_devices, parse_pnm
+from server.profiles import parse_profile
+from server.station_factory import build_rig
+
+pytestmark = pytest.mark.skipif(shutil.which("scanimage") is None, reason="sane-utils not installed")
+
+PROFILE = """
+name = "scanner4-sane-test"
+[lights]
+kind = "simulated"
+channels = [24, 25, 26, 27]
+[imager]
+kind = "sane"
+device = "test"
+resolution_dpi = 100
+mode = "Gray"
+bits = 16
+roi = [0, 0, 120, 80]
+options = { test-picture = "Color pattern" }
+[geometry]
+model = "distant"
+directions = [[0.866, 0.0, 0.5], [0.0, 0.866, 0.5], [-0.866, 0.0, 0.5], [0.0, -0.866, 0.5]]
+pixel_size_mm = 0.254
+[sequence]
+settle_ms = 0
+dark_frame = false
+ambient_frame = false
+retries = 0
+"""
+
+
+@pytest.fixture(autouse=True)
+def sane_test_backend(tmp_path, monkeypatch):
+    cfg = tmp_path / "sane.d"
+    cfg.mkdir()
+    (cfg / "dll.conf").write_text("test\n")
+    (cfg / "test.conf").write_text("number_of_devices 1\n")
+    monkeypatch.setenv("SANE_CONFIG_DIR", str(cfg))
+
+
+def test_discovery_lists_the_test_device():
+    devs = list_sane_devices()
+    assert [d["name"] for d in devs] == ["test:0"]
+    assert devs[0]["model"] == "frontend-tester"
+
+
+def test_four_light_scan_sequence():
+    prof = parse_profile(PROFILE)
+    lights = SimulatedLightController(keepalive=False)
+    rig = build_rig(prof, lights=lights)
+    lit = []
+    with rig:
+        stack = rig.capture(progress=lambda d, t: lit.append([c for c, v in enumerate(lights.state()) if v]))
+        assert not any(lights.state())
+    assert lit == [[24], [25], [26], [27]]
+    assert stack.frames.shape == (4, 80, 120)
+    assert stack.meta["bits"] == 16 and stack.meta["imager"]["kind"] == "sane"
+    assert stack.frames.std() > 0.05  # the colour pattern, not a blank page
+    assert stack.pixel_size_mm == 0.254 and stack.lights.k == 4
+
+
+def test_injected_sane_error_mid_sequence_is_typed_and_lights_off():
+    prof = parse_profile(PROFILE)
+    lights = SimulatedLightController(keepalive=False)
+    rig = build_rig(prof, lights=lights)
+    scanner = rig.imager
+
+    def jam_after_two(done, total):  # the third scan hits a paper jam in the backend
+        if done == 2:
+            scanner.options["read-return-value"] = "SANE_STATUS_JAMMED"
+
+    with rig:
+        with pytest.raises(CaptureError) as ei:
+            rig.capture(progress=jam_after_two)
+        e = ei.value
+        assert e.step == "light 2 (channel 26): grab" and e.kind == "imager"
+        assert isinstance(e.cause, ScannerError) and "jammed" in str(e.cause).lower()
+        assert e.lights_off and not any(lights.state())
+        del scanner.options["read-return-value"]
+        assert rig.capture().k == 4  # usable again
+
+
+def test_unknown_device_and_pnm_parsing():
+    s = SaneScanner("nosuchbackend", resolution_dpi=100, roi=(0, 0, 10, 10))
+    s.open()
+    with pytest.raises(DeviceNotFound):
+        s.grab(10)
+    img = parse_pnm(b"P5\n# c\n3 2\n65535\n" + np.arange(6, dtype=">u2").tobytes())
+    assert img.dtype == np.uint16 and img.tolist() == [[0, 1, 2], [3, 4, 5]]
+    with pytest.raises(ScannerError, match="truncated"):
+        parse_pnm(b"P5 3 2 255\n\x00\x01")
