@@ -73,10 +73,14 @@ class Station:
         Finished jobs kept (oldest deleted first).
     reopen_s : float
         Seconds between attempts to reopen a faulted rig.
+    poll_s : float
+        Seconds between device health polls while idle (an unplugged device
+        faults the station without waiting for the next capture).
     """
 
     def __init__(self, profile, store: JobStore, pool: WorkerPool, broker: EventBroker, metrics: Metrics,
-                 *, rig_factory: Callable, pipelined: bool = True, retention: int = 500, reopen_s: float = 5.0):
+                 *, rig_factory: Callable, pipelined: bool = True, retention: int = 500, reopen_s: float = 5.0,
+                 poll_s: float = 10.0):
         self.profile = profile
         self.store = store
         self.pool = pool
@@ -85,6 +89,7 @@ class Station:
         self.pipelined = pipelined
         self.retention = retention
         self.reopen_s = reopen_s
+        self.poll_s = poll_s
         self._rig_factory = rig_factory
         self._rig = None
         self._fault: str | None = "starting"
@@ -208,7 +213,7 @@ class Station:
 
     # -- station thread --------------------------------------------------
     def _run(self) -> None:
-        last_open = 0.0
+        last_open = last_poll = 0.0
         while not self._stop.is_set():
             if self._fault is not None:
                 if time.monotonic() - last_open >= self.reopen_s or self._fault == "starting":
@@ -222,6 +227,9 @@ class Station:
             self._run_commands()
             job = self.store.next_queued("inspection")
             if job is None:
+                if time.monotonic() - last_poll >= self.poll_s:
+                    last_poll = time.monotonic()
+                    self._check_health()
                 self._publish_state()
                 self._wake.wait(0.5)
                 self._wake.clear()
@@ -301,11 +309,9 @@ class Station:
             shutil.rmtree(tmp, ignore_errors=True)
             if self._cancel.is_set():
                 return
-            step = getattr(exc, "step", None)
-            kind = getattr(exc, "kind", None) or (step.split()[0] if isinstance(step, str) and step else "rig")
-            self.metrics.device_errors.labels(kind).inc()
-            self._finish_failed(job_id, f"capture failed{f' at {step}' if step else ''}: {exc}", state="capturing")
-            self._check_health()
+            self.metrics.device_errors.labels(getattr(exc, "kind", None) or "rig").inc()
+            self._finish_failed(job_id, f"capture failed: {exc}", state="capturing")
+            self._check_health(count=False)
             return
         finally:
             self._capturing = None
@@ -326,16 +332,22 @@ class Station:
                 while job_id in self._inflight and not self._stop.is_set():
                     time.sleep(0.01)
 
-    def _check_health(self) -> None:
+    def _check_health(self, *, count: bool = True) -> None:
+        """Poll the devices; an unhealthy one faults the station (counted as a device error
+        unless the caller already counted the failure)."""
         try:
             self._refresh_devices()
         except Exception as exc:  # the rig cannot even report: treat as faulted
             self._fault = f"rig not responding: {exc}"
+            bad = [{"kind": "rig"}]
         else:
             bad = [d for d in self._devices if not d.get("healthy")]
             if bad:
                 self._fault = f"{bad[0]['kind']} {bad[0]['name']}: {bad[0].get('error') or 'unhealthy'}"
         if self._fault is not None:
+            if count:
+                for d in bad:
+                    self.metrics.device_errors.labels(d["kind"]).inc()
             self._close_rig()
         self._publish_state()
 

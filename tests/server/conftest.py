@@ -26,9 +26,9 @@ BUDDHA = HERE.parent / "data" / "uwpsm_buddha"
 class LiveServer:
     """A uvicorn server in a thread; ``url``, ``client`` (authorised), ``anon`` (no token)."""
 
-    def __init__(self, data_dir: Path, **settings):
+    def __init__(self, data_dir: Path, *, rig_factory=None, **settings):
         self.settings = load_settings(data_dir=data_dir, tokens=[TOKEN], port=0, **settings)
-        self.app = create_app(self.settings)
+        self.app = create_app(self.settings, rig_factory=rig_factory)
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=0, log_level="warning",
                                                     timeout_graceful_shutdown=1, lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)

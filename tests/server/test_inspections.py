@@ -203,3 +203,33 @@ def test_without_pipelining_parts_go_one_at_a_time(tmp_path):
         assert a["state"] == b["state"] == "done"
         assert _capture_start(b) >= _finish(a) - 1e-3
         assert srv.client.get("/v1/station").json()["pipelined"] is False
+
+
+def test_unplugged_lights_fault_the_station_until_replugged(tmp_path):
+    """The real serial light driver over the simulated board, whose cable the test pulls."""
+    from drivers.lights.simulated import SimulatedDevice, SimulatedLightController
+    from server.station_factory import build_rig
+
+    board = SimulatedDevice()
+    factory = lambda profile: build_rig(profile, lights=SimulatedLightController(sim=board))  # noqa: E731
+    with LiveServer(tmp_path / "data", profile=str(small_profile(tmp_path)), workers=1, rig_factory=factory) as srv:
+        st = srv.daemon.station
+        st.poll_s = st.reopen_s = 0.1
+        assert srv.wait(srv.client.post("/v1/inspections", json={"part_id": "before"}).json()["id"])["state"] == "done"
+        board.unplug()
+        deadline = time.monotonic() + 30
+        while srv.client.get("/v1/station").json()["state"] != "fault":
+            assert time.monotonic() < deadline, "unplug not noticed"
+            time.sleep(0.05)
+        station = srv.client.get("/v1/station").json()
+        assert station["reason"].startswith("lights") and not station["devices"][0]["healthy"]
+        r = srv.client.post("/v1/inspections", json={"part_id": "during"})
+        assert r.status_code == 503 and r.json()["detail"].startswith("station faulted")
+        assert 'relief_device_errors_total{kind="lights"} 1.0' in srv.anon.get("/metrics").text
+        board.replug()
+        while srv.client.get("/v1/station").json()["state"] == "fault":
+            assert time.monotonic() < deadline + 30, "replug not noticed"
+            time.sleep(0.05)
+        assert srv.anon.get("/readyz").status_code == 200
+        after = srv.client.post("/v1/inspections", json={"part_id": "after"})
+        assert after.status_code == 202 and srv.wait(after.json()["id"])["state"] == "done"
