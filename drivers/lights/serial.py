@@ -29,6 +29,13 @@ import time
 import serial
 import serial.tools.list_ports
 
+try:
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, serial.SerialException, termios.error)
+except ImportError:  # not POSIX
+    _PORT_ERRORS = (OSError, serial.SerialException)
+
 from drivers.errors import (
     DeviceBusy,
     DeviceDisconnected,
@@ -158,7 +165,7 @@ class SerialLightController:
         if ser is not None:
             try:
                 ser.close()
-            except (OSError, serial.SerialException):
+            except _PORT_ERRORS:
                 pass  # the port is already gone; nothing left to release
 
     # ---- lifecycle ------------------------------------------------------
@@ -297,7 +304,7 @@ class SerialLightController:
                 except FrameError as exc:
                     problem = exc.reason
                     continue
-                except (OSError, serial.SerialException) as exc:
+                except _PORT_ERRORS as exc:
                     self._drop_transport()
                     raise DeviceDisconnected(f"port failed during {text!r}: {exc}", device=self.device,
                                              errno=getattr(exc, "errno", None)) from exc

@@ -167,7 +167,7 @@ class SimulatedFirmware:
                 return self._error("E_ARG", "MILLISECONDS must be a decimal number")
             if cmd == "TRIG" and not 1 <= ms <= 1000:
                 return self._error("E_RANGE", "pulse must be 1..1000 ms")
-            if cmd == "TRIG" and now < self._trigger_until:
+            if cmd == "TRIG" and now <= self._trigger_until:
                 return self._error("E_BUSY", "trigger pulse in progress")
             if cmd == "WDOG" and ms != 0 and not 50 <= ms <= 60000:
                 return self._error("E_RANGE", "watchdog must be 0 (off) or 50..60000 ms")
@@ -253,6 +253,13 @@ class SimulatedDevice:
         self.lines_seen = 0
         self._rng = random.Random(self.faults.seed)
         self._script = collections.deque(self.faults.script)
+
+    def inject(self, *faults: str) -> None:
+        """Queue one-shot faults (``FaultPlan.script`` words) for the next host lines."""
+        unknown = set(faults) - _SCRIPT_FAULTS
+        if unknown:
+            raise ValueError(f"unknown scripted faults {sorted(unknown)}; known: {sorted(_SCRIPT_FAULTS)}")
+        self._script.extend(faults)
 
     def unplug(self) -> None:
         """Pull the cable: open ports fail with an I/O error, new opens with DeviceNotFound."""

@@ -120,7 +120,8 @@ void proto_init(proto_t *p, const char *serial, uint32_t now_ms)
 
 uint8_t proto_tick(proto_t *p, uint32_t now_ms)
 {
-    if (p->trigger_active && (uint32_t)(now_ms - p->trigger_start_ms) >= p->trigger_ms)
+    /* ">": the start tick may be up to 1 ms old, so the pulse lasts at least ~ms */
+    if (p->trigger_active && (uint32_t)(now_ms - p->trigger_start_ms) > p->trigger_ms)
         p->trigger_active = 0;
     if (p->watchdog_ms == 0 || (uint32_t)(now_ms - p->last_host_ms) < p->watchdog_ms)
         return 0;

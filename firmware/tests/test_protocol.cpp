@@ -242,17 +242,18 @@ static void test_trigger()
     CHECK_EQ(cmd(p, "2 TRIG 1001", 1000), std::string("2 ERR E_RANGE pulse must be 1..1000 ms"));
     CHECK_EQ(cmd(p, "3 TRIG 25", 1000), std::string("3 OK TRIG 25"));
     CHECK(p.trigger_active);
-    proto_tick(&p, 1024);
-    CHECK(p.trigger_active);
     proto_tick(&p, 1025);
+    CHECK(p.trigger_active);
+    CHECK_EQ(cmd(p, "31 TRIG 5", 1025), std::string("31 ERR E_BUSY trigger pulse in progress"));
+    proto_tick(&p, 1026);
     CHECK(!p.trigger_active);
     CHECK_EQ(cmd(p, "4 TRIG 1000", 1030), std::string("4 OK TRIG 1000"));
     // wrap-safe time: the pulse ends 1000 ms later across the 32-bit wrap
     proto_init(&p, "x", 0xFFFFFF00u);
     cmd(p, "5 TRIG 1000", 0xFFFFFF00u);
-    proto_tick(&p, 0xFFFFFF00u + 999u);
-    CHECK(p.trigger_active);
     proto_tick(&p, 0xFFFFFF00u + 1000u);
+    CHECK(p.trigger_active);
+    proto_tick(&p, 0xFFFFFF00u + 1001u);
     CHECK(!p.trigger_active);
 }
 
