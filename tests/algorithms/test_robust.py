@@ -1,0 +1,206 @@
+"""Robust normal solvers (l1, sbl, rpca, robust): accuracy against ground truth,
+exposure and chunking invariance, near-field stacks, stats, bad input, CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from algorithms.lights import DistantLights
+from algorithms.normals import available, solve
+from algorithms.render import carton
+from algorithms.stack import ImageStack, save_stack
+
+from robust_scenes import angular_error_deg, domes_scene
+
+ROBUST = ("l1", "sbl", "rpca", "robust")
+
+
+def mean_err(res, scene, mask=None) -> float:
+    m = scene.stack.solve_mask() if mask is None else mask
+    return float(angular_error_deg(res.normals, scene.normals, m).mean())
+
+
+@pytest.fixture(scope="module")
+def cartons():
+    """Rendered cartons (specular lobes + cast shadows) under 24 and 50 distant lights."""
+    return {k: carton(96, rig=f"distant{k}", specular=True, cast_shadows=True) for k in (24, 50)}
+
+
+@pytest.fixture(scope="module")
+def domes():
+    """Domes on a plate: strong highlights and cast shadows (private fixture)."""
+    return {k: domes_scene(80, k) for k in (24, 50)}
+
+
+@pytest.fixture(scope="module")
+def results(cartons, domes):
+    out = {}
+    for name, scenes in (("carton", cartons), ("domes", domes)):
+        for k, sc in scenes.items():
+            out[name, k] = {m: mean_err(solve(sc.stack, m), sc) for m in ("l2", *ROBUST)}
+    return out
+
+
+def test_registered():
+    assert set(ROBUST) <= set(available())
+
+
+@pytest.mark.parametrize("scene", ["carton", "domes"])
+@pytest.mark.parametrize("k", [24, 50])
+def test_robust_methods_beat_l2(results, scene, k):
+    err = results[scene, k]
+    for m in ROBUST:
+        assert err[m] < 0.75 * err["l2"], f"{m} {err[m]:.3f} deg vs l2 {err['l2']:.3f} deg ({scene}, {k} lights)"
+
+
+@pytest.mark.parametrize("scene", ["carton", "domes"])
+@pytest.mark.parametrize("k", [24, 50])
+def test_fast_robust_within_0_3_deg_of_best(results, scene, k):
+    err = results[scene, k]
+    best = min(err[m] for m in ROBUST)
+    assert err["robust"] <= best + 0.3, err
+
+
+def test_absolute_accuracy_on_carton(results):
+    # measured: l2 about 1.2 deg, robust methods 0.5-0.75 deg (96 px, see docs/solvers.md)
+    for k in (24, 50):
+        assert results["carton", k]["robust"] < 0.8
+        assert results["carton", k]["l2"] > 1.0
+
+
+@pytest.mark.parametrize("method", ROBUST)
+@pytest.mark.parametrize("gain", [0.01, 100.0])
+def test_exposure_invariance(domes, method, gain):
+    st = domes[24].stack
+    ref = solve(st, method)
+    scaled = ImageStack(st.frames * np.float32(gain), st.lights, st.mask)
+    res = solve(scaled, method)
+    valid = (ref.albedo > 0) & (res.albedo > 0)
+    assert valid.mean() > 0.95
+    assert angular_error_deg(res.normals, ref.normals, valid).mean() < 0.05
+    np.testing.assert_allclose(res.albedo[valid].mean(), gain * ref.albedo[valid].mean(), rtol=1e-3)
+
+
+@pytest.mark.parametrize("method", ROBUST)
+def test_chunked_equals_single_block(domes, method):
+    st = domes[24].stack
+    n = st.shape[0] * st.shape[1]
+    one = solve(st, method, chunk_pixels=n, workers=1)
+    many = solve(st, method, chunk_pixels=777, workers=2)
+    valid = (one.albedo > 0) & (many.albedo > 0)
+    assert valid.mean() > 0.95
+    assert angular_error_deg(many.normals, one.normals, valid).mean() < 0.05
+
+
+@pytest.mark.parametrize("method", ROBUST)
+def test_stats_and_confidence(domes, method):
+    sc = domes[24]
+    res = solve(sc.stack, method)
+    st = res.stats
+    assert st["method"] == method
+    assert st["iterations"] >= 1 and 0.0 <= st["converged_fraction"] <= 1.0
+    json.dumps(st)  # report.json must be able to hold it
+    assert res.confidence.min() >= 0 and res.confidence.max() <= 1
+    # pixels with many true outliers (highlights, shadows) are trusted less
+    n_out = sc.outliers.sum(axis=0)
+    few, many = n_out <= np.percentile(n_out, 25), n_out >= np.percentile(n_out, 75)
+    assert res.confidence[few].mean() > res.confidence[many].mean()
+
+
+def test_iterative_methods_converge(domes):
+    for m in ("l1", "sbl"):
+        assert solve(domes[24].stack, m).stats["converged_fraction"] > 0.9
+    assert solve(domes[24].stack, "rpca").stats["converged_fraction"] == 1.0
+
+
+def test_exact_on_lambertian_without_outliers():
+    sc = domes_scene(48, 24, specular=0.0, cast_shadows=False)
+    lit = (np.einsum("hwc,kc->khw", sc.normals, sc.stack.lights.directions) > 0.05).all(axis=0)
+    # rpca is a global fit whose nuclear-norm shrinkage leaves a small bias (measured 0.2 deg)
+    for m, tol in (("l1", 0.05), ("sbl", 0.05), ("robust", 0.05), ("rpca", 0.3)):
+        assert angular_error_deg(solve(sc.stack, m).normals, sc.normals, lit).mean() < tol, m
+
+
+@pytest.fixture(scope="module")
+def ring():
+    return carton(96, rig="ring24", specular=True, cast_shadows=True)
+
+
+def test_near_field_per_pixel_lights(ring):
+    e_l2 = mean_err(solve(ring.stack, "l2"), ring)
+    for m in ("l1", "sbl", "robust"):
+        assert mean_err(solve(ring.stack, m), ring) < 0.8 * e_l2, m
+
+
+def test_rpca_near_field_tiles(ring):
+    """Near-field RPCA: fall-off compensated, per-tile decompositions, per-pixel L2 on the low-rank part."""
+    res = solve(ring.stack, "rpca", tile=32)
+    assert res.stats["light_model"] == "near" and res.stats["tiles"] == 9
+    assert mean_err(res, ring) < 0.9 * mean_err(solve(ring.stack, "l2"), ring)
+
+
+def test_mask_and_colour(domes):
+    st = domes[24].stack
+    mask = np.zeros(st.shape, bool)
+    mask[10:40, 20:60] = True
+    colour = ImageStack(np.repeat(st.frames[..., None], 3, axis=-1), st.lights, mask)
+    for m in ROBUST:
+        full = solve(st, m)
+        part = solve(colour, m)
+        assert (part.albedo[~mask] == 0).all() and (part.albedo[mask] > 0).all()
+        if m != "rpca":  # per-pixel methods: the same answer inside the mask
+            assert angular_error_deg(part.normals, full.normals, mask).mean() < 0.01
+
+
+@pytest.mark.parametrize("method", ROBUST)
+def test_invalid_input(method):
+    rng = np.random.default_rng(0)
+    st = ImageStack(rng.random((6, 8, 8), dtype=np.float32), DistantLights(rng.normal(size=(6, 3)) + [0, 0, 3]))
+    with pytest.raises(ValueError, match="chunk_pixels"):
+        solve(st, method, chunk_pixels=0)
+    with pytest.raises(ValueError, match="workers"):
+        solve(st, method, workers=0)
+    two = ImageStack(st.frames[:2], st.lights.subset([0, 1]))
+    with pytest.raises(ValueError, match=">= 3 images"):
+        solve(two, method)
+
+
+def test_invalid_method_params():
+    st = domes_scene(16, 8).stack
+    for m, kw, msg in [("l1", {"delta": 0}, "delta"), ("l1", {"tol": -1}, "tol"), ("sbl", {"noise_variance": 0}, "noise_variance"),
+                       ("rpca", {"rho": 1.0}, "rho"), ("rpca", {"lam": -1}, "lam"), ("robust", {"schedule": ()}, "schedule"),
+                       ("robust", {"min_observations": 2}, "min_observations"), ("sbl", {"max_iter": 0}, "max_iter")]:
+        with pytest.raises(ValueError, match=msg):
+            solve(st, m, **kw)
+
+
+def test_all_dark_pixels_are_invalid_not_nan():
+    sc = domes_scene(32, 12)
+    frames = sc.stack.frames.copy()
+    frames[:, :4] = 0
+    st = ImageStack(frames, sc.stack.lights)
+    for m in ROBUST:
+        res = solve(st, m)
+        assert np.isfinite(res.normals).all() and (res.albedo[:4] == 0).all() and (res.albedo[4:] > 0).mean() > 0.99
+
+
+def test_cli_analyze_records_iterations(tmp_path, domes):
+    sc = domes_scene(40, 12)
+    save_stack(sc.stack, tmp_path / "stack")
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", "analyze", str(tmp_path / "stack"), "-o", str(out),
+         "-m", "robust", "-m", "l1", "-m", "sbl", "-m", "rpca", "--no-gif", "--no-depth"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    for m in ("robust", "l1", "sbl", "rpca"):
+        st = report["stats"][m]
+        assert st["iterations"] >= 1 and 0 <= st["converged_fraction"] <= 1
+        assert (out / f"normal-{m}.png").is_file()
