@@ -230,3 +230,28 @@ def test_rig_rejects_mismatched_geometry():
     prof = parse_profile(SMALL)
     with pytest.raises(ValueError, match="8 lights, the sequence 3 channels"):
         Rig(SimulatedLightController(), None, prof.geometry.light_model(), SequenceConfig((0, 1, 2)))
+
+
+def test_relief_devices_lists_sane_and_profile_health(tmp_path, monkeypatch):
+    cfg = tmp_path / "sane.d"
+    cfg.mkdir()
+    (cfg / "dll.conf").write_text("test\n")
+    (cfg / "test.conf").write_text("number_of_devices 1\n")
+    monkeypatch.setenv("SANE_CONFIG_DIR", str(cfg))
+    prof = tmp_path / "small.toml"
+    prof.write_text(SMALL)
+    r = runner.invoke(app, ["devices", "--json", "--profile", str(prof)])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    assert [d["name"] for d in report["sane"]] == ["test:0"]
+    assert isinstance(report["serial_ports"], list) and isinstance(report["usb"], list)
+    kinds = {d["kind"]: d for d in report["rig"]["devices"]}
+    assert kinds["lights"]["healthy"] and kinds["imager"]["healthy"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SMALL.replace('kind = "simulated"\nchannels', 'kind = "serial"\nport = "/dev/nonexistent-relief"\nchannels'))
+    r = runner.invoke(app, ["devices", "--json", "--profile", str(bad)])
+    assert r.exit_code == 1
+    report = json.loads(r.stdout)
+    assert "open lights" in report["open_error"] and not report["rig"]["devices"][0]["healthy"]
+    r = runner.invoke(app, ["devices", "--profiles"])
+    assert r.exit_code == 0 and len(r.stdout.strip().splitlines()) == 6
