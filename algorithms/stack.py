@@ -298,28 +298,12 @@ def load_stack(
     return ImageStack(frames, model, mask_arr, dark, ambient if ambient is None else ambient, meta)
 
 
-def _encode_png(img: np.ndarray, bits: int) -> bytes:
-    import cv2
-
+def quantise(img: np.ndarray, bits: int) -> np.ndarray:
+    """Linear [0, 1] float image -> ``uint8`` (bits=8) or ``uint16`` (bits=16), rounded and clipped."""
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
     scale = 255 if bits == 8 else 65535
-    q = np.clip(np.rint(img * scale), 0, scale).astype(np.uint8 if bits == 8 else np.uint16)
-    if q.ndim == 3:
-        q = np.ascontiguousarray(q[..., ::-1])  # RGB -> BGR for OpenCV
-    ok, buf = cv2.imencode(".png", q)
-    if not ok:
-        raise StackError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    import os
-
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    return np.clip(np.rint(img * scale), 0, scale).astype(np.uint8 if bits == 8 else np.uint16)
 
 
 def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_meta: dict | None = None) -> list[Path]:
@@ -331,6 +315,7 @@ def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_m
     ``meta.json``); ``stack.meta`` plus ``extra_meta`` to ``meta.json``. Each
     file is written atomically. Returns the paths written.
     """
+    from algorithms.encode import png, write_atomic
     from algorithms.lights import DistantLights, save_lights_txt
 
     if bits not in (8, 16):
@@ -341,11 +326,11 @@ def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_m
     written = []
     for i in range(stack.k):
         p = folder / f"{i:0{width}d}.png"
-        _write_atomic(p, _encode_png(stack.frames[i], bits))
+        write_atomic(p, png(quantise(stack.frames[i], bits)))
         written.append(p)
     if stack.mask is not None:
         p = folder / "mask.png"
-        _write_atomic(p, _encode_png(stack.mask.astype(np.float32), 8))
+        write_atomic(p, png(stack.mask))
         written.append(p)
     meta = {k: v for k, v in stack.meta.items() if k not in ("source", "files")}
     meta.update(extra_meta or {})
@@ -357,6 +342,6 @@ def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_m
     if stack.pixel_size_mm is not None:
         meta.setdefault("pixel_size_mm", stack.pixel_size_mm)
     p = folder / "meta.json"
-    _write_atomic(p, json.dumps(meta, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)).encode())
+    write_atomic(p, json.dumps(meta, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)).encode())
     written.append(p)
     return written

@@ -101,7 +101,7 @@ def render(
     name: SceneName = typer.Argument(..., help="Scene: carton (print, embossing, creases, foil), sphere (Lambertian) or chrome (mirror sphere)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output dataset folder."),
     size: int = typer.Option(512, "--size", help="Image size in pixels (square)."),
-    lights: str = typer.Option("ring24", "--lights", help="Rig: ring24, quad4, scanner4 (near-field) or distant12/distant24/distant50."),
+    lights: str = typer.Option("ring24", "--lights", help="Rig: ring24, quad4 (near-field), scanner4 (low-angle distant) or distant12/distant24/distant50."),
     seed: int = typer.Option(0, "--seed", help="Random seed (print texture, noise)."),
     pixel_size_mm: float = typer.Option(0.05, "--pixel-size", help="Pixel size on the part, mm."),
     foil_shape: str = typer.Option("rect", "--foil-shape", help="Foil/emboss shape: rect, circle, ring, star, text."),
