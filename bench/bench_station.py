@@ -31,8 +31,8 @@ def _client(port: int) -> httpx.Client:
                         timeout=60)
 
 
-def _post(c: httpx.Client, part: str) -> str:
-    r = c.post("/v1/inspections", json={"part_id": part, "methods": ["l2"], "foil": True})
+def _post(c: httpx.Client, part: str, foil: bool = True) -> str:
+    r = c.post("/v1/inspections", json={"part_id": part, "methods": ["l2"], "foil": foil})
     r.raise_for_status()
     return r.json()["id"]
 
@@ -42,40 +42,40 @@ def _mean(jobs, key):
     return statistics.mean(vals) if vals else None
 
 
-def _throughput(tmp: Path, size: int, n: int, pipelined: bool, workers: int) -> dict:
+def _throughput(tmp: Path, size: int, n: int, pipelined: bool, workers: int, foil: bool = True) -> dict:
     prof = small_profile(tmp, f"bench-{size}-{int(pipelined)}", size=size, queue_size=max(16, n), workers=workers)
     port = free_port()
     proc = start(prof, tmp / f"data-{size}-{int(pipelined)}", port, TOKEN, *([] if pipelined else ["--no-pipeline"]))
     try:
         with _client(port) as c:
-            wait_final(c, [_post(c, "warm-up")], 600)
+            wait_final(c, [_post(c, "warm-up", foil)], 600)
             t0 = time.perf_counter()
-            ids = [_post(c, f"burst-{i}") for i in range(n)]
+            ids = [_post(c, f"burst-{i}", foil) for i in range(n)]
             jobs = wait_final(c, ids, 1800)
             wall = time.perf_counter() - t0
     finally:
         stop(proc)
     done = [j for j in jobs if j["state"] == "done"]
-    return {"bench": "throughput", "size": size, "pipelined": pipelined, "workers": workers, "parts": n,
+    return {"bench": "throughput", "size": size, "foil": foil, "pipelined": pipelined, "workers": workers, "parts": n,
             "done": len(done), "wall_s": wall, "per_min": 60 * len(done) / wall,
             "capture_s": _mean(done, "capture_s"), "process_s": _mean(done, "process_s")}
 
 
-def _latency(tmp: Path, size: int, repeat: int, workers: int) -> dict:
+def _latency(tmp: Path, size: int, repeat: int, workers: int, foil: bool = True) -> dict:
     prof = small_profile(tmp, f"bench-lat-{size}", size=size, workers=workers)
     port = free_port()
     proc = start(prof, tmp / f"data-lat-{size}", port, TOKEN)
     lat, jobs = [], []
     try:
         with _client(port) as c:
-            wait_final(c, [_post(c, "warm-up")], 600)
+            wait_final(c, [_post(c, "warm-up", foil)], 600)
             for i in range(repeat):
                 t0 = time.perf_counter()
-                jobs += wait_final(c, [_post(c, f"lat-{i}")], 600)
+                jobs += wait_final(c, [_post(c, f"lat-{i}", foil)], 600)
                 lat.append(time.perf_counter() - t0)
     finally:
         stop(proc)
-    return {"bench": "latency", "size": size, "pipelined": True, "workers": workers, "parts": repeat,
+    return {"bench": "latency", "size": size, "foil": foil, "pipelined": True, "workers": workers, "parts": repeat,
             "done": sum(j["state"] == "done" for j in jobs), "median_s": statistics.median(lat), "min_s": min(lat),
             "capture_s": _mean(jobs, "capture_s"), "process_s": _mean(jobs, "process_s")}
 
