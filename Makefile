@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)  ## start the daemon on 127.0.0.1 with the simulated ring24 station
-	$(BIN)/relief demo
+	$(BIN)/relief serve
 
 test: $(STAMP)  ## run the whole test suite
 	$(BIN)/python -m pytest -q

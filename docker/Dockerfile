@@ -12,6 +12,6 @@ COPY server server
 RUN pip install --no-cache-dir .
 ENV RELIEF_DATA=/var/lib/relief
 VOLUME /var/lib/relief
-EXPOSE 8600
+EXPOSE 8470
 # Bind to all interfaces inside the container; publish the port on the host's loopback or line network only.
-CMD ["relief", "serve", "--host", "0.0.0.0", "--port", "8600", "--data", "/var/lib/relief"]
+CMD ["relief", "serve", "--host", "0.0.0.0", "--port", "8470", "--data", "/var/lib/relief"]
