@@ -12,5 +12,6 @@ from server.cli import devices  # noqa: F401,E402
 from server.cli import calibrate  # noqa: F401,E402
 from server.cli import serve  # noqa: F401,E402
 from server.cli import lights  # noqa: F401,E402
+from server.cli import dehighlight  # noqa: F401,E402
 
 __all__ = ["app"]

@@ -1,0 +1,215 @@
+"""Highlight removal (Sun et al. 2017) against dichromatic renders with known diffuse ground truth."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from algorithms.highlights import (
+    AchromaticImageError,
+    count_highlights,
+    dehighlight_stack,
+    detect_highlights,
+    fill_regions,
+    remove_highlights,
+    separate_reflection,
+    specular_free,
+)
+from algorithms.lights import DistantLights
+from algorithms.render.dichromatic import dichromatic_scene, psnr
+from algorithms.stack import ImageStack
+
+
+@pytest.fixture(scope="module")
+def scene_small():
+    return dichromatic_scene((240, 320), seed=3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 6])
+def test_done_when_640x480(seed):
+    """Issue #4 done-when: >= 10x fewer highlight pixels, PSNR of the diffuse >= 30 dB (8-bit render)."""
+    s = dichromatic_scene((480, 640), seed=seed)
+    res = remove_highlights(s.image)
+    assert s.saturated.sum() > 500  # the scene does need region filling
+    assert res.highlights_before >= 10 * max(res.highlights_after, 1)
+    assert psnr(res.diffuse, s.diffuse) >= 30.0
+    assert psnr(res.diffuse, s.diffuse) > psnr(s.image, s.diffuse) + 8.0
+    assert res.filled.sum() >= s.saturated.sum()
+
+
+def test_noisy_render_still_meets_the_bar():
+    s = dichromatic_scene((240, 320), seed=5, noise=0.003)
+    res = remove_highlights(s.image, noise_sigma=0.003)
+    assert res.highlights_before >= 10 * max(res.highlights_after, 1)
+    assert psnr(res.diffuse, s.diffuse) >= 30.0
+
+
+def test_separation_alone_is_accurate_without_saturation():
+    """No clipped pixel: the separation by itself must recover the diffuse image (no filling involved)."""
+    s = dichromatic_scene((240, 320), seed=2, specular=0.3, albedo=0.6, bits=None)
+    assert not s.saturated.any()
+    diffuse, stats = separate_reflection(s.image)
+    assert stats["converged"] and stats["updates"] > 0
+    spec = s.specular > 0.02
+    err_before = np.abs(s.image - s.diffuse).max(-1)[spec].mean()
+    err_after = np.abs(diffuse - s.diffuse).max(-1)[spec].mean()
+    assert err_after < 0.15 * err_before
+    assert psnr(diffuse, s.diffuse) >= 38.0
+    # diffuse pixels far from highlights are left alone
+    far = cv2.dilate(spec.astype(np.uint8), np.ones((41, 41), np.uint8)) == 0
+    assert np.abs(diffuse - s.image)[far].max() < 1e-6
+
+
+def test_coloured_illuminant():
+    e = (1.0, 0.85, 0.6)
+    s = dichromatic_scene((240, 320), seed=4, illuminant=e)
+    res = remove_highlights(s.image, illuminant=e)
+    assert psnr(res.diffuse, s.diffuse) >= 30.0
+    assert res.highlights_before >= 10 * max(res.highlights_after, 1)
+
+
+def test_specular_free_keeps_the_diffuse_geometry():
+    """The specular-free image depends on m_d only: it is the same with and without the specular term."""
+    s = dichromatic_scene((240, 320), seed=3, specular=0.3, bits=None)
+    # (the constant must exceed every ink's maximum chromaticity, else white would have to be added)
+    sf_obs = specular_free(s.image, max_chroma=0.7)
+    sf_diffuse = specular_free(s.diffuse, max_chroma=0.7)
+    ok = (s.diffuse.max(-1) > 0.05) & ~s.saturated
+    np.testing.assert_allclose(sf_obs[ok], sf_diffuse[ok], atol=2e-4)
+    # its maximum chromaticity is the chosen constant
+    sig = sf_obs[ok].max(-1) / sf_obs[ok].sum(-1)
+    np.testing.assert_allclose(sig, 0.7, atol=1e-4)
+
+
+def test_detection_finds_the_highlights(scene_small):
+    s = scene_small
+    det = detect_highlights(s.image)
+    assert det[s.saturated].all()
+    strong = (s.specular > 0.1) & ~s.saturated
+    near = cv2.dilate(det.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert near[strong].mean() > 0.9
+    # the diffuse ground truth has (almost) no highlight pixel: ink edges are discontinuities, not highlights
+    assert count_highlights(s.diffuse) < 0.02 * count_highlights(s.image)
+
+
+def test_region_filling_reproduces_a_periodic_texture():
+    h, w = 60, 80
+    cols = np.arange(w)
+    stripes = np.where((cols // 3) % 2 == 0, 0.8, 0.2)
+    img = np.zeros((h, w, 3), np.float32)
+    img[..., 0] = stripes
+    img[..., 1] = 0.4
+    img[..., 2] = stripes[::-1]
+    hole = np.zeros((h, w), bool)
+    hole[22:37, 30:47] = True
+    corrupted = img.copy()
+    corrupted[hole] = 1.0
+    out = fill_regions(corrupted, hole, patch=7, search=30)
+    np.testing.assert_allclose(out[~hole], img[~hole])
+    assert np.abs(out - img)[hole].max() < 1e-6
+
+
+def test_region_filling_at_the_image_border():
+    rng = np.random.default_rng(0)
+    img = np.repeat(rng.uniform(0.2, 0.8, (1, 50, 3)), 40, axis=0).astype(np.float32)  # vertical structure
+    hole = np.zeros((40, 50), bool)
+    hole[:6, 10:20] = True  # touches the top edge
+    out = fill_regions(img, hole, patch=5, search=15)
+    assert np.isfinite(out).all()
+    assert np.abs(out - img)[hole].max() < 1e-6
+
+
+def test_grey_images_are_refused():
+    grey = np.full((40, 40), 0.5, np.float32)
+    with pytest.raises(AchromaticImageError, match="no chromaticity"):
+        remove_highlights(grey)
+    with pytest.raises(AchromaticImageError):
+        remove_highlights(np.repeat(grey[..., None], 3, axis=2))  # a grey file read as RGB
+    stack = ImageStack(np.stack([grey, grey]), DistantLights(np.array([[0, 0, 1.0], [0.5, 0, 1.0]])))
+    with pytest.raises(AchromaticImageError):
+        dehighlight_stack(stack)
+
+
+def test_dehighlight_stack_on_a_colour_stack():
+    lights = [(0.55, 0.45, 0.7), (-0.5, 0.5, 0.7)]
+    scenes = [dichromatic_scene((120, 160), seed=8, light=l) for l in lights]
+    frames = np.stack([s.image for s in scenes])
+    stack = ImageStack(frames, DistantLights(np.array(lights)), meta={"pixel_size_mm": 0.05})
+    out = dehighlight_stack(stack)
+    assert out.frames.shape == frames.shape and out.lights is stack.lights
+    assert out.meta["pixel_size_mm"] == 0.05 and len(out.meta["dehighlight"]) == 2
+    for i, s in enumerate(scenes):
+        assert psnr(out.frames[i], s.diffuse) > psnr(frames[i], s.diffuse) + 5
+
+
+@pytest.mark.parametrize(
+    "image, kwargs, exc, match",
+    [
+        (np.zeros((10, 10, 4)), {}, ValueError, "RGB"),
+        (np.zeros((2, 2, 3)), {}, ValueError, "3 x 3"),
+        (np.full((10, 10, 3), np.nan), {}, ValueError, "NaN"),
+        (-np.ones((10, 10, 3)), {}, ValueError, "non-negative"),
+        (np.zeros((10, 10, 3), np.int32), {}, TypeError, "uint8"),
+        (None, {"illuminant": (1, 0, 1)}, ValueError, "illuminant"),
+        (None, {"log_thresholds": ()}, ValueError, "log_thresholds"),
+        (None, {"scales": (0,)}, ValueError, "scales"),
+        (None, {"fill_margin": -1}, ValueError, "fill_margin"),
+    ],
+)
+def test_invalid_input(image, kwargs, exc, match, scene_small):
+    img = scene_small.image if image is None else image
+    with pytest.raises(exc, match=match):
+        remove_highlights(img, **kwargs)
+
+
+def test_fill_regions_invalid_input(scene_small):
+    img = scene_small.image
+    with pytest.raises(ValueError, match="odd"):
+        fill_regions(img, np.zeros(img.shape[:2], bool), patch=8)
+    with pytest.raises(ValueError, match="hole is"):
+        fill_regions(img, np.zeros((3, 3), bool))
+    with pytest.raises(ValueError, match="whole image"):
+        fill_regions(img, np.ones(img.shape[:2], bool))
+
+
+def test_uint8_input_is_scaled(scene_small):
+    u8 = np.round(scene_small.image * 255).astype(np.uint8)
+    res = remove_highlights(u8)
+    assert res.diffuse.dtype == np.float32 and res.diffuse.max() <= 1.0
+    assert psnr(res.diffuse, scene_small.diffuse) >= 30.0
+
+
+# ----------------------------------------------------------------------------- CLI, as a user runs it
+
+
+def relief(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_dehighlight(tmp_path):
+    s = dichromatic_scene((240, 320), seed=1)
+    src = tmp_path / "in.png"
+    cv2.imwrite(str(src), np.round(s.image[..., ::-1] * 255).astype(np.uint8))
+    out = tmp_path / "out.png"
+    proc = relief("dehighlight", str(src), "--out", str(out), "--report")
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(proc.stdout)
+    assert rep["highlights_before"] >= 10 * max(rep["highlights_after"], 1)
+    got = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(np.float32) / 255
+    assert got.shape == s.image.shape
+    assert psnr(got, s.diffuse) >= 30.0
+
+
+def test_cli_refuses_grey_and_missing(tmp_path):
+    grey = tmp_path / "grey.png"
+    cv2.imwrite(str(grey), np.full((32, 32), 128, np.uint8))
+    proc = relief("dehighlight", str(grey), "--out", str(tmp_path / "o.png"))
+    assert proc.returncode == 2 and "no chromaticity" in proc.stderr
+    assert not (tmp_path / "o.png").exists()
+    proc = relief("dehighlight", str(tmp_path / "nope.png"), "--out", str(tmp_path / "o.png"))
+    assert proc.returncode == 2 and "not found" in proc.stderr
