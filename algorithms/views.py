@@ -71,13 +71,14 @@ def _check_normals(normals, mask) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"normals must be floating point, got dtype {n.dtype}")
     n = n.astype(np.float32, copy=False)
     m = _check_mask(mask, n.shape[:2])
-    if m is None:
+    if not math.isfinite(float(n.sum(dtype=np.float64))):  # one cheap pass; locate only when needed
         bad = ~np.isfinite(n).all(axis=2)
-        if bad.any():
+        if m is None:
             raise ValueError(f"normals contain {int(bad.sum())} NaN/infinite pixels (pass a mask to exclude them)")
+        if (bad & m).any():
+            raise ValueError(f"normals contain {int((bad & m).sum())} NaN/infinite pixels inside the mask")
+    if m is None:
         m = np.einsum("ijc,ijc->ij", n, n) > 0
-    elif not np.isfinite(n[m]).all():
-        raise ValueError("normals contain NaN or infinite values inside the mask")
     return n, m
 
 
@@ -123,15 +124,20 @@ def _sample(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _to_uint(v: np.ndarray, lo: float, hi: float, maxval: int, mask: np.ndarray) -> np.ndarray:
-    """Map ``[lo, hi]`` linearly to ``[0, maxval]`` (clipped), 0 outside ``mask``."""
-    scale = maxval / (hi - lo) if hi > lo else 0.0
-    out = np.empty(v.shape, np.float32)
-    np.subtract(v, np.float32(lo), out=out)
-    out *= np.float32(scale)
-    np.clip(out, 0, maxval, out=out)
-    out += 0.5
-    out[~mask] = 0  # also clears NaN before the cast
-    return out.astype(np.uint8 if maxval <= 255 else np.uint16)
+    """Map ``lo`` to 0 and ``hi`` to ``maxval`` linearly (rounded, clipped to the dtype), 0 outside ``mask``.
+
+    ``hi < lo`` inverts the scale. Output ``uint8`` for ``maxval <= 255``,
+    else ``uint16``; one saturating OpenCV pass.
+    """
+    scale = maxval / (hi - lo) if hi != lo else 0.0
+    src = v if v.dtype in (np.float32, np.float64) else v.astype(np.float32)
+    out = cv2.addWeighted(src, scale, src, 0.0, -lo * scale, dtype=cv2.CV_8U if maxval <= 255 else cv2.CV_16U)
+    out = out.reshape(v.shape)  # OpenCV drops a trailing channel axis of 1
+    if maxval not in (255, 65535):
+        np.minimum(out, maxval, out=out)
+    if not mask.all():
+        out[~mask] = 0
+    return out
 
 
 def _masked_derivative(a: np.ndarray, m: np.ndarray, axis: int) -> np.ndarray:
@@ -140,14 +146,14 @@ def _masked_derivative(a: np.ndarray, m: np.ndarray, axis: int) -> np.ndarray:
     Central difference where both neighbours are valid, one-sided where one
     is, 0 where none (so the mask outline never shows as an edge).
     """
+    if m.all():  # the same differences, one numpy pass
+        return np.gradient(a, axis=axis)
     a = np.moveaxis(a, axis, 0)
     mm = np.moveaxis(m, axis, 0)
     pair = (mm[1:] & mm[:-1]).astype(np.float32)
-    if a.ndim == 3:
-        pair = pair[..., None]
     step = (a[1:] - a[:-1]) * pair
     total = np.zeros(a.shape, np.float32)
-    count = np.zeros(a.shape[:1] + pair.shape[1:], np.float32)
+    count = np.zeros(a.shape, np.float32)
     total[1:] += step
     total[:-1] += step
     count[1:] += pair
@@ -226,7 +232,8 @@ def sobel_view(normals: np.ndarray, *, mask: np.ndarray | None = None, percentil
     filled = n if m.all() else _fill_ring(n, m)
     gx = cv2.Sobel(filled, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(filled, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    mag = np.sqrt(np.einsum("ijc,ijc->ij", gx, gx) + np.einsum("ijc,ijc->ij", gy, gy))
+    # |dn| = sqrt(sum_c gx_c^2 + gy_c^2), in three OpenCV passes
+    mag = cv2.sqrt(cv2.transform(cv2.accumulateSquare(gy, cv2.multiply(gx, gx)), np.ones((1, 3), np.float32)))
     hi = float(vmax) if vmax is not None else max(float(np.percentile(_sample(mag, m), pct)) if m.any() else 0.0, _MIN_EDGE)
     return _to_uint(mag, 0.0, hi, 255, m)
 
@@ -265,18 +272,20 @@ def _mean_curvature(n: np.ndarray, m: np.ndarray, px: float, sigma: float) -> np
     """:func:`mean_curvature` on validated normals ``n`` and mask ``m``."""
     if not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be >= 0 (pixels), got {sigma!r}")
-    n = np.where(m[..., None], n, np.float32(0))
+    full = bool(m.all())
+    nxy = np.ascontiguousarray(n[..., :2]) if full else np.where(m[..., None], n[..., :2], np.float32(0))
     if sigma > 0:
-        mf = m.astype(np.float32)
-        weight = cv2.GaussianBlur(mf, (0, 0), sigma)
-        n = cv2.GaussianBlur(n, (0, 0), sigma)
-        np.divide(n, weight[..., None], out=n, where=weight[..., None] > 1e-6)
-        n[~m] = 0
-    dnx_dx = _masked_derivative(n[..., 0], m, axis=1)
-    dny_dy = -_masked_derivative(n[..., 1], m, axis=0)
-    h = (dnx_dx + dny_dy) * np.float32(-0.5 / px)
-    h[~m] = 0
-    return h
+        nxy = cv2.GaussianBlur(nxy, (0, 0), sigma)
+        if not full:  # normalised convolution: only valid pixels contribute
+            weight = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma)[..., None]
+            np.divide(nxy, weight, out=nxy, where=weight > 1e-6)
+    dnx_dx = _masked_derivative(nxy[..., 0], m, axis=1)
+    dny_dy = _masked_derivative(nxy[..., 1], m, axis=0)
+    np.subtract(dnx_dx, dny_dy, out=dnx_dx)  # d/dy = -d/drow
+    dnx_dx *= np.float32(-0.5 / px)
+    if not full:
+        dnx_dx[~m] = 0
+    return dnx_dx
 
 
 def curvature_view(
@@ -309,8 +318,8 @@ def curvature_view(
     s = float(vmax) if vmax is not None else max(
         float(np.percentile(np.abs(_sample(hmap, m)), pct)) if m.any() else 0.0, _MIN_CURVATURE_PX / px
     )
-    # maps -H = -s * 128/127 to 0, -H = 0 to 128 and -H = s to 255
-    return _to_uint(-hmap, -s * 128.0 / 127.0, s, 255, m)
+    # maps H = s * 128/127 to 0, H = 0 to 128 and H = -s to 255
+    return _to_uint(hmap, s * 128.0 / 127.0, -s, 255, m)
 
 
 def albedo_view(albedo: np.ndarray, *, mask: np.ndarray | None = None, percentiles: tuple[float, float] = (1.0, 99.0)) -> np.ndarray:
