@@ -49,25 +49,43 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def imap_bounded(fn: Callable[[T], R], items: Iterable[T], workers: int) -> Iterator[R]:
-    """``map(fn, items)`` in order on ``workers`` threads, BLAS limited to one thread.
+class BlockPool:
+    """Threads for block loops, with BLAS limited to one thread while open.
 
-    At most ``2 * workers`` items are in flight, so lazily produced items
-    (blocks with their light vectors) never all exist at once.
+    ``with BlockPool(workers) as pool: for r in pool.imap(fn, items): ...``
+    maps ``fn`` in order with at most ``2 * workers`` items in flight, so
+    lazily produced items (blocks with their light vectors) never all exist
+    at once. One pool serves all the passes of an iterative solver.
     """
-    with threadpool_limits(limits=1, user_api="blas"):
-        if workers == 1:
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool: ThreadPoolExecutor | None = None
+        self._limit = None
+
+    def __enter__(self) -> "BlockPool":
+        self._limit = threadpool_limits(limits=1, user_api="blas")
+        if self.workers > 1:
+            self._pool = ThreadPoolExecutor(self.workers)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._limit.restore_original_limits()
+
+    def imap(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[R]:
+        if self._pool is None:
             for it in items:
                 yield fn(it)
             return
-        with ThreadPoolExecutor(workers) as pool:
-            pending: deque = deque()
-            for it in items:
-                pending.append(pool.submit(fn, it))
-                if len(pending) >= 2 * workers:
-                    yield pending.popleft().result()
-            while pending:
+        pending: deque = deque()
+        for it in items:
+            pending.append(self._pool.submit(fn, it))
+            if len(pending) >= 2 * self.workers:
                 yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
 
 @dataclass
@@ -108,7 +126,7 @@ def solve_blocks(
 ) -> tuple[NormalResult, dict]:
     """Run ``kernel`` on every pixel block and assemble the result.
 
-    Blocks run on ``workers`` threads (:func:`imap_bounded`). The blocks are
+    Blocks run on ``workers`` threads (:class:`BlockPool`). The blocks are
     those of :func:`~algorithms.normals._common.iter_blocks`, or one per
     array of flat pixel indices in ``spans`` (e.g. image tiles).
 
@@ -139,8 +157,9 @@ def solve_blocks(
 
     blocks = iter_blocks(stack, chunk_pixels, masked=gather) if spans is None else (
         _index_block(stack, idx) for idx in spans)
-    for blk, res in imap_bounded(lambda b: (b, kernel(b)), blocks, workers):
-        collect(blk, res)
+    with BlockPool(workers) as pool:
+        for blk, res in pool.imap(lambda b: (b, kernel(b)), blocks):
+            collect(blk, res)
     summary = {
         "iterations": it_max,
         "mean_iterations": it_sum / n_pix if n_pix else 0.0,

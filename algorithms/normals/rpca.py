@@ -54,7 +54,7 @@ from algorithms.normals._robust_common import (
     PixelLights,
     check_common,
     finish_g,
-    imap_bounded,
+    BlockPool,
     inlier_summary,
     normalise,
     solve_blocks,
@@ -99,10 +99,15 @@ def ialm(
         ``iterations``, ``converged``, ``rank`` (of the last ``A``),
         ``lambda``, ``stop_criterion``.
     """
+    with BlockPool(workers) as pool:
+        return _ialm(d, emit, pool, lam=lam, tol=tol, max_iter=max_iter, rho=rho, chunk=chunk)
+
+
+def _ialm(d, emit, pool: BlockPool, *, lam, tol, max_iter, rho, chunk) -> dict:
     k, n = d.shape
     lam = 1.0 / np.sqrt(max(k, n)) if lam is None else float(lam)
     spans = [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
-    g0 = sum(imap_bounded(lambda sl: _gram(d[:, sl]), spans, workers))
+    g0 = sum(pool.imap(lambda sl: _gram(d[:, sl]), spans))
     norm_two = float(np.sqrt(max(np.linalg.eigvalsh(g0)[-1], 0.0)))
     d_norm = float(np.sqrt(np.trace(g0)))
     if norm_two == 0:
@@ -125,7 +130,7 @@ def ialm(
         np.copyto(xs, t)  # X_1 = d - E_1 + W_1 = clip(d + W_1)
         return _gram(xs)
 
-    gram = sum(imap_bounded(first, spans, workers))
+    gram = sum(pool.imap(first, spans))
     it = 0
     crit = np.inf
     rank = 0
@@ -157,7 +162,7 @@ def ialm(
 
         gram = np.zeros((k, k))
         zz = 0.0
-        for gp, zp in imap_bounded(step, spans, workers):
+        for gp, zp in pool.imap(step, spans):
             gram += gp
             zz += zp
         mu = mu_next
@@ -260,9 +265,10 @@ def _rpca_distant(stack: ImageStack, opts: dict, inlier_threshold: float) -> tup
         return sl, conf, resid
 
     spans = [slice(s, min(s + opts["chunk"], d.shape[1])) for s in range(0, d.shape[1], opts["chunk"])]
-    for sl, conf, resid in imap_bounded(finish, spans, opts["workers"]):
-        pix = cols[sl] if index is None else index[sl]
-        out.put(pix, gt[:, sl].T, conf, resid)
+    with BlockPool(opts["workers"]) as pool:
+        for sl, conf, resid in pool.imap(finish, spans):
+            pix = cols[sl] if index is None else index[sl]
+            out.put(pix, gt[:, sl].T, conf, resid)
     return out.finish({}, stack.mask), {
         "iterations": info["iterations"], "mean_iterations": float(info["iterations"]),
         "converged_fraction": 1.0 if info["converged"] else 0.0,

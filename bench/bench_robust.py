@@ -1,0 +1,61 @@
+"""Robust normal solvers: time and peak memory (``python -m bench robust``).
+
+Two cases from the issue: a 24 x 1500 x 1500 float32 stack (a rendered
+carton tile, repeated to size, so the outlier structure is realistic) and a
+256 x 256 object under 50 lights with about 20k foreground pixels (a rendered
+carton under ``distant50`` with a disc mask). ``peak_x_stack`` is the peak
+traced allocation over the stack's size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from algorithms.normals import solve
+from algorithms.render import carton
+from algorithms.stack import ImageStack
+from bench._util import measure
+
+METHODS = ("l2", "robust", "rpca", "l1", "sbl")
+
+
+def _big_stack(side: int) -> ImageStack:
+    tile = carton(250, rig="distant24", specular=True, cast_shadows=True).stack
+    reps = -(-side // 250)
+    frames = np.tile(tile.frames, (1, reps, reps))[:, :side, :side]
+    return ImageStack(np.ascontiguousarray(frames), tile.lights)
+
+
+def _object_stack() -> ImageStack:
+    st = carton(256, rig="distant50", specular=True, cast_shadows=True).stack
+    yy, xx = np.mgrid[0:256, 0:256]
+    mask = (yy - 127.5) ** 2 + (xx - 127.5) ** 2 < 80**2  # ~20k pixels
+    return ImageStack(st.frames, st.lights, mask)
+
+
+def run(quick: bool) -> list[dict]:
+    rows = []
+    cases = [("256x256x50 (20k px)", _object_stack(), 3 if quick else 5)]
+    side = 500 if quick else 1500
+    cases.append((f"24x{side}x{side}", _big_stack(side), 1 if quick else 3))
+    for name, st, rep in cases:
+        for m in METHODS:
+            holder = {}
+
+            def call(m=m):
+                holder["res"] = solve(st, m)
+
+            r = measure(call, repeat=rep)
+            stats = holder["res"].stats
+            rows.append({
+                "case": name,
+                "method": m,
+                "median_s": r["median_s"],
+                "min_s": r["min_s"],
+                "peak_MB": r["peak_bytes"] / 2**20,
+                "peak_x_stack": r["peak_bytes"] / st.nbytes(),
+                "iterations": stats.get("iterations"),
+                "mean_iter": round(float(stats.get("mean_iterations", stats.get("iterations", 1))), 1),
+                "converged": round(float(stats.get("converged_fraction", 1.0)), 3),
+            })
+    return rows
