@@ -20,6 +20,9 @@ Both models expose the same two methods used by every solver:
     ``(n, k, 3)`` float32 scaled light vectors for ``n`` pixels: direction
     from the surface point to the light times the irradiance factor. For a
     distant model every pixel gets the same ``matrix()``.
+``planar_vectors(rows, cols, shape)``
+    The same vectors as ``(3, k, n)`` (component-major), the layout the
+    solvers' per-pixel kernels use.
 
 Irradiance of a near-field LED at a point is
 ``intensity * max(0, a . (-l)) ** mu / d**2 * working_distance_mm**2`` with
@@ -116,6 +119,11 @@ class DistantLights:
         n = np.asarray(rows).size
         return np.broadcast_to(self.matrix(), (n, self.k, 3))
 
+    def planar_vectors(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """``(3, k, n)`` float32: ``matrix().T`` broadcast to every pixel (a read-only view)."""
+        n = np.asarray(rows).size
+        return np.broadcast_to(self.matrix().T[:, :, None], (3, self.k, n))
+
     def subset(self, index) -> "DistantLights":
         return DistantLights(self.directions[index], self.intensities[index])
 
@@ -203,18 +211,35 @@ class NearFieldLights:
     def matrix(self) -> np.ndarray:
         raise TypeError("near-field lights have no single light matrix; use pixel_vectors()")
 
+    def planar_vectors(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """``(3, k, n)`` float32 scaled light vectors, component-major (see module docstring).
+
+        The layout solvers want (contiguous ``(k, n)`` planes per component);
+        computed in float32 from the separable geometry of the flat part.
+        """
+        pts = pixel_coordinates_mm(rows, cols, shape, self.pixel_size_mm, self.working_distance_mm)
+        pos = self.positions_mm.astype(np.float32)
+        out = np.empty((3, self.k, pts.shape[0]), np.float32)
+        for c in range(3):  # 3 components, each a (k, n) plane
+            np.subtract(pos[:, c, None], pts[None, :, c].astype(np.float32), out=out[c])
+        d2 = np.einsum("ckn,ckn->kn", out, out)
+        inv_d = np.sqrt(d2, out=d2)
+        np.divide(1, inv_d, out=inv_d)
+        # unit * intensity * wd^2 / d^2  ==  vec * intensity * wd^2 / d^3
+        scale = inv_d * inv_d
+        scale *= inv_d
+        scale *= (self.intensities * self.working_distance_mm**2).astype(np.float32)[:, None]
+        if np.any(self.mu):
+            cos_axis = np.einsum("ckn,kc->kn", out, -self.axes.astype(np.float32))
+            cos_axis *= inv_d
+            np.maximum(cos_axis, 0, out=cos_axis)
+            scale *= cos_axis ** self.mu.astype(np.float32)[:, None]
+        out *= scale
+        return out
+
     def pixel_vectors(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """``(n, k, 3)`` float32 scaled light vectors (see module docstring)."""
-        pts = pixel_coordinates_mm(rows, cols, shape, self.pixel_size_mm, self.working_distance_mm)
-        vec = self.positions_mm[None, :, :] - pts[:, None, :]  # (n, k, 3)
-        d2 = np.einsum("nkc,nkc->nk", vec, vec)
-        d = np.sqrt(d2)
-        unit = vec / d[..., None]
-        cos_axis = np.clip(-np.einsum("nkc,kc->nk", unit, self.axes), 0.0, None)
-        scale = self.intensities[None, :] * self.working_distance_mm**2 / d2
-        if np.any(self.mu):
-            scale = scale * cos_axis ** self.mu[None, :]
-        return (unit * scale[..., None]).astype(np.float32)
+        return np.ascontiguousarray(self.planar_vectors(rows, cols, shape).transpose(2, 1, 0))
 
     def mean_directions(self, shape: tuple[int, int]) -> np.ndarray:
         """``(k, 3)`` unit directions seen from the image centre (a distant approximation)."""

@@ -8,8 +8,8 @@ Issue #2 target: <= 0.06 s for the solve (normals + albedo) and peak memory
 * ``distant-masked`` a disc mask covering ~40 % of the frame (the gather path)
 * ``shadow``         distant with ``shadow_threshold=0.05`` (per-pixel weighted normal equations)
 * ``near``           near-field ring of 24 LEDs with the near-field model (per-pixel light vectors)
-* ``analyze``        the whole ``relief analyze`` path on 24 16-bit PNGs (load + pipeline), when
-                     ``algorithms.pipeline`` can run here; its per-step timings are in ``steps``
+* ``analyze``        the whole ``relief analyze DIR --out OUT`` (in-process) on 24 16-bit PNGs:
+                     load, solve, every view, files written; ``steps`` = its report's timings (s)
 
 ``peak_x_stack`` is the traced peak allocation during the call divided by
 the stack's size (inputs allocated before the call are not counted).
@@ -69,31 +69,34 @@ def _row(name: str, stack: ImageStack, fn, repeat: int) -> dict:
 
 
 def _analyze_row(stack: ImageStack) -> dict | None:
-    """Time load + pipeline on the stack written as 16-bit PNGs; None if the pipeline cannot run here."""
-    try:
-        from algorithms.pipeline import Options, run, save_stack
-    except ImportError as exc:
-        print(f"(analyze row skipped: algorithms.pipeline not importable here: {exc})")
-        return None
-    from algorithms.stack import load_stack
+    """Time ``relief analyze`` (in-process CLI) on the stack written as 16-bit PNGs; None if it cannot run here."""
+    import json
 
+    try:
+        from typer.testing import CliRunner
+
+        from algorithms.stack import save_stack
+        from server.cli import app
+    except ImportError as exc:
+        print(f"(analyze row skipped: the CLI is not importable here: {exc})")
+        return None
     with tempfile.TemporaryDirectory() as tmp:
-        save_stack(stack, Path(tmp), bits=16)
+        data, out = Path(tmp) / "stack", Path(tmp) / "out"
+        save_stack(stack, data, bits=16)
         t0 = time.perf_counter()
-        loaded = load_stack(tmp)
-        load_s = time.perf_counter() - t0
-        result = run(loaded, Options(), timings={"load": load_s})
+        res = CliRunner().invoke(app, ["analyze", str(data), "--out", str(out)])
         total = time.perf_counter() - t0
-    timings = result.report["timings"] if hasattr(result, "report") else {}
-    steps = {k: round(v, 3) for k, v in timings.items() if isinstance(v, float)}
+        if res.exit_code != 0:
+            print(f"(analyze row skipped: relief analyze failed: {res.output.strip()[-300:]} {res.exception!r})")
+            return None
+        timings = json.loads((out / "report.json").read_text()).get("timings", {})
     return {
         "case": "analyze",
         "k": stack.k,
         "size": f"{stack.shape[1]}x{stack.shape[0]}",
         "median_s": total,
         "min_s": total,
-        "load_s": load_s,
-        "steps": ", ".join(f"{k}={v}" for k, v in steps.items()),
+        "steps": ", ".join(f"{k}={v:.3f}" for k, v in timings.items() if isinstance(v, (int, float))),
     }
 
 

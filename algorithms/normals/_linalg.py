@@ -5,8 +5,43 @@ from __future__ import annotations
 import numpy as np
 
 
+def solve_sym3_planar(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Solve ``n`` symmetric 3x3 systems ``A x = b`` in closed form, component-major.
+
+    Parameters
+    ----------
+    a : (6, n) array
+        Upper triangle of each ``A`` as rows ``(a00, a01, a02, a11, a12, a22)``.
+    b : (3, n) array
+    eps : float
+        Systems with ``|det| <= eps * trace(A)**3`` count as singular.
+
+    Returns
+    -------
+    x : (3, n) array, zero where singular
+    ok : (n,) bool
+    """
+    a00, a01, a02, a11, a12, a22 = a
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    tr = a00 + a11 + a22
+    ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok).astype(a.dtype, copy=False)
+    b0, b1, b2 = b
+    x = np.empty(b.shape, np.result_type(a, b))
+    np.multiply(c00 * b0 + c01 * b1 + c02 * b2, inv, out=x[0])
+    np.multiply(c01 * b0 + c11 * b1 + c12 * b2, inv, out=x[1])
+    np.multiply(c02 * b0 + c12 * b1 + c22 * b2, inv, out=x[2])
+    return x, ok
+
+
 def solve_sym3(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
-    """Solve ``n`` symmetric 3x3 systems ``A x = b`` in closed form.
+    """Solve ``n`` symmetric 3x3 systems ``A x = b`` in closed form (pixel-major layout).
 
     Parameters
     ----------
@@ -21,23 +56,8 @@ def solve_sym3(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple[np.nda
     x : (n, 3) array, zero where singular
     ok : (n,) bool
     """
-    a00, a01, a02, a11, a12, a22 = (a[:, i] for i in range(6))
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    tr = a00 + a11 + a22
-    ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0).astype(a.dtype, copy=False)
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    x = np.empty_like(b)
-    x[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv
-    x[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv
-    x[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv
-    return x, ok
+    x, ok = solve_sym3_planar(a.T, b.T, eps)
+    return np.ascontiguousarray(x.T), ok
 
 
 _TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -76,6 +96,37 @@ def interleave3(planar: np.ndarray, out: np.ndarray) -> np.ndarray:
     n = planar.shape[1]
     cv2.merge([planar[0].reshape(n, 1), planar[1].reshape(n, 1), planar[2].reshape(n, 1)], out.reshape(n, 1, 3))
     return out
+
+
+def planar_normal_equations(l: np.ndarray, w: np.ndarray | None, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel ``A = sum_k w l l^T`` as ``(6, n)`` rows and ``b = sum_k w i l`` as ``(3, n)``.
+
+    Parameters
+    ----------
+    l : (k, 3) shared light matrix, or (3, k, n) per-pixel light vectors (component-major)
+    w : (k, n) weights, or None for all ones
+    i : (k, n) intensities
+    """
+    wi = i if w is None else w * i
+    if l.ndim == 2:
+        o6 = outer6(l)  # (k, 6)
+        a = np.broadcast_to(o6.sum(axis=0)[:, None], (6, i.shape[1])) if w is None else o6.T @ w
+        return a, l.T @ wi
+    wl = l if w is None else l * w
+    a = np.empty((6, i.shape[1]), np.result_type(l, i))
+    for row, (c, d) in enumerate(_TRIU):
+        np.einsum("kn,kn->n", wl[c], l[d], out=a[row])
+    return a, np.einsum("ckn,kn->cn", l, wi)
+
+
+def planar_predict(l: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``(k, n)`` Lambertian prediction ``l . g`` (no clamping) for ``(3, n)`` scaled normals ``g``.
+
+    ``l`` is ``(k, 3)`` shared or ``(3, k, n)`` per pixel.
+    """
+    if l.ndim == 2:
+        return l @ g
+    return np.einsum("ckn,cn->kn", l, g)
 
 
 def predict(l: np.ndarray, g: np.ndarray) -> np.ndarray:

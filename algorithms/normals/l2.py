@@ -29,13 +29,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from algorithms.normals._common import DEFAULT_CHUNK, ResultBuilder, block_spans, default_workers, make_block, map_blocks
-from algorithms.normals._linalg import interleave3, predict, solve_sym3, weighted_normal_equations
+from algorithms.normals._common import ResultBuilder, block_spans, default_workers, map_blocks
+from algorithms.normals._linalg import interleave3, planar_normal_equations, planar_predict, solve_sym3_planar
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
 
 #: pixels per block of the distant fast path: k x 16384 float32 = 1.5 MB for k = 24 (stays in L2)
 FAST_CHUNK = 1 << 14
+#: pixels per block of the weighted / near-field path (3 x k x 8192 float32 light vectors = 2.4 MB)
+WEIGHTED_CHUNK = 1 << 13
 
 
 def observation_weights(
@@ -139,27 +141,34 @@ def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) ->
 
 def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold, min_observations: int,
                     chunk: int, workers: int, gather: bool) -> NormalResult:
-    """Per-pixel normal equations (weights and/or near-field lights)."""
+    """Per-pixel normal equations (weights and/or near-field lights), component-major blocks."""
     k = stack.k
+    h, w = stack.shape
+    flat = stack.grey().reshape(k, h * w)
+    lights = stack.lights
+    shared = lights.matrix() if lights.is_distant else None
+    weighted = shadow_threshold is not None or saturation_threshold is not None
     out = ResultBuilder(stack.shape)
-    grey = stack.grey()
 
     def run(span) -> None:
-        blk = make_block(stack, span, grey)
-        i = blk.intensities
-        w = observation_weights(i, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold)
-        a, b = weighted_normal_equations(blk.lights, w, i)
-        g, ok = solve_sym3(a, b)
-        used = w.sum(axis=0)
+        idx = np.arange(span.start, span.stop) if isinstance(span, slice) else span
+        i = flat[:, span]
+        l = shared if shared is not None else lights.planar_vectors(idx // w, idx % w, (h, w))
+        wts = observation_weights(i, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold) if weighted else None
+        a, b = planar_normal_equations(l, wts, i)
+        g, ok = solve_sym3_planar(a, b)
+        used = np.full(idx.size, np.float32(k)) if wts is None else wts.sum(axis=0)
         ok &= used >= min_observations
-        g[~ok] = 0
-        r = (i - predict(blk.lights, g)) * w
+        g *= ok
+        r = i - planar_predict(l, g)
+        if wts is not None:
+            r *= wts
         n_used = np.maximum(used, 1)
         resid = np.sqrt(np.einsum("kn,kn->n", r, r) / n_used)
-        rms_i = np.sqrt(np.einsum("kn,kn->n", i * w, i) / n_used)
+        rms_i = np.sqrt(np.einsum("kn,kn->n", i if wts is None else i * wts, i) / n_used)
         fit = 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1)
         conf = np.where(ok, used / k * fit, 0)
-        out.put(blk.index, g, conf, resid)
+        out.put(idx, g.T, conf, resid)
 
     map_blocks(run, block_spans(stack, chunk, masked=gather), workers)
     return out.finish({}, stack.mask)
@@ -190,7 +199,7 @@ def solve_l2(
         Pixels with fewer usable observations are left invalid (normal 0).
     chunk_pixels : int, optional
         Pixels per block; bounds the working memory to a few blocks per
-        thread. Default 16384 for the distant path, 32768 otherwise.
+        thread. Default 16384 for the distant path, 8192 otherwise.
     workers : int, optional
         Threads for the block loop (default: the CPUs this process may use).
 
@@ -234,7 +243,7 @@ def solve_l2(
     if weighted:
         res = _solve_weighted(
             stack, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold,
-            min_observations=min_observations, chunk=chunk_pixels or DEFAULT_CHUNK, workers=workers, gather=gather,
+            min_observations=min_observations, chunk=chunk_pixels or WEIGHTED_CHUNK, workers=workers, gather=gather,
         )
     else:
         res = _solve_distant(stack, chunk_pixels or FAST_CHUNK, workers, gather)

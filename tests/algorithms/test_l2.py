@@ -1,0 +1,231 @@
+"""L2 (Woodham) normals: accuracy on renders and real data, shadow handling, chunking, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from algorithms.calibrate import angular_errors_deg
+from algorithms.errors import StackError
+from algorithms.lights import DistantLights, NearFieldLights, ring_positions
+from algorithms.normals import solve
+from algorithms.normals.l2 import solve_l2
+from algorithms.render import lambertian_sphere, rig_lights
+from algorithms.stack import ImageStack, load_stack
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "uw-psm"
+
+
+def mean_error(res, truth: np.ndarray, mask: np.ndarray) -> float:
+    return float(angular_errors_deg(res.normals[mask], truth[mask]).mean())
+
+
+def analytic_sphere(size: int, lights, *, radius_frac: float = 0.45, albedo: float = 0.7):
+    """Independent fixture: a hemisphere's unit normals and its Lambertian frames (no clamping).
+
+    Only pixels whose normal is within 40 degrees of +z are kept, so every
+    light in the tests below sees each of them (no attached shadows).
+    """
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
+    r = radius_frac * size
+    x = (xx - (size - 1) / 2) / r
+    y = ((size - 1) / 2 - yy) / r  # y up
+    rho2 = x**2 + y**2
+    mask = rho2 < np.sin(np.radians(40)) ** 2
+    n = np.dstack([x, y, np.sqrt(np.clip(1 - rho2, 0, None))]) * mask[..., None]
+    lv = lights.pixel_vectors(yy.ravel().astype(int), xx.ravel().astype(int), (size, size)).astype(np.float64)
+    frames = albedo * np.einsum("nkc,nc->kn", lv, n.reshape(-1, 3)).reshape(lights.k, size, size)
+    return n, np.clip(frames, 0, None).astype(np.float32), mask
+
+
+def spiral_lights(k: int = 12, tilt_deg: float = 35.0) -> DistantLights:
+    a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    t = np.radians(tilt_deg) * np.linspace(0.4, 1.0, k)
+    return DistantLights(np.column_stack([np.sin(t) * np.cos(a), np.sin(t) * np.sin(a), np.cos(t)]))
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def test_lambertian_render_distant_noise_free():
+    scene = lambertian_sphere(64, shadows=False)
+    res = solve(scene.stack, "l2")
+    mask = scene.stack.mask
+    assert mean_error(res, scene.normals, mask) < 0.5
+    np.testing.assert_allclose(res.albedo[mask], scene.albedo[mask], rtol=1e-3)
+    assert res.residual[mask].max() < 1e-3
+    assert res.confidence[mask].min() > 0.99
+    # outside the mask everything is zero
+    assert not res.normals[~mask].any() and not res.albedo[~mask].any()
+
+
+def test_analytic_sphere_distant_matches_independent_fixture():
+    lights = spiral_lights()
+    n, frames, mask = analytic_sphere(80, lights)
+    res = solve(ImageStack(frames, lights, mask=mask), "l2")
+    assert mean_error(res, n, mask) < 0.01
+    np.testing.assert_allclose(np.linalg.norm(res.normals[mask], axis=-1), 1, atol=1e-5)
+    np.testing.assert_allclose(res.albedo[mask], 0.7, rtol=1e-4)
+
+
+def test_near_field_model_on_near_field_render():
+    lights = rig_lights("ring24", (64, 64), 0.5)
+    assert not lights.is_distant
+    scene = lambertian_sphere(64, lights=lights, shadows=False)
+    mask = scene.stack.mask
+    near = mean_error(solve(scene.stack, "l2"), scene.normals, mask)
+    assert near < 0.5
+    # the same frames solved with a distant approximation of the same ring are clearly worse
+    distant = ImageStack(scene.stack.frames, DistantLights(lights.mean_directions((64, 64))), mask=mask)
+    far = mean_error(solve(distant, "l2"), scene.normals, mask)
+    assert far > 2.0 and far > 10 * near
+
+
+def test_near_field_analytic_exact():
+    lights = NearFieldLights(ring_positions(24, 60.0, 0.0), working_distance_mm=100.0, pixel_size_mm=0.25, mu=1.0)
+    n, frames, mask = analytic_sphere(120, lights)
+    res = solve(ImageStack(frames, lights, mask=mask), "l2")
+    assert mean_error(res, n, mask) < 0.01
+
+
+def test_noise_residual_matches_sigma():
+    rng = np.random.default_rng(0)
+    lights = spiral_lights(24)
+    n, frames, mask = analytic_sphere(96, lights)
+    sigma = 0.01
+    noisy = frames + rng.normal(0, sigma, frames.shape).astype(np.float32)
+    res = solve(ImageStack(noisy, lights, mask=mask), "l2")
+    # RMS residual over k observations of a 3-parameter fit: sigma * sqrt((k - 3) / k)
+    expected = sigma * np.sqrt((24 - 3) / 24)
+    assert abs(np.sqrt(np.mean(res.residual[mask] ** 2)) - expected) < 0.1 * expected
+    assert mean_error(res, n, mask) < 2.0
+
+
+def test_shadow_threshold_drops_attached_shadows():
+    scene = lambertian_sphere(64, shadows=True)
+    mask = scene.stack.mask
+    obs = scene.stack.frames[:, mask]
+    shadowed = (obs <= 1e-3 * obs.max(axis=0)).any(axis=0)
+    assert (obs == 0).any(axis=0).mean() > 0.2  # the limb really is in shadow for some lights
+    plain = solve(scene.stack, "l2")
+    dropped = solve(scene.stack, "l2", shadow_threshold=1e-3)
+    assert mean_error(plain, scene.normals, mask) > 2.0
+    assert mean_error(dropped, scene.normals, mask) < 0.5
+    # confidence tells which pixels lost observations
+    conf = dropped.confidence[mask]
+    assert conf[~shadowed].min() > 0.99 and conf[shadowed].max() < 1.0
+
+
+def test_saturation_threshold_drops_clipped_observations():
+    lights = spiral_lights(12)
+    n, frames, mask = analytic_sphere(64, lights, albedo=1.1)
+    clipped = np.minimum(frames, 1.0)
+    assert (clipped[:, mask] >= 1.0).any(axis=0).mean() > 0.3
+    plain = mean_error(solve(ImageStack(clipped, lights, mask=mask), "l2"), n, mask)
+    res = solve(ImageStack(clipped, lights, mask=mask), "l2", saturation_threshold=0.999)
+    assert res.stats["valid_pixels"] == mask.sum()
+    assert mean_error(res, n, mask) < 0.05 < plain
+
+
+def test_min_observations_marks_pixels_invalid():
+    lights = spiral_lights(12)
+    n, frames, mask = analytic_sphere(48, lights)
+    frames = frames.copy()
+    frames[:9, 20, 20] = 0  # leave 3 lit observations at one pixel
+    res = solve(ImageStack(frames, lights, mask=mask), "l2", shadow_threshold=1e-3, min_observations=4)
+    assert not res.normals[20, 20].any() and res.confidence[20, 20] == 0
+    assert res.stats["valid_pixels"] == mask.sum() - 1
+
+
+def test_colour_stack_is_solved_as_grey():
+    lights = spiral_lights(12)
+    _, frames, mask = analytic_sphere(48, lights)
+    colour = np.stack([frames * 0.8, frames, frames * 1.2], axis=-1)
+    a = solve(ImageStack(colour, lights, mask=mask), "l2")
+    b = solve(ImageStack(frames, lights, mask=mask), "l2")
+    np.testing.assert_allclose(a.normals, b.normals, atol=1e-6)
+    np.testing.assert_allclose(a.albedo, b.albedo, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------- blocks and threads
+
+
+@pytest.mark.parametrize("case", ["distant-full", "distant-gather", "distant-dense-mask", "weighted", "near"])
+def test_chunked_equals_unchunked(case):
+    rng = np.random.default_rng(1)
+    size = 72
+    if case == "near":
+        lights = NearFieldLights(ring_positions(8, 40.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.3)
+    else:
+        lights = spiral_lights(10)
+    n, frames, mask = analytic_sphere(size, lights)
+    frames = frames + rng.uniform(0, 0.02, frames.shape).astype(np.float32)
+    params = {}
+    if case == "distant-full":
+        mask = None
+    elif case == "distant-dense-mask":
+        mask = np.ones((size, size), bool)
+        mask[::7, ::5] = False
+    elif case == "weighted":
+        params = {"shadow_threshold": 0.05}
+    stack = ImageStack(frames, lights, mask=mask)
+    whole = solve(stack, "l2", chunk_pixels=size * size, workers=1, **params)
+    for chunk, workers in [(97, 1), (97, 3), (1000, 2)]:
+        part = solve(stack, "l2", chunk_pixels=chunk, workers=workers, **params)
+        np.testing.assert_allclose(part.normals, whole.normals, atol=2e-6)
+        np.testing.assert_allclose(part.albedo, whole.albedo, rtol=2e-6, atol=1e-7)
+        np.testing.assert_allclose(part.residual, whole.residual, atol=2e-5)
+        np.testing.assert_allclose(part.confidence, whole.confidence, atol=2e-4)
+    if mask is not None:
+        assert not whole.normals[~mask].any() and not whole.confidence[~mask].any()
+
+
+def test_result_layout():
+    lights = spiral_lights(12)
+    _, frames, mask = analytic_sphere(40, lights)
+    res = solve(ImageStack(frames, lights), "l2")
+    for arr, shape in [(res.normals, (40, 40, 3)), (res.albedo, (40, 40)), (res.confidence, (40, 40)), (res.residual, (40, 40))]:
+        assert arr.shape == shape and arr.dtype == np.float32 and arr.flags["C_CONTIGUOUS"]
+    assert res.stats["method"] == "l2" and res.stats["timings"]["solve"] > 0
+
+
+# --------------------------------------------------------------------------- real data
+
+
+def test_uw_psm_buddha_with_reference_lights():
+    stack = load_stack(DATA / "buddha", lights=DATA / "lights_reference.txt")
+    ref = np.load(DATA / "buddha" / "normals_reference.npz")["normals"]
+    err = angular_errors_deg(solve(stack, "l2").normals[stack.mask], ref[stack.mask])
+    # dataset README: "about 4.6 degrees (median 1.8)"; issue #2 asks <= 5
+    assert err.mean() <= 5.0
+    assert np.median(err) < 2.5
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_invalid_input():
+    lights = spiral_lights(12)
+    _, frames, mask = analytic_sphere(16, lights)
+    stack = ImageStack(frames, lights, mask=mask)
+    with pytest.raises(ValueError, match="min_observations"):
+        solve_l2(stack, min_observations=2)
+    with pytest.raises(ValueError, match="chunk_pixels"):
+        solve_l2(stack, chunk_pixels=0)
+    with pytest.raises(ValueError, match="workers"):
+        solve_l2(stack, workers=0)
+    with pytest.raises(ValueError, match=">= 3 images"):
+        solve_l2(ImageStack(frames[:2], lights.subset([0, 1])))
+    with pytest.raises(ValueError, match="coplanar"):
+        flat = DistantLights(np.array([[1, 0, 1], [0, 1, 1], [1, 1, 2], [2, 1, 3]], float))
+        solve_l2(ImageStack(frames[:4], flat))
+    with pytest.raises(StackError, match="no light model"):
+        solve(ImageStack(frames), "l2")
+    with pytest.raises(ValueError, match="unknown normal method"):
+        solve(stack, "nope")
+    bad = frames.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(StackError, match="NaN"):
+        ImageStack(bad, lights)
