@@ -165,8 +165,10 @@ def depth_from_normals(
         m = m.astype(bool, copy=False)
     if not m.any():
         raise ValueError("mask is empty: no pixel to integrate")
-    if not np.isfinite(n[m]).all():
-        raise ValueError("normals contain NaN or infinite values inside the mask")
+    bad = m & ~np.isfinite(n).all(axis=2)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise ValueError(f"normals contain NaN or infinite values at {int(bad.sum())} mask pixels (first at row {r}, column {c})")
 
     rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))

@@ -9,7 +9,7 @@ from scipy import ndimage
 from algorithms import integrate
 from algorithms.integrate import depth_from_normals, surface_gradients
 from algorithms.normals import solve
-from algorithms.render import carton_surface, lambertian_sphere, sphere_surface
+from algorithms.render import carton, carton_surface, lambertian_sphere, sphere_surface
 
 
 def normals_of(z: np.ndarray, pixel: float = 1.0) -> np.ndarray:
@@ -102,6 +102,15 @@ def test_rendered_carton_embossing(method):
     inner = ndimage.binary_erosion(surf.emboss_mask, iterations=15) & mask
     flat = ~ndimage.binary_dilation(surf.emboss_mask, iterations=15) & mask & (surf.depth_mm == 0)
     assert np.median(est[inner]) - np.median(est[flat]) == pytest.approx(0.3, abs=0.015)
+
+
+def test_rendered_carton_from_near_field_l2_normals():
+    # end to end: ring24 near-field render -> L2 with the near-field model -> depth in mm
+    # (matte: the foil lobe would bias L2 itself, which is the robust solvers' business)
+    scene = carton(160, rig="ring24", foil_shape="circle", specular=False, cast_shadows=False)
+    res = solve(scene.stack, "l2")
+    est = depth_from_normals(res.normals, mask=res.albedo > 0, pixel_size_mm=scene.pixel_size_mm)
+    assert rel_rms(est, scene.depth_mm, scene.mask) < 0.01
 
 
 def test_analytic_emboss_irregular_mask_and_units():
