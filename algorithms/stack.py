@@ -29,6 +29,7 @@ from algorithms.errors import (
     CorruptImageError,
     CountMismatchError,
     EmptyStackError,
+    LightsError,
     SizeMismatchError,
     StackError,
 )
@@ -260,7 +261,14 @@ def load_stack(
     elif (folder / "lights.txt").is_file():
         model = load_lights_txt(folder / "lights.txt", k=len(files))
     elif isinstance(meta.get("lights"), dict):
-        model = light_model_from_dict(meta["lights"])
+        try:
+            model = light_model_from_dict(meta["lights"])
+        except LightsError as exc:
+            raise LightsError(f"'lights': {exc.reason}", meta_path) from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LightsError(f"'lights' is not a valid light model ({type(exc).__name__}: {exc})", meta_path) from None
+        if model.k != len(files):
+            raise CountMismatchError(f"'lights' has {model.k} lights for {len(files)} images", meta_path)
     else:
         model = None
     if model is not None and model.k != len(files):
