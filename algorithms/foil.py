@@ -1,0 +1,563 @@
+"""Embossed-foil extraction from a photometric stack, and foil-to-emboss misalignment.
+
+Two extraction methods share one result type (:class:`FoilResult`):
+
+``method="seed"``
+    The seed report's method (section 4.2.2), faithfully and with its numbers
+    as parameters: per image grey + min-max normalisation to 0-255, keep the
+    brightest 1 % (``percentile`` 99, taken over the whole stack as the
+    report's snippet does); find the light's own hotspot per image (95 %
+    threshold, Gaussian high-pass, 15 x 15 opening, inverted 90 % threshold,
+    keep what is unique to that image, opening, circular blob detection) and
+    blank the half-plane on the hotspot's side of the line through the image
+    centre perpendicular to centre -> hotspot; drop the background that is
+    bright in every image; combine; outline by Gaussian low-pass, dilation and
+    threshold, and fill the outlines.
+``method="stack"``
+    Ours, from per-pixel statistics across the whole stack. Hot-stamped foil
+    is a mirror: a pixel of foil on the emboss shoulder glints in the one or
+    two frames whose half vector matches its normal and is dark (low diffuse
+    albedo) in all others, while printed paper varies smoothly with the light.
+    1. *glints*: ``G = (max - D) / D`` with ``D`` the mean of the frames
+       without the brightest one(s) (a robust diffuse level; the median would
+       cost a partition); ``G > glint_ratio`` and ``max`` bright;
+    2. *light geometry*: a glint in frame ``j`` must sit where the normal is
+       within ``geometry_tol_deg`` of the half vector of light ``j`` (mirror
+       reflection to the camera). ``geometry="refit"`` (default) re-solves the
+       normal of each glinting pixel from its non-glinting frames, because a
+       normal map solved with every frame is pulled towards the glinting light
+       (about 40 deg on the renders); ``"normals"`` uses the given ``normals``;
+       ``"off"`` skips the check;
+    3. *foil region*: pixels whose diffuse level is that of the glinting
+       foil (``D < dark_factor x`` the glints' median ``D``), opened to cut thin
+       print rules, connected components that hold glints, closed and with
+       holes filled. The 4-light rigs give few glints per outline, but one glint
+       per connected foil piece is enough (the report's method failed there,
+       section 5.4.2).
+    Memory: a few ``(h, w)`` float32 planes besides the stack; one pass over
+    the frames.
+
+:func:`foil_misalignment` measures the shift of the foil against the
+embossing it should sit on (seed report 6.2): the outline of the foil is
+chamfer-matched against the emboss edge (from a height map, normals or an
+emboss mask), sub-pixel by a parabola through the best shift. ``dx`` is to
+the right, ``dy`` **up** (towards the top image row), both foil minus emboss.
+
+References
+----------
+.. [1] Seed report (``shared/seeds/000_bb9ecc6efa7d6420.txt``), sections 4.2.2,
+   5.4.2 and 6.2.
+.. [2] H. G. Barrow, J. M. Tenenbaum, R. C. Bolles, H. C. Wolf, "Parametric
+   correspondence and chamfer matching", IJCAI 1977.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from algorithms.stack import ImageStack
+
+__all__ = [
+    "FoilResult",
+    "Misalignment",
+    "extract_foil",
+    "foil_misalignment",
+    "foil_overlay",
+    "emboss_edges",
+    "iou",
+    "FOIL_METHODS",
+]
+
+FOIL_METHODS = ("seed", "stack")
+
+
+@dataclass
+class FoilResult:
+    """Extracted foil.
+
+    Attributes
+    ----------
+    mask : (h, w) bool
+    area_px : int
+    area_mm2 : float or None
+        ``area_px * pixel_size_mm**2`` when the stack knows its pixel size.
+    contours : list of (n, 2) int arrays
+        Outer outlines, ``(x, y)`` = (column, row) image coordinates (OpenCV order).
+    stats : dict
+        Method, parameters used, intermediate counts, timings (s).
+    """
+
+    mask: np.ndarray
+    area_px: int
+    area_mm2: float | None
+    contours: list
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class Misalignment:
+    """Shift of the foil against the embossing (foil minus emboss).
+
+    Attributes
+    ----------
+    dx_mm, dy_mm : float or None
+        x right, y **up**; None without a pixel size.
+    magnitude_mm : float or None
+    angle_deg : float
+        Direction of the shift, counter-clockwise from +x (y up), in (-180, 180].
+    confidence : float
+        Share of foil outline points within 1.5 px of an emboss edge after the
+        shift, in [0, 1] (0: nothing to measure).
+    dx_px, dy_px : float
+        The same shift in pixels (x right, y up).
+    """
+
+    dx_mm: float | None
+    dy_mm: float | None
+    magnitude_mm: float | None
+    angle_deg: float
+    confidence: float
+    dx_px: float
+    dy_px: float
+
+    def to_dict(self) -> dict:
+        r = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
+        return {
+            "dx_mm": r(self.dx_mm), "dy_mm": r(self.dy_mm), "magnitude_mm": r(self.magnitude_mm),
+            "angle_deg": round(float(self.angle_deg), 2), "confidence": round(float(self.confidence), 3),
+            "dx_px": round(float(self.dx_px), 3), "dy_px": round(float(self.dy_px), 3),
+        }
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _grey_frames(stack: ImageStack) -> np.ndarray:
+    if not isinstance(stack, ImageStack):
+        raise TypeError(f"expected an ImageStack, got {type(stack).__name__}")
+    return stack.grey()
+
+
+def _finish(mask: np.ndarray, stack: ImageStack, stats: dict, t0: float) -> FoilResult:
+    mask = np.ascontiguousarray(mask, dtype=bool)
+    if stack.mask is not None:
+        mask &= stack.mask
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    area = int(mask.sum())
+    ps = stack.pixel_size_mm
+    stats["seconds"] = time.perf_counter() - t0
+    return FoilResult(mask, area, None if ps is None else area * ps * ps, [c.reshape(-1, 2) for c in cs], stats)
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every region not reachable from the image border filled."""
+    h, w = mask.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = mask
+    flood = pad.copy()
+    cv2.floodFill(flood, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 1)
+    return (pad[1:-1, 1:-1] > 0) | (flood[1:-1, 1:-1] == 0)
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1.0 when both are empty)."""
+    a = np.asarray(a, bool)
+    b = np.asarray(b, bool)
+    if a.shape != b.shape:
+        raise ValueError(f"mask shapes differ: {a.shape} vs {b.shape}")
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+# ----------------------------------------------------------------------------- the seed report's method
+
+
+def _seed(stack: ImageStack, *, percentile: float = 99.0, light_percentile: float = 95.0,
+          highpass_ksize: int = 15, open_ksize: int = 15, blob_percentile: float = 90.0,
+          min_circularity: float = 0.01, remove_hotspots: bool = True,
+          contour_blur: int = 5, contour_dilate: int = 5, contour_threshold: int = 10,
+          fill_contours: bool = True) -> tuple[np.ndarray, dict]:
+    frames = _grey_frames(stack)
+    k, h, w = frames.shape
+    # 4.2.2.1: grey, normalise 0-255 per image, keep the brightest (percentile over the whole stack, as in the snippet)
+    lo = frames.reshape(k, -1).min(axis=1)[:, None, None]
+    hi = frames.reshape(k, -1).max(axis=1)[:, None, None]
+    norm = ((frames - lo) * (255.0 / np.maximum(hi - lo, 1e-12))).astype(np.uint8)
+    thr = np.percentile(norm, percentile)
+    bright = norm >= thr
+    bright &= norm > 0  # `image[image < p] = 0; image[image != 0] = 255`
+    # 4.2.2.2: the light's own hotspot per image
+    kernel = np.ones((open_ksize, open_ksize), np.uint8)
+    blobs = np.empty((k, h, w), np.uint8)
+    for i in range(k):  # per image, each step vectorised
+        im = np.where(norm[i] >= np.percentile(norm[i], light_percentile), 255, 0).astype(np.uint8)
+        im = im & (norm[i] > 0).astype(np.uint8) * 255
+        # Gaussian high-pass (the report's `highpass(light, 15)`: image minus its Gaussian blur, offset to mid-grey)
+        hp = np.clip(im.astype(np.int16) - cv2.GaussianBlur(im, (highpass_ksize, highpass_ksize), 0) + 127, 0, 255)
+        hp = cv2.morphologyEx(hp.astype(np.uint8), cv2.MORPH_OPEN, kernel)
+        _, blobs[i] = cv2.threshold(hp, float(np.percentile(hp, blob_percentile)), 255, cv2.THRESH_BINARY_INV)
+    # keep what is unique to each image: `tempImage[tempImage == im1] = 255` over the others
+    dark = blobs == 0
+    n_dark = dark.sum(axis=0)
+    params = cv2.SimpleBlobDetector_Params()
+    params.filterByCircularity = True
+    params.minCircularity = float(min_circularity)
+    detector = cv2.SimpleBlobDetector_create(params)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    hotspots = []
+    cleaned = bright.copy()
+    for i in range(k):
+        unique = np.where(dark[i] & (n_dark == 1), 0, 255).astype(np.uint8)
+        unique = cv2.morphologyEx(unique, cv2.MORPH_OPEN, kernel)
+        pts = [kp.pt for kp in detector.detect(unique)] if remove_hotspots else []
+        hotspots.append([(float(x), float(y)) for x, y in pts])
+        for x, y in pts:  # removeBlobs: blank the half-plane on the hotspot's side of the centre line
+            if (x - cx) ** 2 + (y - cy) ** 2 < 1.0:
+                continue
+            cleaned[i] &= (xx - cx) * (x - cx) + (yy - cy) * (y - cy) <= 0
+    # 4.2.2.3: background bright in every image, combine
+    background = bright.all(axis=0)
+    final = cleaned.any(axis=0) & ~background
+    # outline: Gaussian low-pass, dilation, threshold (and fill what the outlines enclose)
+    img = final.astype(np.uint8) * 255
+    if contour_blur > 1:
+        img = cv2.GaussianBlur(img, (contour_blur | 1, contour_blur | 1), 0)
+    if contour_dilate > 1:
+        img = cv2.dilate(img, np.ones((contour_dilate, contour_dilate), np.uint8))
+    mask = img > contour_threshold
+    if fill_contours:
+        mask = _fill_holes(mask)
+    stats = {"threshold_255": float(thr), "hotspots": hotspots, "bright_px": int(final.sum()),
+             "params": {"percentile": percentile, "light_percentile": light_percentile,
+                        "highpass_ksize": highpass_ksize, "open_ksize": open_ksize,
+                        "blob_percentile": blob_percentile, "min_circularity": min_circularity}}
+    return mask, stats
+
+
+# ----------------------------------------------------------------------------- our stack method
+
+
+def _frame_stats(frames: np.ndarray, drop: int, rows_per_chunk: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(max, argmax, mean without the drop largest)`` per pixel, one pass over the frames.
+
+    Row chunks keep the working planes in cache; all operations write in place.
+    """
+    k, h, w = frames.shape
+    mx = np.empty((h, w), np.float32)
+    arg = np.empty((h, w), np.uint8 if k < 256 else np.int32)
+    rest = np.empty((h, w), np.float32)
+    for r0 in range(0, h, rows_per_chunk):  # loop over row chunks and frames, vectorised over pixels
+        r1 = min(h, r0 + rows_per_chunk)
+        top = [np.full((r1 - r0, w), -np.inf, np.float32) for _ in range(drop)]
+        a = arg[r0:r1]
+        a[:] = 0
+        total = np.zeros((r1 - r0, w), np.float32)
+        v = np.empty_like(total)
+        t = np.empty_like(total)
+        new = np.empty(total.shape, bool)
+        for j in range(k):
+            f = frames[j, r0:r1]
+            total += f
+            np.greater(f, top[0], out=new)
+            a[new] = j
+            v[:] = f
+            for tp in top:  # insert into the sorted top list (largest first)
+                np.minimum(tp, v, out=t)
+                np.maximum(tp, v, out=tp)
+                v, t = t, v
+        mx[r0:r1] = top[0]
+        for tp in top:
+            total -= tp
+        np.multiply(total, np.float32(1.0 / (k - drop)), out=rest[r0:r1])
+    return mx, arg, rest
+
+
+def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_level: float = 0.5,
+           geometry: str = "refit", geometry_tol_deg: float = 20.0, dark_factor: float = 1.6, open_px: int = 2,
+           close_px: int = 1, min_glints: int = 3) -> tuple[np.ndarray, dict]:
+    frames = _grey_frames(stack)
+    k, h, w = frames.shape
+    if k < 3:
+        raise ValueError(f"the stack method needs >= 3 frames, got {k}")
+    drop = 2 if k >= 8 else 1
+    mx, arg, diffuse = _frame_stats(frames, drop)
+    floor = np.float32(max(float(np.percentile(diffuse, 50)), 1e-6) * 0.02)
+    score = (mx - diffuse) / np.maximum(diffuse, floor)
+    level = glint_level * float(np.percentile(diffuse, 90))  # "bright": relative to well-lit paper
+    glint = (score > glint_ratio) & (mx > level)
+    if stack.mask is not None:
+        glint &= stack.mask
+    n_raw = int(glint.sum())
+    n_geom_rejected = 0
+    if geometry not in ("refit", "normals", "off"):
+        raise ValueError(f"geometry must be 'refit', 'normals' or 'off', got {geometry!r}")
+    if geometry == "normals" and normals is None:
+        raise ValueError("geometry='normals' needs a normal map")
+    if geometry != "off" and stack.lights is not None and n_raw:
+        rows, cols = np.nonzero(glint)
+        j = arg[rows, cols].astype(np.intp)
+        lv = np.asarray(stack.lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
+        if geometry == "normals":
+            n = np.asarray(normals, dtype=np.float64)
+            if n.shape != (h, w, 3):
+                raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {n.shape}")
+            nn = n[rows, cols]
+        else:
+            # the normal of a glinting pixel from its other frames (a normal map solved with every
+            # frame is pulled towards the glinting light: ~40 deg on the renders)
+            vals = frames[:, rows, cols].T.astype(np.float64)  # (n, k)
+            d = diffuse[rows, cols][:, None].astype(np.float64)
+            wts = ((vals < (1.0 + glint_ratio) * d) & (vals > 0.05 * d)).astype(np.float64)
+            m3 = np.einsum("nk,nki,nkj->nij", wts, lv, lv) + 1e-9 * np.eye(3)
+            b3 = np.einsum("nk,nk,nki->ni", wts, vals, lv)
+            nn = np.linalg.solve(m3, b3[..., None])[..., 0]
+        nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+        l = lv[np.arange(rows.size), j]
+        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
+        half = l + np.array([0.0, 0.0, 1.0])
+        half /= np.linalg.norm(half, axis=1, keepdims=True)
+        ok = np.einsum("nc,nc->n", nn, half) >= np.cos(np.radians(geometry_tol_deg))
+        n_geom_rejected = int((~ok).sum())
+        glint[rows[~ok], cols[~ok]] = False
+    stats = {"glints_raw": n_raw, "glints_geometry_rejected": n_geom_rejected, "glints": int(glint.sum()),
+             "params": {"glint_ratio": glint_ratio, "glint_level": glint_level, "geometry": geometry,
+                        "geometry_tol_deg": geometry_tol_deg,
+                        "dark_factor": dark_factor, "open_px": open_px, "close_px": close_px,
+                        "min_glints": min_glints, "drop": drop}}
+    if glint.sum() < min_glints:
+        stats["reason"] = "no foil glints"
+        return np.zeros((h, w), bool), stats
+    foil_level = float(np.median(diffuse[glint]))
+    like_raw = (diffuse < dark_factor * foil_level) | glint
+    like = like_raw
+    if open_px > 0:
+        like = cv2.morphologyEx(like.astype(np.uint8), cv2.MORPH_OPEN, _disk(open_px)) > 0
+    like |= glint
+    n_lab, lab = cv2.connectedComponents(like.astype(np.uint8), connectivity=8)
+    counts = np.bincount(lab[glint], minlength=n_lab)
+    keep = counts >= min_glints
+    keep[0] = False
+    mask = keep[lab]
+    if close_px > 0:
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(close_px)) > 0
+    # fill the holes that are foil-like (glint gaps, noise), not the paper a ring or a letter encloses
+    holes = _fill_holes(mask) & ~mask
+    n_h, lab_h = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
+    if n_h > 1:
+        share = np.bincount(lab_h.ravel(), weights=like_raw.ravel(), minlength=n_h) / np.maximum(
+            np.bincount(lab_h.ravel(), minlength=n_h), 1)
+        fill = share >= 0.5
+        fill[0] = False
+        mask |= fill[lab_h]
+    stats.update({"foil_level": foil_level, "components": int(keep.sum())})
+    return mask, stats
+
+
+def extract_foil(stack: ImageStack, *, method: str = "stack", normals=None, **params) -> FoilResult:
+    """Extract the hot-stamped foil of a photometric stack.
+
+    Parameters
+    ----------
+    stack : ImageStack
+        Grey or colour frames, one per light (colour is averaged to grey).
+    method : {"stack", "seed"}
+        See the module docstring.
+    normals : (h, w, 3) array, optional
+        Normal map (e.g. from :func:`algorithms.normals.solve`): enables the
+        light-geometry check of the stack method (ignored by ``seed``).
+    **params
+        Method parameters (see ``_seed`` / ``_stack`` keyword arguments; the
+        values used are echoed in ``stats["params"]``).
+
+    Returns
+    -------
+    FoilResult
+
+    Raises
+    ------
+    ValueError
+        Unknown method or parameter, too few frames, bad normals shape.
+    TypeError
+        ``stack`` is not an :class:`~algorithms.stack.ImageStack`.
+    """
+    t0 = time.perf_counter()
+    if method not in FOIL_METHODS:
+        raise ValueError(f"unknown foil method {method!r}; expected one of {', '.join(FOIL_METHODS)}")
+    fn = _seed if method == "seed" else _stack
+    try:
+        mask, stats = fn(stack, **params) if method == "seed" else fn(stack, normals, **params)
+    except TypeError as exc:
+        if not isinstance(stack, ImageStack):
+            raise
+        raise ValueError(f"bad parameter for foil method {method!r}: {exc}") from None
+    stats["method"] = method
+    return _finish(mask, stack, stats, t0)
+
+
+# ----------------------------------------------------------------------------- misalignment
+
+
+def emboss_edges(relief, *, window_px: int = 21, min_height: float | None = None) -> np.ndarray:
+    """``(h, w)`` bool: the outline of the embossing, one pixel thin.
+
+    Parameters
+    ----------
+    relief : (h, w) bool, (h, w) float or (h, w, 3) float
+        An emboss mask; a height map (larger = raised, any unit); or a normal
+        map, integrated to a height map first
+        (:func:`algorithms.integrate.depth_from_normals`).
+    window_px : int
+        Local window (pixels, odd) that must span the emboss shoulder: a pixel
+        is raised when it is above the mid-height of its window, so slow
+        height drifts of integrated normals do not matter.
+    min_height : float, optional
+        Smallest local height range that counts as an edge (default: a third
+        of the largest local range).
+    """
+    r = np.asarray(relief)
+    if r.ndim == 3 and r.shape[-1] == 3:
+        from algorithms.integrate import depth_from_normals
+
+        r = np.nan_to_num(depth_from_normals(r.astype(np.float32)), nan=0.0)
+    if r.ndim != 2:
+        raise ValueError(f"relief must be (h, w) (mask or height) or (h, w, 3) normals, got shape {r.shape}")
+    if r.dtype == bool:
+        raised = r
+        strong = np.ones(r.shape, bool)
+    else:
+        z = r.astype(np.float32)
+        if not np.all(np.isfinite(z)):
+            raise ValueError("relief height map has NaN or infinite values")
+        ker = np.ones((window_px | 1, window_px | 1), np.uint8)
+        hi = cv2.dilate(z, ker)
+        lo = cv2.erode(z, ker)
+        rng = hi - lo
+        thr = float(rng.max()) / 3.0 if min_height is None else float(min_height)
+        raised = z > 0.5 * (hi + lo)
+        strong = rng >= thr
+    raised_u8 = raised.astype(np.uint8)
+    edge = raised & (cv2.erode(raised_u8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
+    return edge & strong
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shift_mm: float = 1.0,
+                      window_px: int | None = None) -> Misalignment:
+    """Shift of the foil against the embossing it should sit on (chamfer matching).
+
+    Parameters
+    ----------
+    foil_mask : (h, w) bool
+        Extracted foil (:func:`extract_foil`).
+    relief : (h, w) bool / float or (h, w, 3) float
+        Emboss mask, height map or normal map (see :func:`emboss_edges`).
+    pixel_size_mm : float or None
+        Pixel size on the part; None: only the pixel shift is reported.
+    max_shift_mm : float
+        Largest shift searched (1 mm; 20 px when the pixel size is unknown).
+    window_px : int, optional
+        Local window of :func:`emboss_edges` (default: twice the search range + 1).
+
+    Returns
+    -------
+    Misalignment
+        Foil minus emboss, x right, y up.
+    """
+    fm = np.asarray(foil_mask)
+    if fm.ndim != 2:
+        raise ValueError(f"foil_mask must be (h, w), got shape {fm.shape}")
+    if pixel_size_mm is not None and not (np.isfinite(pixel_size_mm) and pixel_size_mm > 0):
+        raise ValueError(f"pixel_size_mm must be > 0 or None, got {pixel_size_mm}")
+    if np.asarray(relief).shape[:2] != fm.shape:
+        raise ValueError(f"relief is {np.asarray(relief).shape[:2]}, foil mask is {fm.shape}")
+    fm = fm.astype(bool)
+    ps = pixel_size_mm
+    smax = max(2, int(np.ceil(max_shift_mm / ps))) if ps else 20
+    edges = emboss_edges(relief, window_px=window_px or (2 * smax + 1))
+    fe = fm & (cv2.erode(fm.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
+    rows, cols = np.nonzero(fe)
+    none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0)
+    if rows.size < 5 or not edges.any():
+        return none
+    dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+    dt = np.minimum(dt, np.float32(2 * smax))  # truncated chamfer: robust to missing foil or emboss parts
+    # integer search over shifts s = (sr, sc): foil point p - s should lie on an emboss edge
+    if rows.size > 4000:  # subsample the outline evenly (cost only)
+        step = rows.size // 4000 + 1
+        rows, cols = rows[::step], cols[::step]
+    shifts = np.arange(-smax, smax + 1)
+    cost = np.empty((shifts.size, shifts.size), np.float32)
+    for a, sr in enumerate(shifts):  # loop over row shifts, vectorised over points and column shifts
+        rr = np.clip(rows - sr, 0, dt.shape[0] - 1)[:, None]
+        cc = np.clip(cols[:, None] - shifts[None, :], 0, dt.shape[1] - 1)
+        cost[a] = dt[rr, cc].mean(axis=0)
+    a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    # sub-pixel: parabola through the minimum and its neighbours, on bilinear chamfer costs
+    def _cost(sr: float, sc: float) -> float:
+        return float(_bilinear(dt, (cols - sc)[None, :], (rows - sr)[None, :]).mean())
+
+    def _vertex(cm: float, c0: float, cp: float) -> float:
+        den = cm - 2 * c0 + cp
+        return 0.0 if den <= 1e-9 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
+
+    sr, sc = float(shifts[a]), float(shifts[b])
+    for _ in range(2):
+        c0 = _cost(sr, sc)
+        sr += _vertex(_cost(sr - 1, sc), c0, _cost(sr + 1, sc))
+        c0 = _cost(sr, sc)
+        sc += _vertex(_cost(sr, sc - 1), c0, _cost(sr, sc + 1))
+    resid = _bilinear(dt, (cols - sc)[None, :], (rows - sr)[None, :]).ravel()
+    conf = float((resid <= 1.5).mean())
+    dx_px, dy_px = sc, -sr  # y up
+    ang = float(np.degrees(np.arctan2(dy_px, dx_px))) if (dx_px or dy_px) else 0.0
+    if ps is None:
+        return Misalignment(None, None, None, ang, conf, dx_px, dy_px)
+    return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px)
+
+
+# ----------------------------------------------------------------------------- overlay
+
+
+def foil_overlay(normal_rgb, foil_mask, *, colour: tuple[int, int, int] = (255, 200, 0), alpha: float = 0.35,
+                 thickness: int = 2) -> np.ndarray:
+    """Foil outline and translucent fill drawn over a normal-map image.
+
+    Parameters
+    ----------
+    normal_rgb : (h, w, 3) uint8
+        RGB image (e.g. :func:`algorithms.views.normal_rgb`).
+    foil_mask : (h, w) bool
+    colour : RGB of the outline and fill; alpha : fill opacity in [0, 1];
+    thickness : outline width, pixels.
+
+    Returns
+    -------
+    (h, w, 3) uint8 RGB
+    """
+    img = np.asarray(normal_rgb)
+    m = np.asarray(foil_mask)
+    if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"normal_rgb must be (h, w, 3) uint8, got {img.shape} {img.dtype}")
+    if m.shape != img.shape[:2]:
+        raise ValueError(f"foil mask is {m.shape}, image is {img.shape[:2]}")
+    if not 0 <= alpha <= 1:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    m = m.astype(bool)
+    out = img.copy()
+    c = np.asarray(colour, np.float32)
+    out[m] = np.round(out[m] * (1 - alpha) + c * alpha).astype(np.uint8)
+    cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(out, cs, -1, tuple(int(v) for v in colour), thickness)
+    return out
