@@ -90,13 +90,16 @@ def _analyze_row(stack: ImageStack) -> dict | None:
             print(f"(analyze row skipped: relief analyze failed: {res.output.strip()[-300:]} {res.exception!r})")
             return None
         timings = json.loads((out / "report.json").read_text()).get("timings", {})
+    steps = {k: v for k, v in timings.items() if isinstance(v, (int, float))}
+    # what the report does not time: CLI start-up and writing the artifacts to OUT
+    steps["cli+write"] = total - steps.get("load", 0.0) - steps.get("pipeline", 0.0)
     return {
         "case": "analyze",
         "k": stack.k,
         "size": f"{stack.shape[1]}x{stack.shape[0]}",
         "median_s": total,
         "min_s": total,
-        "steps": ", ".join(f"{k}={v:.3f}" for k, v in timings.items() if isinstance(v, (int, float))),
+        "steps": ", ".join(f"{k}={v:.3f}" for k, v in steps.items()),
     }
 
 
