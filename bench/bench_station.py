@@ -43,7 +43,8 @@ def _mean(jobs, key):
 
 
 def _throughput(tmp: Path, size: int, n: int, pipelined: bool, workers: int, foil: bool = True) -> dict:
-    prof = small_profile(tmp, f"bench-{size}-{int(pipelined)}", size=size, queue_size=max(16, n), workers=workers)
+    prof = small_profile(tmp, f"bench-{size}-{int(pipelined)}", size=size, queue_size=max(16, n), workers=workers,
+                         foil=foil)
     port = free_port()
     proc = start(prof, tmp / f"data-{size}-{int(pipelined)}", port, TOKEN, *([] if pipelined else ["--no-pipeline"]))
     try:
@@ -62,7 +63,7 @@ def _throughput(tmp: Path, size: int, n: int, pipelined: bool, workers: int, foi
 
 
 def _latency(tmp: Path, size: int, repeat: int, workers: int, foil: bool = True) -> dict:
-    prof = small_profile(tmp, f"bench-lat-{size}", size=size, workers=workers)
+    prof = small_profile(tmp, f"bench-lat-{size}", size=size, workers=workers, foil=foil)
     port = free_port()
     proc = start(prof, tmp / f"data-lat-{size}", port, TOKEN)
     lat, jobs = [], []

@@ -70,8 +70,8 @@ class LiveServer:
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    """A daemon on a 96 x 96 simulated ring24 station with one worker."""
+    """A daemon on a 128 x 128 simulated ring24 station (the foil resolves from 128 px) with one worker."""
     tmp = tmp_path_factory.mktemp("relief")
-    with LiveServer(tmp / "data", profile=str(small_profile(tmp)), workers=1,
+    with LiveServer(tmp / "data", profile=str(small_profile(tmp, size=128)), workers=1,
                     max_upload_bytes=3 * 2**20, max_upload_files=40) as srv:
         yield srv

@@ -18,7 +18,7 @@ TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", 
 
 @pytest.fixture(scope="module")
 def carton(live):
-    r = live.client.post("/v1/inspections", json={"part_id": "carton-1"})
+    r = live.client.post("/v1/inspections", json={"part_id": "carton-1", "foil": True})
     assert r.status_code == 202, r.text
     body = r.json()
     assert r.headers["location"] == body["links"]["self"]

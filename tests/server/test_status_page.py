@@ -37,7 +37,7 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser):
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=thumb.element_handle())
         assert page.locator("#live.on").count() == 1 or page.wait_for_selector("#live.on", timeout=10_000)
 
-        second = live.client.post("/v1/inspections", json={"part_id": "page-2"}).json()["id"]
+        second = live.client.post("/v1/inspections", json={"part_id": "page-2", "foil": True}).json()["id"]
         # no reload: the row appears and turns "done" through /v1/events
         page.wait_for_selector(f'tr[data-id="{second}"] td.state:text-is("done")', timeout=120_000)
         page.wait_for_function(
