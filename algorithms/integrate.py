@@ -26,7 +26,8 @@ natural Neumann boundary conditions on the mask outline:
   (slits, many islands) it continues from where it is with an algebraic
   multigrid preconditioner (Ruge-Stueben, pyamg), whose iteration count does
   not depend on the mask's shape.
-- ``method="auto"``: ``dct`` when every pixel is valid, else ``sparse``.
+- ``method="auto"``: ``dct`` when every pixel is valid, else ``sparse``
+  (which hands a rectangular mask to the exact DCT solve: same equations).
 
 Offset: the integration constant is not observable. The result has zero mean
 over the mask; with ``sparse``, each 4-connected piece of the mask separately
@@ -330,7 +331,9 @@ def _solve_masked(gcol: np.ndarray, grow: np.ndarray, mask: np.ndarray, *, tol: 
 
             ml = pyamg.ruge_stuben_solver(A, max_coarse=500)
             x, steps, ok = _pcg(A, b, ml.aspreconditioner(cycle="V"), x, tol=tol, maxiter=_AMG_MAXITER)
-            log.debug("masked depth: %d multigrid-preconditioned CG steps (%s)", steps, "converged" if ok else "not converged")
+            (log.debug if ok else log.warning)(
+                "masked depth: %d multigrid-preconditioned CG steps (%s)", steps, "converged" if ok else f"not converged to tol {tol}"
+            )
         z[linked] = x
     labels, count = scipy.ndimage.label(mask)
     lab = labels[mask]
