@@ -92,7 +92,7 @@ class Station:
         self.poll_s = poll_s
         self._rig_factory = rig_factory
         self._rig = None
-        self._fault: str | None = "starting"
+        self._fault: str | None = None
         self._capturing: str | None = None
         self._cancel = threading.Event()
         self._inflight: dict[str, Future] = {}
@@ -215,8 +215,8 @@ class Station:
     def _run(self) -> None:
         last_open = last_poll = 0.0
         while not self._stop.is_set():
-            if self._fault is not None:
-                if time.monotonic() - last_open >= self.reopen_s or self._fault == "starting":
+            if self._fault is not None or self._rig is None:
+                if self._rig is None and self._fault is None or time.monotonic() - last_open >= self.reopen_s:
                     last_open = time.monotonic()
                     self._open_rig()
                 if self._fault is not None:
