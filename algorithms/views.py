@@ -136,41 +136,53 @@ def _to_uint(v: np.ndarray, lo: float, hi: float, maxval: int, mask: np.ndarray)
     if maxval not in (255, 65535):
         np.minimum(out, maxval, out=out)
     if not mask.all():
-        out[~mask] = 0
+        np.multiply(out, mask if out.ndim == 2 else mask[..., None], out=out)
     return out
 
 
 def _masked_derivative(a: np.ndarray, m: np.ndarray, axis: int) -> np.ndarray:
-    """``da / d(index)`` along ``axis`` using only pairs inside ``m``.
+    """``da / d(index)`` along ``axis`` (0 rows, 1 columns) of a 2-D array, using only pairs inside ``m``.
 
     Central difference where both neighbours are valid, one-sided where one
-    is, 0 where none (so the mask outline never shows as an edge).
+    is, 0 where none and outside ``m`` (so the mask outline never shows as an
+    edge). Values of ``a`` outside ``m`` are never read (they may be NaN).
     """
     if m.all():  # the same differences, one numpy pass
         return np.gradient(a, axis=axis)
-    a = np.moveaxis(a, axis, 0)
-    mm = np.moveaxis(m, axis, 0)
-    pair = (mm[1:] & mm[:-1]).astype(np.float32)
-    step = (a[1:] - a[:-1]) * pair
-    total = np.zeros(a.shape, np.float32)
-    count = np.zeros(a.shape, np.float32)
-    total[1:] += step
-    total[:-1] += step
-    count[1:] += pair
-    count[:-1] += pair
-    np.divide(total, count, out=total, where=count > 0)
-    return np.moveaxis(total, 0, axis)
+    am = np.where(m, a, np.float32(0)).astype(np.float32, copy=False)
+    line = (1, 3) if axis == 1 else (3, 1)
+    d = cv2.filter2D(am, -1, np.array([-0.5, 0.0, 0.5], np.float32).reshape(line), borderType=cv2.BORDER_CONSTANT)
+    # pixels lacking a neighbour along the axis (few: the outline) get one-sided differences
+    both = cv2.erode(m.astype(np.uint8), np.ones(line, np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    r, c = np.nonzero(m & (both == 0))
+    h, w = m.shape
+    if axis == 1:
+        prev, nxt, at_start, at_end = (r, np.maximum(c - 1, 0)), (r, np.minimum(c + 1, w - 1)), c == 0, c == w - 1
+    else:
+        prev, nxt, at_start, at_end = (np.maximum(r - 1, 0), c), (np.minimum(r + 1, h - 1), c), r == 0, r == h - 1
+    has_prev = ~at_start & m[prev]
+    has_next = ~at_end & m[nxt]
+    here = am[r, c]
+    total = np.where(has_next, am[nxt] - here, 0) + np.where(has_prev, here - am[prev], 0)
+    d[r, c] = total / np.maximum(has_next.astype(np.float32) + has_prev, 1)
+    np.multiply(d, m, out=d)
+    return d
 
 
 def _fill_ring(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     """``a`` with pixels outside ``m`` set to 0, except those touching ``m``: mean of their valid 3x3 neighbours."""
-    mf = m.astype(np.float32)
-    out = np.where(m[..., None], a, np.float32(0))
+    m8 = m.astype(np.uint8)
+    out = _zero_outside(a, m8)
     num = cv2.boxFilter(out, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    den = cv2.boxFilter(mf, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    ring = ~m & (den > 0.5)
-    out[ring] = num[ring] / den[ring][:, None]
-    return out
+    den = cv2.boxFilter(m8.astype(np.float32), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    ring = ((den > 0.5) & ~m).astype(np.uint8)
+    num *= (1 / np.maximum(den, 1))[..., None]
+    return cv2.copyTo(num, ring, out)
+
+
+def _zero_outside(a: np.ndarray, m8: np.ndarray) -> np.ndarray:
+    """Copy of float32 ``a`` (h, w[, c]) with 0 where the uint8 mask ``m8`` is 0 (NaN there included)."""
+    return cv2.copyTo(np.ascontiguousarray(a), m8, np.zeros(a.shape, np.float32))
 
 
 # --------------------------------------------------------------------- views
@@ -192,6 +204,14 @@ def normal_rgb(normals: np.ndarray, *, bits: int = 8, mask: np.ndarray | None = 
     -------
     (h, w, 3) uint8 or uint16 ndarray
         A flat part facing the camera is (128, 128, 255) in 8 bits.
+
+    Examples
+    --------
+    >>> from algorithms.render import sphere_surface
+    >>> s = sphere_surface(32)
+    >>> rgb = normal_rgb(s.normals, mask=s.mask)
+    >>> rgb[16, 16].tolist(), rgb[0, 0].tolist()    # near the apex; background
+    ([132, 123, 255], [0, 0, 0])
     """
     maxval = _check_bits(bits)
     n, m = _check_normals(normals, mask)
@@ -263,6 +283,14 @@ def mean_curvature(normals: np.ndarray, *, mask: np.ndarray | None = None, pixel
     Returns
     -------
     (h, w) float32 ndarray
+
+    Examples
+    --------
+    >>> from algorithms.render import sphere_surface
+    >>> s = sphere_surface(64, radius_frac=0.4)          # radius 25.6 px
+    >>> h = mean_curvature(s.normals, mask=s.mask)
+    >>> round(float(h[32, 32] * 25.6), 2)
+    -1.0
     """
     n, m = _check_normals(normals, mask)
     return _mean_curvature(n, m, _check_pixel_size(pixel_size_mm), sigma)
@@ -273,12 +301,12 @@ def _mean_curvature(n: np.ndarray, m: np.ndarray, px: float, sigma: float) -> np
     if not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be >= 0 (pixels), got {sigma!r}")
     full = bool(m.all())
-    nxy = np.ascontiguousarray(n[..., :2]) if full else np.where(m[..., None], n[..., :2], np.float32(0))
+    nxy = np.ascontiguousarray(n[..., :2]) if full else _zero_outside(n[..., :2], m.astype(np.uint8))
     if sigma > 0:
         nxy = cv2.GaussianBlur(nxy, (0, 0), sigma)
-        if not full:  # normalised convolution: only valid pixels contribute
-            weight = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma)[..., None]
-            np.divide(nxy, weight, out=nxy, where=weight > 1e-6)
+        if not full:  # normalised convolution: only valid pixels contribute (their weight is > 0)
+            weight = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma)
+            nxy *= (1 / np.maximum(weight, np.float32(1e-6)))[..., None]
     dnx_dx = _masked_derivative(nxy[..., 0], m, axis=1)
     dny_dy = _masked_derivative(nxy[..., 1], m, axis=0)
     np.subtract(dnx_dx, dny_dy, out=dnx_dx)  # d/dy = -d/drow
