@@ -61,6 +61,9 @@ def run(quick: bool) -> list[dict]:
     add("normal_rgb 16-bit", lambda: views.normal_rgb(n, bits=16, mask=mask))
     add("sobel_view", lambda: views.sobel_view(n, mask=mask))
     add("curvature_view (sigma 1)", lambda: views.curvature_view(n, mask=mask, pixel_size_mm=ps))
+    ellipse = _masks(*surf.shape)["ellipse"]
+    add("sobel_view (ellipse mask)", lambda: views.sobel_view(n, mask=ellipse))
+    add("curvature_view (ellipse mask)", lambda: views.curvature_view(n, mask=ellipse, pixel_size_mm=ps))
     add("albedo_view", lambda: views.albedo_view(surf.albedo, mask=mask))
     add("depth_view", lambda: views.depth_view(depth, mask=mask))
     add("shaded_relief", lambda: views.shaded_relief(depth, mask=mask, pixel_size_mm=ps))
