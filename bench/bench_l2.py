@@ -12,7 +12,10 @@ Issue #2 target: <= 0.06 s for the solve (normals + albedo) and peak memory
                      load, solve, every view, files written; ``steps`` = its report's timings (s)
 
 ``peak_x_stack`` is the traced peak allocation during the call divided by
-the stack's size (inputs allocated before the call are not counted).
+the stack's size (inputs allocated before the call are not counted);
+``cpu_s`` is the process CPU time of one call (all threads): close to
+``median_s`` x workers when the cores are free, far below it when other
+processes hold them.
 
 Run: ``.venv/bin/python -m bench l2`` (``--quick``: 24 x 500 x 500).
 """
@@ -55,6 +58,16 @@ def _render(lights, normals: np.ndarray, albedo: np.ndarray) -> np.ndarray:
     return frames
 
 
+def _cpu_seconds(fn, repeat: int) -> float:
+    """Median process CPU time (s) of ``fn()``: on a shared machine, wall time minus waiting for a core."""
+    times = []
+    for _ in range(repeat):
+        c0 = time.process_time()
+        fn()
+        times.append(time.process_time() - c0)
+    return float(np.median(times))
+
+
 def _row(name: str, stack: ImageStack, fn, repeat: int) -> dict:
     m = measure(fn, repeat=repeat)
     return {
@@ -63,6 +76,7 @@ def _row(name: str, stack: ImageStack, fn, repeat: int) -> dict:
         "size": f"{stack.shape[1]}x{stack.shape[0]}",
         "median_s": m["median_s"],
         "min_s": m["min_s"],
+        "cpu_s": _cpu_seconds(fn, max(1, repeat // 2)),
         "peak_mb": m["peak_bytes"] / 2**20,
         "peak_x_stack": m["peak_bytes"] / stack.nbytes(),
     }

@@ -34,8 +34,8 @@ from algorithms.normals._linalg import interleave3, planar_normal_equations, pla
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
 
-#: pixels per block of the distant fast path: k x 16384 float32 = 1.5 MB for k = 24 (stays in L2)
-FAST_CHUNK = 1 << 14
+#: pixels per block of the distant fast path: k x 8192 float32 = 0.75 MB for k = 24 (stays in L2)
+FAST_CHUNK = 1 << 13
 #: pixels per block of the weighted / near-field path (3 x k x 8192 float32 light vectors = 2.4 MB)
 WEIGHTED_CHUNK = 1 << 13
 
@@ -60,22 +60,24 @@ def observation_weights(
     return w
 
 
-def _distant_block(i: np.ndarray, pb: np.ndarray, keep: np.ndarray | None,
-                   normals: np.ndarray, albedo: np.ndarray, conf: np.ndarray, resid: np.ndarray) -> None:
+def _distant_block(i: np.ndarray, p4: np.ndarray, m4: np.ndarray, keep: np.ndarray | None,
+                   normals: np.ndarray, albedo: np.ndarray, conf: np.ndarray, resid: np.ndarray) -> int:
     """Fill one block's outputs from its ``(k, n)`` intensities (the distant, unweighted kernel).
 
-    ``pb`` stacks the ``(3, k)`` pseudo-inverse ``P`` over ``L^T``: one
-    product gives ``g = P I`` and ``b = L^T I``, and ``||I - L g||^2 =
-    ||I||^2 - b . g`` for the least-squares ``g``. ``keep`` (n,) bool zeroes
-    pixels outside the mask (``None``: keep all). Writes unit ``normals``
-    (n, 3), ``albedo``, ``conf`` and RMS ``resid`` (n,) in place; every step
-    runs on the block while it is in cache.
+    ``p4`` is the ``(3, k)`` pseudo-inverse ``P`` padded with a zero row to
+    ``(4, k)`` and ``m4`` is ``M = L^T L`` padded to ``(4, 4)``: OpenBLAS's
+    sgemm is several times faster for 4 rows than for 3. ``g = P I`` and, for
+    the least-squares ``g``, ``||I - L g||^2 = ||I||^2 - g^T M g``. ``keep``
+    (n,) bool zeroes pixels outside the mask (``None``: keep all). Writes unit
+    ``normals`` (n, 3), ``albedo``, ``conf`` and RMS ``resid`` (n,) in place;
+    every step runs on the block while it is in cache. Returns the number of
+    pixels with a non-zero albedo.
     """
     k = i.shape[0]
-    gb = pb @ i  # (6, n) planar: every following op is on contiguous rows
-    g = gb[:3]
+    g4 = p4 @ i  # (4, n) planar: every following op is on contiguous rows
+    g = g4[:3]
     ssq = np.einsum("kn,kn->n", i, i)
-    bg = np.einsum("cn,cn->n", gb[3:], g)
+    bg = np.einsum("cn,cn->n", (m4 @ g4)[:3], g)
     np.einsum("cn,cn->n", g, g, out=albedo)
     np.sqrt(albedo, out=albedo)
     scale = np.maximum(albedo, np.float32(1e-30))  # g = 0 stays 0 below
@@ -100,6 +102,7 @@ def _distant_block(i: np.ndarray, pb: np.ndarray, keep: np.ndarray | None,
     if keep is not None:
         conf *= keep
         resid *= keep
+    return int(np.count_nonzero(albedo))
 
 
 def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) -> NormalResult:
@@ -108,7 +111,10 @@ def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) ->
     m64 = lights.T @ lights
     if np.linalg.cond(m64) > 1e8:
         raise ValueError("the light directions are (nearly) coplanar: L^T L is singular")
-    pb = np.vstack([np.linalg.solve(m64, lights.T), lights.T]).astype(np.float32)
+    p4 = np.zeros((4, stack.k), np.float32)
+    p4[:3] = np.linalg.solve(m64, lights.T)
+    m4 = np.zeros((4, 4), np.float32)
+    m4[:3, :3] = m64
     k = stack.k
     h, w = stack.shape
     flat = stack.grey().reshape(k, h * w)
@@ -116,6 +122,7 @@ def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) ->
     alloc = np.zeros if gather else np.empty  # the full-frame path writes every pixel
     normals, albedo = alloc((h * w, 3), np.float32), alloc(h * w, np.float32)
     conf, resid = alloc(h * w, np.float32), alloc(h * w, np.float32)
+    valid: list[int] = []  # pixels with an albedo, per block (list.append is atomic under the GIL)
     if gather:
         index = np.flatnonzero(mask)
         starts = range(0, index.size, chunk)
@@ -124,18 +131,18 @@ def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) ->
             idx = index[s : s + chunk]
             n = idx.size
             outs = np.empty((n, 3), np.float32), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
-            _distant_block(flat[:, idx], pb, None, *outs)
+            valid.append(_distant_block(flat[:, idx], p4, m4, None, *outs))
             normals[idx], albedo[idx], conf[idx], resid[idx] = outs
     else:
         starts = range(0, h * w, chunk)
 
         def run(s: int) -> None:
             e = min(s + chunk, h * w)
-            _distant_block(flat[:, s:e], pb, None if mask is None else mask[s:e],
-                           normals[s:e], albedo[s:e], conf[s:e], resid[s:e])
+            valid.append(_distant_block(flat[:, s:e], p4, m4, None if mask is None else mask[s:e],
+                                        normals[s:e], albedo[s:e], conf[s:e], resid[s:e]))
 
     map_blocks(run, starts, workers)
-    stats = {"valid_pixels": int(np.count_nonzero(albedo))}
+    stats = {"valid_pixels": int(sum(valid))}
     return NormalResult(normals.reshape(h, w, 3), albedo.reshape(h, w), conf.reshape(h, w), resid.reshape(h, w), stats)
 
 
@@ -199,7 +206,7 @@ def solve_l2(
         Pixels with fewer usable observations are left invalid (normal 0).
     chunk_pixels : int, optional
         Pixels per block; bounds the working memory to a few blocks per
-        thread. Default 16384 for the distant path, 8192 otherwise.
+        thread. Default 8192.
     workers : int, optional
         Threads for the block loop (default: the CPUs this process may use).
 
