@@ -34,8 +34,10 @@ from algorithms.normals._linalg import interleave3, planar_normal_equations, pla
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
 
-#: pixels per block of the distant fast path: k x 8192 float32 = 0.75 MB for k = 24 (stays in L2)
-FAST_CHUNK = 1 << 13
+#: pixels per block of the distant fast path. Long numpy calls keep the GIL released for long
+#: stretches, so two threads overlap; with small (L2-sized) blocks the many short calls hand
+#: the GIL back and forth and the threads serialise.
+FAST_CHUNK = 1 << 16
 #: pixels per block of the weighted / near-field path (3 x k x 8192 float32 light vectors = 2.4 MB)
 WEIGHTED_CHUNK = 1 << 13
 
@@ -206,7 +208,7 @@ def solve_l2(
         Pixels with fewer usable observations are left invalid (normal 0).
     chunk_pixels : int, optional
         Pixels per block; bounds the working memory to a few blocks per
-        thread. Default 8192.
+        thread. Default 65536 for the distant path, 8192 otherwise.
     workers : int, optional
         Threads for the block loop (default: the CPUs this process may use).
 
