@@ -127,7 +127,12 @@ class ResultBuilder:
         self.conf = np.zeros(h * w, np.float32)
         self.resid = np.zeros(h * w, np.float32)
 
-    def put(self, index: np.ndarray, g: np.ndarray, conf: np.ndarray, resid: np.ndarray) -> None:
+    def put(self, index: np.ndarray | slice, g: np.ndarray, conf: np.ndarray, resid: np.ndarray) -> None:
+        """Store one block's ``(n, 3)`` scaled normals, confidence and residual at flat ``index``.
+
+        A slice (contiguous block) is a plain copy; an index array scatters
+        (which holds the GIL, so threaded callers prefer slices).
+        """
         self.g[index] = g
         self.conf[index] = conf
         self.resid[index] = resid

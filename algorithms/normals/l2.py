@@ -38,8 +38,9 @@ from algorithms.stack import ImageStack
 #: stretches, so two threads overlap; with small (L2-sized) blocks the many short calls hand
 #: the GIL back and forth and the threads serialise.
 FAST_CHUNK = 1 << 16
-#: pixels per block of the weighted / near-field path (3 x k x 8192 float32 light vectors = 2.4 MB)
-WEIGHTED_CHUNK = 1 << 13
+#: pixels per block of the weighted / near-field path (3 x k x 32768 float32 light vectors = 9.4 MB
+#: for k = 24): the best of 8192 ... 65536 with two threads
+WEIGHTED_CHUNK = 1 << 15
 
 
 def observation_weights(
@@ -177,7 +178,7 @@ def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold
         rms_i = np.sqrt(np.einsum("kn,kn->n", i if wts is None else i * wts, i) / n_used)
         fit = 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1)
         conf = np.where(ok, used / k * fit, 0)
-        out.put(idx, g.T, conf, resid)
+        out.put(span, g.T, conf, resid)
 
     map_blocks(run, block_spans(stack, chunk, masked=gather), workers)
     return out.finish({}, stack.mask)
@@ -208,7 +209,7 @@ def solve_l2(
         Pixels with fewer usable observations are left invalid (normal 0).
     chunk_pixels : int, optional
         Pixels per block; bounds the working memory to a few blocks per
-        thread. Default 65536 for the distant path, 8192 otherwise.
+        thread. Default 65536 for the distant path, 32768 otherwise.
     workers : int, optional
         Threads for the block loop (default: the CPUs this process may use).
 
