@@ -9,6 +9,7 @@ See ``docs/render.md`` for the scene content and the rig geometries.
 """
 
 from algorithms.render.carton import carton, carton_surface
+from algorithms.render.flat import flat_surface
 from algorithms.render.rigs import RIG_NAMES, native_pixel_size_mm, rig_lights, spiral_directions
 from algorithms.render.scene import Scene, Surface, normals_from_depth, render_scene
 from algorithms.render.shapes import SHAPES, shape_sdf
@@ -27,6 +28,7 @@ __all__ = [
     "lambertian_sphere",
     "chrome_sphere",
     "sphere_surface",
+    "flat_surface",
     "lambertian_surface_sphere",
     "lit_by_all",
     "rig_lights",

@@ -26,21 +26,21 @@ CHROME_SHININESS = 4000.0
 
 
 def sphere_surface(
-    size: int = 128,
+    size: int | tuple[int, int] = 128,
     *,
     radius_frac: float = 0.4,
     chrome: bool = False,
     albedo: float = 0.8,
     pixel_size_mm: float = SPHERE_PIXEL_SIZE_MM,
 ) -> Surface:
-    """A sphere centred in a ``size x size`` image.
+    """A sphere centred in a ``size x size`` (or ``(h, w)``) image.
 
     Parameters
     ----------
-    size : int
-        Image side in pixels (>= 8).
+    size : int or (h, w)
+        Image side in pixels (>= 8), or the image shape.
     radius_frac : float
-        Sphere radius as a fraction of ``size``, in (0, 0.5].
+        Sphere radius as a fraction of ``min(h, w)``, in (0, 0.5].
     chrome : bool
         A mirror sphere: diffuse albedo 0.02 and a very narrow lobe (shininess
         4000, ``ks = 1``) that images each light as a small bright spot.
@@ -50,22 +50,23 @@ def sphere_surface(
     pixel_size_mm : float
         Pixel size on the part, mm (sets ``depth_mm``).
     """
-    if not isinstance(size, (int, np.integer)) or size < 8:
-        raise ValueError(f"size must be an int >= 8 pixels, got {size!r}")
+    shape = (size, size) if isinstance(size, (int, np.integer)) else tuple(size)
+    if len(shape) != 2 or not all(isinstance(n, (int, np.integer)) and n >= 8 for n in shape):
+        raise ValueError(f"size must be an int >= 8 pixels or (h, w) of such ints, got {size!r}")
+    h, w = (int(n) for n in shape)
     if not (0 < radius_frac <= 0.5):
         raise ValueError(f"radius_frac must be in (0, 0.5], got {radius_frac}")
     if not (0 < albedo <= 1):
         raise ValueError(f"albedo must be in (0, 1], got {albedo}")
     if not (np.isfinite(pixel_size_mm) and pixel_size_mm > 0):
         raise ValueError(f"pixel_size_mm must be > 0, got {pixel_size_mm}")
-    r_px = radius_frac * size
-    c = (size - 1) / 2
-    x = (np.arange(size) - c)[None, :] / r_px
-    y = (c - np.arange(size))[:, None] / r_px
+    r_px = radius_frac * min(h, w)
+    x = (np.arange(w) - (w - 1) / 2)[None, :] / r_px
+    y = ((h - 1) / 2 - np.arange(h))[:, None] / r_px
     rho2 = x * x + y * y
     mask = rho2 < 1
     z = np.sqrt(np.clip(1 - rho2, 0, None))
-    normals = np.zeros((size, size, 3), np.float32)
+    normals = np.zeros((h, w, 3), np.float32)
     normals[..., 0] = np.where(mask, x, 0)
     normals[..., 1] = np.where(mask, y, 0)
     normals[..., 2] = np.where(mask, z, 1)
