@@ -10,14 +10,21 @@ low-rank part ``A``.
 Fast and memory-bounded
 -----------------------
 * The singular value thresholding works on the small side: the ``k x k``
-  Gram matrix ``X X^T`` (accumulated in float64 over pixel chunks) gives
-  ``U`` and ``sigma`` by an eigen-decomposition, and the thresholded matrix is
+  Gram matrix ``X X^T`` (summed over pixel chunks) gives ``U`` and
+  ``sigma`` by an eigen-decomposition, and the thresholded matrix is
   ``A = U diag(max(sigma - 1/mu, 0) / sigma) U^T X`` — one ``k x k`` matrix
   applied chunk by chunk. No ``k x n`` SVD.
-* The iteration keeps only two ``k x n`` float32 arrays: the SVT input ``X``
-  and the scaled multiplier ``W = Y / mu`` (the multiplier satisfies
-  ``Y_t = mu_t (X_t - A_t)``, so ``A``, ``E`` and ``Y`` are never stored),
-  one pass over the chunks per iteration, on several threads.
+* The Gram matrix is formed in float64 arithmetic once the threshold
+  ``1/mu`` falls below 1 % of ``sigma_1``: a float32 Gram matrix resolves
+  singular values only down to ``sqrt(eps_32) sigma_1 ~ 2.4e-4 sigma_1``;
+  below that the SVT keeps noise, the rank grows (to 27 of 50) and the ALM
+  stalls near a residual of 2e-4 (measured: 70 instead of 20 iterations).
+* The iteration keeps only two ``k x n`` float32 arrays, chunk by chunk
+  contiguous: the SVT input ``X`` and the scaled multiplier ``W = Y / mu``
+  (the multiplier satisfies ``Y_t = mu_t (X_t - A_t)``, so ``A``, ``E`` and
+  ``Y`` are never stored); one fused pass over the chunks per iteration, on
+  several threads, whose ``k x k`` product also yields the normals
+  (``[M; P M] X`` with ``P`` the lights' pseudo-inverse).
 
 Near-field lights
 -----------------
@@ -42,8 +49,6 @@ References
 
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 
 from algorithms.normals._common import ResultBuilder
@@ -65,112 +70,149 @@ from algorithms.stack import ImageStack
 RPCA_CHUNK = 1 << 16
 
 
-def _gram(x: np.ndarray) -> np.ndarray:
-    return (x @ x.T).astype(np.float64)
+def _spans(n: int, chunk: int, workers: int) -> list[slice]:
+    """Equal column spans of at most ``chunk`` columns, at least one per worker (when ``n`` allows)."""
+    parts = max(-(-n // chunk), min(workers, n), 1)
+    edges = np.linspace(0, n, parts + 1).round().astype(int)
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+#: the Gram matrix is formed in float64 once the SVT threshold 1/mu is below this fraction of sigma_1
+EXACT_GRAM_BELOW = 1e-2
+
+
+def _gram(x: np.ndarray, exact: bool = True) -> np.ndarray:
+    """``x x^T`` as float64, computed in float64 arithmetic when ``exact``.
+
+    A float32 Gram matrix carries an absolute error near ``1e-7 sigma_1^2``,
+    so singular values below ``sqrt(eps_32) sigma_1 ~ 2.4e-4 sigma_1`` come
+    out as noise; the float32 product (1.5x faster) serves while the SVT
+    threshold is far above that level.
+    """
+    if exact:
+        x = x.astype(np.float64)
+    return (x @ x.T).astype(np.float64, copy=False)
 
 
 def ialm(
     d: np.ndarray,
-    emit: Callable[[slice, np.ndarray], None],
     *,
+    project: np.ndarray | None,
     lam: float | None,
     tol: float,
     max_iter: int,
     rho: float,
     chunk: int,
     workers: int,
-) -> dict:
+) -> tuple[np.ndarray, dict]:
     """Inexact ALM for ``min ||A||_* + lam ||E||_1  s.t.  d = A + E``.
 
     Parameters
     ----------
     d : (k, n) float32
-    emit : callable
-        ``emit(columns, A_chunk)`` receives the low-rank part of every column
-        chunk at every iteration; the last call per chunk is the result.
+    project : (r, k) float32, optional
+        Return ``project @ A`` instead of ``A`` (e.g. the least-squares
+        pseudo-inverse of the lights: then the result is the scaled normals).
+        It is computed by the same matrix product as ``A`` at every
+        iteration, so ``A`` is never stored.
     lam : float, optional
         Default ``1 / sqrt(max(k, n))``.
     tol : float
         Stop when ``||d - A - E||_F / ||d||_F < tol``.
+    chunk : int
+        Columns per chunk (at least one chunk per worker).
 
     Returns
     -------
-    dict
+    out : (r, n) float32
+        ``project @ A`` (``A`` when ``project`` is None) of the last iteration.
+    info : dict
         ``iterations``, ``converged``, ``rank`` (of the last ``A``),
         ``lambda``, ``stop_criterion``.
     """
     with BlockPool(workers) as pool:
-        return _ialm(d, emit, pool, lam=lam, tol=tol, max_iter=max_iter, rho=rho, chunk=chunk)
+        return _ialm(d, pool, project=project, lam=lam, tol=tol, max_iter=max_iter, rho=rho,
+                     spans=_spans(d.shape[1], chunk, workers))
 
 
-def _ialm(d, emit, pool: BlockPool, *, lam, tol, max_iter, rho, chunk) -> dict:
+def _ialm(d, pool: BlockPool, *, project, lam, tol, max_iter, rho, spans) -> tuple[np.ndarray, dict]:
     k, n = d.shape
+    r = k if project is None else project.shape[0]
+    out = np.zeros((r, n), np.float32)
     lam = 1.0 / np.sqrt(max(k, n)) if lam is None else float(lam)
-    spans = [slice(s, min(s + chunk, n)) for s in range(0, n, chunk)]
-    g0 = sum(pool.imap(lambda sl: _gram(d[:, sl]), spans))
+    def start(sl: slice) -> tuple[np.ndarray, float]:
+        ds = d[:, sl]
+        return _gram(ds, exact=False), max(float(ds.max()), -float(ds.min()))
+
+    g0 = np.zeros((k, k))
+    d_max = 0.0
+    for gp, dm in pool.imap(start, spans):
+        g0 += gp
+        d_max = max(d_max, dm)
     norm_two = float(np.sqrt(max(np.linalg.eigvalsh(g0)[-1], 0.0)))
     d_norm = float(np.sqrt(np.trace(g0)))
+    info = {"iterations": 0, "converged": True, "rank": 0, "lambda": lam, "stop_criterion": 0.0}
     if norm_two == 0:
-        for sl in spans:
-            emit(sl, np.zeros_like(d[:, sl]))
-        return {"iterations": 0, "converged": True, "rank": 0, "lambda": lam, "stop_criterion": 0.0}
-    norm_inf = float(np.abs(d).max()) / lam
+        return out, info
+    norm_inf = d_max / lam
     mu = 1.25 / norm_two
     mu_bar = mu * 1e7
-    x = np.empty_like(d)
-    w = np.empty_like(d)
+    # the ALM state per column chunk, contiguous: X (the SVT input) and W = Y / mu
+    xs = [np.empty((k, sl.stop - sl.start), np.float32) for sl in spans]
+    ws = [np.empty_like(x) for x in xs]
     c0 = np.float32(1.0 / (max(norm_two, norm_inf) * mu))  # Y_0 / mu_1 = d / (J mu_1)
 
-    def first(sl: slice) -> np.ndarray:  # A_0 = 0, E_1 = soft(d + W_1, lam / mu)
-        ds = d[:, sl]
-        wi = np.multiply(ds, c0, out=w[:, sl])
-        t = ds + wi
-        np.clip(t, -lam / mu, lam / mu, out=t)
-        xs = x[:, sl]
-        np.copyto(xs, t)  # X_1 = d - E_1 + W_1 = clip(d + W_1)
-        return _gram(xs)
+    def first(j: int) -> np.ndarray:  # A_0 = 0, E_1 = soft(d + W_1, lam / mu)
+        x, w, dj = xs[j], ws[j], d[:, spans[j]]
+        np.multiply(dj, c0, out=w)
+        np.add(dj, w, out=x)
+        np.clip(x, -lam / mu, lam / mu, out=x)  # X_1 = d - E_1 + W_1 = clip(d + W_1)
+        return _gram(x, exact=False)
 
-    gram = sum(pool.imap(first, spans))
-    it = 0
-    crit = np.inf
-    rank = 0
+    chunks = range(len(spans))
+    gram = sum(pool.imap(first, chunks))
+    it, crit = 0, np.inf
     while it < max_iter:
         it += 1
         ev, u = np.linalg.eigh(gram)
         sig = np.sqrt(np.maximum(ev, 0.0))
         keep = sig > 1.0 / mu
-        rank = int(keep.sum())
+        info["rank"] = int(keep.sum())
         f = np.where(keep, (sig - 1.0 / mu) / np.where(keep, sig, 1.0), 0.0)
-        m = ((u * f) @ u.T).astype(np.float32)
+        m = (u * f) @ u.T  # SVT: A = M X
+        mp = (m if project is None else np.vstack([m, project.astype(np.float64) @ m])).astype(np.float32)
         mu_next = min(mu * rho, mu_bar)
         scale = np.float32(mu / mu_next)
         clip = np.float32(lam / mu_next)
+        exact = 1.0 / mu_next < EXACT_GRAM_BELOW * norm_two
 
-        def step(sl: slice) -> tuple[np.ndarray, float]:
-            xs, ws, ds = x[:, sl], w[:, sl], d[:, sl]
-            a = m @ xs
-            emit(sl, a)
-            xa = xs - a
-            z = xa - ws  # d - A_t - E_t
-            zz = float(np.einsum("kn,kn->", z, z, dtype=np.float64))
-            np.multiply(xa, scale, out=ws)  # W_{t+1} = Y_t / mu_{t+1}
-            t = ds - a
-            t += ws
-            np.clip(t, -clip, clip, out=t)  # d - A + W - E_{t+1}
-            np.add(a, t, out=xs)  # X_{t+1} = d - E_{t+1} + W_{t+1}
-            return _gram(xs), zz
+        def step(j: int) -> tuple[np.ndarray, float]:
+            x, w, sl = xs[j], ws[j], spans[j]
+            am = mp @ x  # A, and project @ A below it
+            a = am[:k]
+            out[:, sl] = am[k:] if project is not None else a
+            np.subtract(x, a, out=x)  # X - A
+            np.subtract(x, w, out=w)  # Z = X - A - W = d - A_t - E_t
+            zr = w.ravel()
+            zz = float(np.dot(zr, zr))
+            np.multiply(x, scale, out=w)  # W_{t+1} = Y_t / mu_{t+1} = (X - A) mu_t / mu_{t+1}
+            np.subtract(d[:, sl], a, out=x)
+            x += w
+            np.clip(x, -clip, clip, out=x)  # d - A + W - E_{t+1}
+            x += a  # X_{t+1} = d - E_{t+1} + W_{t+1}
+            return _gram(x, exact), zz
 
         gram = np.zeros((k, k))
         zz = 0.0
-        for gp, zp in pool.imap(step, spans):
+        for gp, zp in pool.imap(step, chunks):
             gram += gp
             zz += zp
         mu = mu_next
         crit = np.sqrt(zz) / d_norm
         if crit < tol:
             break
-    return {"iterations": it, "converged": bool(crit < tol), "rank": rank, "lambda": lam,
-            "stop_criterion": float(crit)}
+    info.update(iterations=it, converged=bool(crit < tol), stop_criterion=float(crit))
+    return out, info
 
 
 @register("rpca")
@@ -249,13 +291,8 @@ def _rpca_distant(stack: ImageStack, opts: dict, inlier_threshold: float) -> tup
     index = np.flatnonzero(stack.mask.ravel()) if stack.mask is not None else None
     d = flat if index is None else flat[:, index]
     lights = PixelLights(stack.lights.matrix())
-    gt = np.zeros((3, d.shape[1]), np.float32)
     pinv = lights.solve(None, np.eye(k, dtype=np.float32))[0]  # (3, k) = (L^T L)^-1 L^T
-
-    def emit(sl: slice, a: np.ndarray) -> None:
-        gt[:, sl] = pinv @ a
-
-    info = ialm(d, emit, **opts)
+    gt, info = ialm(d, project=pinv, **opts)
     out = ResultBuilder(stack.shape)
     cols = np.arange(d.shape[1])
 
@@ -264,7 +301,7 @@ def _rpca_distant(stack: ImageStack, opts: dict, inlier_threshold: float) -> tup
         conf, resid = inlier_summary(y, lights.predict(gt[:, sl]) / s, s, valid, inlier_threshold)
         return sl, conf, resid
 
-    spans = [slice(s, min(s + opts["chunk"], d.shape[1])) for s in range(0, d.shape[1], opts["chunk"])]
+    spans = _spans(d.shape[1], opts["chunk"], opts["workers"])
     with BlockPool(opts["workers"]) as pool:
         for sl, conf, resid in pool.imap(finish, spans):
             pix = cols[sl] if index is None else index[sl]
@@ -293,12 +330,7 @@ def _rpca_near(stack: ImageStack, opts: dict, inlier_threshold: float, tile: int
         lights = PixelLights(blk.lights)
         mag = np.sqrt(np.einsum("nkc,nkc->kn", blk.lights, blk.lights))  # (k, n) fall-off
         d = blk.intensities / mag
-        a_out = np.empty_like(d)
-
-        def emit(sl: slice, a: np.ndarray) -> None:
-            a_out[:, sl] = a
-
-        info = ialm(np.ascontiguousarray(d), emit, **tile_opts)
+        a_out, info = ialm(np.ascontiguousarray(d), project=None, **tile_opts)
         ranks.append(info["rank"])
         its.append(info["iterations"])
         conv.append(info["converged"])
