@@ -119,16 +119,6 @@ def planar_normal_equations(l: np.ndarray, w: np.ndarray | None, i: np.ndarray) 
     return a, np.einsum("ckn,kn->cn", l, wi)
 
 
-def planar_predict(l: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """``(k, n)`` Lambertian prediction ``l . g`` (no clamping) for ``(3, n)`` scaled normals ``g``.
-
-    ``l`` is ``(k, 3)`` shared or ``(3, k, n)`` per pixel.
-    """
-    if l.ndim == 2:
-        return l @ g
-    return np.einsum("ckn,cn->kn", l, g)
-
-
 def predict(l: np.ndarray, g: np.ndarray) -> np.ndarray:
     """``(k, n)`` Lambertian prediction ``l . g`` (no clamping) for ``(n, 3)`` scaled normals ``g``."""
     if l.ndim == 2:

@@ -16,8 +16,10 @@ straight into the ``(h, w, 3)`` output. Blocks run on a few threads
 thread meanwhile.
 
 *Weighted or near-field.* Per pixel normal equations
-``(sum_k w l l^T) g = sum_k w i l`` solved in closed form
-(:func:`~algorithms.normals._linalg.solve_sym3`), blocks on threads too.
+``A g = b`` with ``A = sum_k w l l^T``, ``b = sum_k w i l``, on
+component-major ``(3, k, n)`` light vectors, solved in closed form
+(:func:`~algorithms.normals._linalg.solve_sym3_planar`); the weighted
+residual is ``sum_k w i^2 - b . g``. Blocks on threads too.
 
 References
 ----------
@@ -30,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from algorithms.normals._common import ResultBuilder, block_spans, default_workers, map_blocks
-from algorithms.normals._linalg import interleave3, planar_normal_equations, planar_predict, solve_sym3_planar
+from algorithms.normals._linalg import interleave3, planar_normal_equations, solve_sym3_planar
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
 
@@ -170,12 +172,11 @@ def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold
         used = np.full(idx.size, np.float32(k)) if wts is None else wts.sum(axis=0)
         ok &= used >= min_observations
         g *= ok
-        r = i - planar_predict(l, g)
-        if wts is not None:
-            r *= wts
+        # sum_k w (i - l.g)^2 = sum_k w i^2 - b.g, since A g = b (g = 0 where not solved)
+        wii = np.einsum("kn,kn->n", i if wts is None else i * wts, i)
         n_used = np.maximum(used, 1)
-        resid = np.sqrt(np.einsum("kn,kn->n", r, r) / n_used)
-        rms_i = np.sqrt(np.einsum("kn,kn->n", i if wts is None else i * wts, i) / n_used)
+        resid = np.sqrt(np.maximum(wii - np.einsum("cn,cn->n", b, g), 0) / n_used)
+        rms_i = np.sqrt(wii / n_used)
         fit = 1 - np.minimum(resid / np.maximum(rms_i, 1e-30), 1)
         conf = np.where(ok, used / k * fit, 0)
         out.put(span, g.T, conf, resid)
