@@ -20,8 +20,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.server._daemon import free_port, start, stop, wait_final
-from tests.server._profiles import small_profile
+from bench._daemon import free_port, small_profile, start, stop, wait_final
 
 TOKEN = "bench-token-0123456789"
 

@@ -288,16 +288,41 @@ class Rig:
             out.append(DeviceStatus("imager", name, ident, err is None, err))
             return out
 
-    def light_test(self, channel: int, level: int, duration_s: float) -> dict:
-        """Light controller channel ``channel`` at ``level`` (0..255) for ``duration_s`` s, then all off.
+    def light_test(self, channel: int | None = None, level: int = 255, duration_s: float = 1.0, *,
+                   light: int | None = None) -> dict:
+        """Light one LED at ``level`` (0..255) for ``duration_s`` s, then all off.
+
+        Give exactly one of ``light`` (index in capture order, ``0..k-1``:
+        what an operator calls "light 3 of 4"; mapped through
+        ``sequence.channels``) or ``channel`` (a controller channel, 0..23 ring,
+        24..27 strips, checked by the controller).
+
+        Returns
+        -------
+        dict
+            ``light`` (capture index, or None for a channel no light uses),
+            ``channel``, ``level``, ``duration_s``.
 
         Raises
         ------
         ValueError
-            Level outside 0..255 or duration outside (0, 30] s.
+            Neither or both of ``light`` / ``channel``; light index out of
+            range; channel refused by the controller; level outside 0..255 or
+            duration outside (0, 30] s.
         CaptureError
             The controller failed (step ``light test``); lights switched off.
         """
+        channels = self.sequence.channels
+        if (light is None) == (channel is None):
+            raise ValueError("give exactly one of light (index in capture order) or channel (controller channel)")
+        if light is not None:
+            if not 0 <= int(light) < len(channels):
+                raise ValueError(f"light must be 0..{len(channels) - 1} (this rig has {len(channels)} lights), "
+                                 f"got {light}")
+            light, channel = int(light), channels[int(light)]
+        else:
+            channel = int(channel)
+            light = channels.index(channel) if channel in channels else None
         if not 0 <= int(level) <= 255:
             raise ValueError(f"level must be in 0..255, got {level}")
         if not 0 < float(duration_s) <= 30:
@@ -305,8 +330,11 @@ class Rig:
         with self._lock:
             self._ensure_open()
             try:
-                self.lights.set_exclusive(int(channel), int(level) / 255.0)
+                self.lights.set_exclusive(channel, int(level) / 255.0)
                 time.sleep(float(duration_s))
+            except ValueError:
+                self._lights_off()
+                raise
             except Exception as exc:
                 self._errors["lights"] = str(exc)
                 raise CaptureError(f"light test (channel {channel})", cause=exc, kind="lights",
@@ -316,7 +344,7 @@ class Rig:
             if not off:
                 raise CaptureError(f"light test (channel {channel}): all off", kind="lights", lights_off=False,
                                    message=self._errors["lights"])
-            return {"channel": int(channel), "level": int(level), "duration_s": float(duration_s)}
+            return {"light": light, "channel": channel, "level": int(level), "duration_s": float(duration_s)}
 
     def _ensure_open(self) -> None:
         """Open (or, after a fault, reopen) the devices."""
@@ -384,7 +412,7 @@ class Rig:
         raise AssertionError("unreachable: the grab phase returns or raises")
 
     def capture(self, *, cancel: threading.Event | None = None,
-                progress: Callable[[int, int], None] | None = None) -> ImageStack:
+                progress: Callable[[int, int], None] | None = None, target: str | None = None) -> ImageStack:
         """Run the sequence; return the stack (see the module docstring).
 
         Parameters
@@ -393,12 +421,32 @@ class Rig:
             Set it to abort between steps (raises :class:`CaptureCancelled`).
         progress : callable, optional
             ``progress(done, total)`` after every step.
+        target : str, optional
+            A calibration target (``"chrome"``, ``"flat"``) for imagers that
+            can show one (``show_target``, the simulated camera), for this
+            capture only; the part is shown again afterwards. Real imagers
+            see whatever the operator placed under them. Recorded in
+            ``meta["target"]``.
 
         Raises
         ------
         CaptureError
             Any failure, naming the step; the lights are off afterwards.
         """
+        show = getattr(self.imager, "show_target", None) if target is not None else None
+        with self._lock:
+            if show is not None:
+                show(target)
+            try:
+                stack = self._capture(cancel, progress)
+            finally:
+                if show is not None:
+                    show("part")
+        if target is not None:
+            stack.meta["target"] = target
+        return stack
+
+    def _capture(self, cancel: threading.Event | None, progress: Callable[[int, int], None] | None) -> ImageStack:
         with self._lock:
             self._ensure_open()
             self._state = "capturing"

@@ -16,6 +16,7 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from server import errors
+from server.calibration import CalibrationStore
 from server.config import Settings
 from server.events import EventBroker
 from server.metrics import Metrics
@@ -55,7 +56,8 @@ class Daemon:
         self.pool = WorkerPool(settings.workers or st.workers, st.scheduler)
         self.metrics.workers.set(self.pool.size)
         self.station = Station(self.profile, self.store, self.pool, self.broker, self.metrics,
-                               rig_factory=rig_factory, pipelined=settings.pipelined, retention=self.retention)
+                               rig_factory=rig_factory, pipelined=settings.pipelined, retention=self.retention,
+                               calibrations=CalibrationStore(settings.data_dir, self.profile.name))
         self.recovered: dict[str, list[str]] = {}
 
     def start(self) -> None:

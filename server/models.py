@@ -8,12 +8,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
     "ErrorBody", "InspectionCreate", "AnalysisParams", "Links", "InspectionAccepted", "ArtifactPublic",
     "Timings", "InspectionPublic", "InspectionsPublic", "StationPublic", "LightTest", "LightTestResult",
-    "CalibrateRequest", "Ready",
+    "CalibrateRequest", "CalibratePublicDoc", "ChromeFigures", "FlatFieldFigures", "CalibrationPublic", "StationCalibrationPublic",
+    "Ready",
 ]
 
 State = Literal["queued", "capturing", "processing", "done", "failed", "cancelled"]
@@ -105,7 +106,7 @@ class InspectionsPublic(BaseModel):
 
 
 class StationPublic(BaseModel):
-    state: Literal["idle", "capturing", "processing", "fault"]
+    state: Literal["idle", "capturing", "processing", "calibrating", "fault"]
     reason: str | None = Field(None, description="why the station is faulted")
     profile: str
     devices: list[dict]
@@ -119,28 +120,114 @@ class StationPublic(BaseModel):
 
 
 class LightTest(BaseModel):
-    """``POST /v1/station/lights``: light one channel for a moment."""
+    """``POST /v1/station/lights``: light one LED for a moment, then all off.
+
+    Give exactly one of ``light`` or ``channel``.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
-    channel: int = Field(ge=0, le=255, description="light channel (LED index in capture order)")
+    light: int | None = Field(None, ge=0, le=255, description=(
+        "light index in capture order, 0..k-1 (frame NN.png of a capture: 'light 3 of 4' is 2); mapped to the "
+        "controller channel through the profile's lights.channels; out of range for the profile -> 422"))
+    channel: int | None = Field(None, ge=0, le=255, description=(
+        "controller channel instead (0..23 ring LEDs, 24..27 strips), e.g. to check wiring of a channel "
+        "the profile does not use; a channel the controller does not have -> 422"))
     level: int = Field(255, ge=0, le=255, description="drive level, 0..255")
     duration_s: float = Field(1.0, gt=0, le=30)
 
+    @model_validator(mode="after")
+    def _one_of(self):
+        if (self.light is None) == (self.channel is None):
+            raise ValueError("give exactly one of light (index in capture order) or channel (controller channel)")
+        return self
+
 
 class LightTestResult(BaseModel):
-    channel: int
+    light: int | None = Field(description="light index in capture order (None: a channel no light of the profile uses)")
+    channel: int = Field(description="controller channel that was lit")
     level: int
     duration_s: float
-    result: dict | None = None
 
 
 class CalibrateRequest(BaseModel):
-    """``POST /v1/station/calibrate``."""
+    """``POST /v1/station/calibrate``: capture a calibration target and make the result the profile's calibration.
+
+    Place the target first (simulated stations show it by themselves):
+    ``chrome`` — a chrome sphere on a dark background, filling most of the
+    field (distant-light profiles only: the measured directions replace the
+    profile's); ``flat-field`` — a flat white card filling the field (every
+    profile: each frame is divided by its light's gain map).
+    """
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["chrome-sphere", "flat-field"]
+    kind: Literal["chrome", "flat-field"]
+    threshold: float = Field(0.8, gt=0, lt=1, description="chrome: highlight = pixels >= threshold x the image's peak")
+    grid: int = Field(64, ge=4, le=512, description="flat-field: long side of the gain map grid, cells")
+
+
+#: OpenAPI description of ``POST /v1/station/calibrate``
+CalibratePublicDoc = """Capture a calibration target with the profile's own sequence, on the station thread
+(between captures: the station state is ``calibrating`` and queued inspections wait), compute the
+calibration, store it as the next version in ``<data>/calibration/<profile>/`` and put it in force.
+
+* ``chrome``: a chrome sphere; the light directions from its highlights replace the profile's nominal
+  directions. Only for distant-light profiles (scanner4); a near-field profile gets 422.
+* ``flat-field``: a flat white card; per-light gain maps relative to the light model in force
+  (run it after ``chrome``); every later frame is divided by its light's map.
+
+Every later inspection's ``report.json`` and ``metrics`` name the calibration versions applied.
+Errors: 409 another calibration is running; 422 bad body, wrong kind for the profile, or the target
+was not found in the images (the reason says which); 503 station faulted or the capture failed."""
+
+
+class ChromeFigures(BaseModel):
+    directions: list[list[float]] = Field(description="unit light directions in capture order (x right, y up, z to camera)")
+    nominal_difference_deg: list[float] = Field(description="angle of each light to the profile's nominal direction, deg")
+    mean_difference_deg: float
+    max_difference_deg: float
+    sphere_centre_px: list[float] = Field(description="(x, y) = (column, row), pixels")
+    sphere_radius_px: float
+    disc_iou: float = Field(description="overlap of the segmented sphere with the fitted disc")
+    highlights_px: list[list[float]] = Field(description="highlight (x, y) per light, pixels")
+
+
+class FlatFieldFigures(BaseModel):
+    relative_intensity: list[float] = Field(description="median gain per light (1: as the light model says)")
+    p05: list[float] = Field(description="5th percentile of each light's gain map")
+    p95: list[float] = Field(description="95th percentile of each light's gain map")
+    grid: list[int] = Field(description="gain map grid [rows, cols]")
+    scale: float = Field(description="white card response relative to the light model (gain x exposure x albedo)")
+    lights_from: str = Field(description="light model the gains are relative to ('profile' or 'chrome vN')")
+
+
+class CalibrationPublic(BaseModel):
+    """One stored calibration record."""
+
+    version: int = Field(description="per-profile sequence number over both kinds")
+    kind: Literal["chrome", "flat-field"]
+    profile: str
+    created_at: float
+    duration_s: float
+    shape: list[int] = Field(description="[h, w] of the frames it was measured on")
+    chrome: ChromeFigures | None = None
+    flat_field: FlatFieldFigures | None = None
+
+    @classmethod
+    def from_record(cls, r: dict) -> "CalibrationPublic":
+        figures = {"chrome": ChromeFigures, "flat-field": FlatFieldFigures}[r["kind"]](**r["figures"])
+        return cls(version=r["version"], kind=r["kind"], profile=r["profile"], created_at=r["created_at"],
+                   duration_s=r["duration_s"], shape=r["shape"],
+                   **{("chrome" if r["kind"] == "chrome" else "flat_field"): figures})
+
+
+class StationCalibrationPublic(BaseModel):
+    """``GET /v1/station/calibration``: the calibration in force for the station's profile."""
+
+    profile: str
+    chrome: CalibrationPublic | None = Field(None, description="newest chrome record: its lights replace the profile's")
+    flat_field: CalibrationPublic | None = Field(None, description="newest flat-field record: frames are divided by its gains")
 
 
 class Ready(BaseModel):

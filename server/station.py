@@ -14,9 +14,14 @@ captures, device polls). Other threads ask for hardware work through
 waits for its result.
 
 Station states: ``idle``, ``capturing``, ``processing`` (rig idle, pool busy),
+``calibrating`` (a calibration capture runs; inspections queue behind it),
 ``fault`` (the rig could not be opened or a device reports unhealthy; the
 thread retries opening every ``reopen_s`` seconds and new inspections are
 refused with 503 meanwhile).
+
+Every captured stack gets the calibration in force
+(:meth:`server.calibration.Calibration.apply`) before it is saved, so the
+frames on disk and the stack the workers process are calibrated.
 """
 
 from __future__ import annotations
@@ -32,19 +37,24 @@ from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Callable
 
+from server.calibration import CalibrationStore, run_calibration
 from server.events import EventBroker
 from server.metrics import Metrics
 from server.store import JobStore
 from server.verdict import evaluate
 from server.workers import BrokenProcessPool, WorkerPool
 
-__all__ = ["Station", "StationBusy"]
+__all__ = ["Station", "StationBusy", "CalibrationRunning"]
 
 log = logging.getLogger("relief.station")
 
 
 class StationBusy(Exception):
     """A hardware command could not run in time (the rig is busy or faulted)."""
+
+
+class CalibrationRunning(Exception):
+    """A calibration was asked for while another one is queued or running."""
 
 
 def _device_dict(d) -> dict:
@@ -76,11 +86,14 @@ class Station:
     poll_s : float
         Seconds between device health polls while idle (an unplugged device
         faults the station without waiting for the next capture).
+    calibrations : CalibrationStore, optional
+        Where the profile's calibration is stored; none: captures are used as
+        they come and :meth:`calibrate` is unavailable.
     """
 
     def __init__(self, profile, store: JobStore, pool: WorkerPool, broker: EventBroker, metrics: Metrics,
                  *, rig_factory: Callable, pipelined: bool = True, retention: int = 500, reopen_s: float = 5.0,
-                 poll_s: float = 10.0):
+                 poll_s: float = 10.0, calibrations: CalibrationStore | None = None):
         self.profile = profile
         self.store = store
         self.pool = pool
@@ -91,6 +104,11 @@ class Station:
         self.reopen_s = reopen_s
         self.poll_s = poll_s
         self._rig_factory = rig_factory
+        self.calibrations = calibrations
+        self.calibration = calibrations.active() if calibrations is not None else None
+        self._calibrating: str | None = None
+        self._cal_lock = threading.Lock()
+        self._cal_pending = False
         self._rig = None
         self._fault: str | None = None
         self._capturing: str | None = None
@@ -111,6 +129,8 @@ class Station:
     def state(self) -> str:
         if self._fault is not None:
             return "fault"
+        if self._calibrating is not None:
+            return "calibrating"
         if self._capturing is not None:
             return "capturing"
         return "processing" if self._inflight else "idle"
@@ -192,6 +212,69 @@ class Station:
         except FutureTimeout:
             fut.cancel()
             raise StationBusy(f"the station did not run the command within {timeout:g} s") from None
+
+    def calibrate(self, kind: str, *, timeout: float | None = None, **params) -> dict:
+        """Capture a calibration target on the station thread, store and apply the result.
+
+        Runs between captures: the part being captured finishes first, queued
+        inspections wait (state ``calibrating``) and then use the new
+        calibration.
+
+        Parameters
+        ----------
+        kind : {"chrome", "flat-field"}
+        timeout : float, optional
+            Seconds to wait (default: the sequence timeout + 120 s).
+        **params
+            ``threshold`` (chrome), ``grid`` (flat-field): see
+            :func:`server.calibration.run_calibration`.
+
+        Returns
+        -------
+        dict
+            The stored record (``version``, ``kind``, ``created_at``, ``figures`` ...).
+
+        Raises
+        ------
+        CalibrationRunning
+            Another calibration is queued or running.
+        StationBusy
+            Faulted, or not run within ``timeout``.
+        ValueError, algorithms.errors.CalibrationError, drivers.rig.CaptureError
+            From :func:`server.calibration.run_calibration`.
+        """
+        if self.calibrations is None:
+            raise StationBusy("this station keeps no calibration store")
+        with self._cal_lock:
+            if self._cal_pending:
+                raise CalibrationRunning("a calibration is already queued or running; wait for it to finish")
+            self._cal_pending = True
+        try:
+            return self.call(lambda rig: self._calibrate(rig, kind, params),
+                             timeout if timeout is not None else self.profile.sequence.timeout_s + 120)
+        finally:
+            with self._cal_lock:
+                self._cal_pending = False
+
+    def _calibrate(self, rig, kind: str, params: dict) -> dict:
+        """Station thread: capture, compute, store, make it the calibration in force."""
+        from drivers.rig import CaptureError
+
+        self._calibrating = kind
+        self._publish_state()
+        try:
+            record, arrays = run_calibration(rig, self.profile, self.calibration, kind, **params)
+            record = self.calibrations.save(record, arrays)
+            self.calibration = self.calibrations.active()
+            self.broker.publish("calibration", {"kind": kind, "version": record["version"]})
+            return record
+        except CaptureError as exc:
+            self.metrics.device_errors.labels(exc.kind or "rig").inc()
+            self._check_health(count=False)
+            raise
+        finally:
+            self._calibrating = None
+            self._publish_state()
 
     def process(self, job: dict) -> None:
         """Submit a job whose frames are on disk to the pool (state ``processing``)."""
@@ -298,6 +381,8 @@ class Station:
             stack = self._rig.capture(cancel=self._cancel)
             if self._cancel.is_set():
                 return
+            if self.calibration is not None:
+                stack = self.calibration.apply(stack)
             from algorithms.stack import save_stack
 
             shutil.rmtree(tmp, ignore_errors=True)
@@ -372,6 +457,8 @@ class Station:
         res = fut.result()
         verdict, metrics = evaluate(res["report"], self.profile.verdict)
         metrics["timings"] = res["report"].get("timings", {})
+        if "calibration" in res["report"]:
+            metrics["calibration"] = res["report"]["calibration"]
         job = self.store.transition(job_id, ("processing",), "done", finished_at=time.time(), verdict=verdict,
                                     metrics=metrics, artifacts=res["artifacts"], error=None)
         if job is not None:

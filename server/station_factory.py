@@ -29,7 +29,12 @@ def build_lights(profile: StationProfile) -> LightController:
 
 
 def build_imager(profile: StationProfile, lights: LightController, geometry: LightModel | None = None) -> Imager:
-    """The profile's imager (not opened); a simulated camera watches ``lights``."""
+    """The profile's imager (not opened); a simulated camera watches ``lights``.
+
+    A simulated camera renders under ``geometry`` if given, else under the
+    profile's true lights (:meth:`StationProfile.true_light_model`: the
+    nominal geometry with ``[simulation]`` deviations).
+    """
     cfg = profile.imager
     roi = None if cfg.roi is None else tuple(cfg.roi)
     if cfg.kind == "simulated":
@@ -40,7 +45,7 @@ def build_imager(profile: StationProfile, lights: LightController, geometry: Lig
         w, h = cfg.size
         surface = carton_surface((h, w), pixel_size_mm=profile.geometry.pixel_size_mm, foil_shape=sim.foil_shape,
                                  foil_offset_mm=tuple(sim.foil_offset_mm), seed=sim.seed)
-        return SimulatedCamera(surface, geometry or profile.geometry.light_model(), profile.channels, lights.state,
+        return SimulatedCamera(surface, geometry or profile.true_light_model(), profile.channels, lights.state,
                                exposure_ms=cfg.exposure, gain=cfg.gain, bits=cfg.bits, noise_sigma=sim.noise_sigma,
                                full_well=sim.full_well, black_level=sim.black_level, roi=roi, seed=sim.seed)
     if cfg.kind == "replay":
@@ -83,7 +88,7 @@ def build_rig(profile: StationProfile | str, *, lights: LightController | None =
         profile = load_profile(profile)
     geometry = profile.geometry.light_model()
     lights = lights if lights is not None else build_lights(profile)
-    imager = imager if imager is not None else build_imager(profile, lights, geometry)
+    imager = imager if imager is not None else build_imager(profile, lights)
     return Rig(lights, imager, geometry, sequence_config(profile), name=profile.name,
                pixel_size_mm=profile.geometry.pixel_size_mm,
                meta={"profile": profile.name, "simulated": profile.is_simulated})

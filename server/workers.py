@@ -17,6 +17,7 @@ cluster's workers must see the data folder at the same path.
 from __future__ import annotations
 
 import hashlib
+import json
 import multiprocessing
 import os
 import shutil
@@ -48,7 +49,9 @@ def process_job(job_dir: str, options: dict) -> dict:
     Returns
     -------
     dict
-        ``report`` (the pipeline report), ``artifacts`` (list of ``name``,
+        ``report`` (the pipeline report, plus ``calibration``: the station
+        calibration versions applied to the capture, when the stack's
+        ``meta.json`` names them), ``artifacts`` (list of ``name``,
         ``media_type``, ``bytes``, ``etag``) and ``process_s`` (seconds spent
         in this function).
 
@@ -65,6 +68,10 @@ def process_job(job_dir: str, options: dict) -> dict:
     stack = load_stack(job / "frames")
     t_load = time.perf_counter() - t0
     result = run(stack, Options(**options), timings={"load": t_load})
+    if "calibration" in stack.meta:  # the station's calibration of this capture (server.calibration)
+        result.report["calibration"] = stack.meta["calibration"]
+        if "report.json" in result.artifacts:
+            result.artifacts["report.json"].data = json.dumps(result.report, indent=2).encode()
     tmp, out = job / "out.tmp", job / "out"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
@@ -106,14 +113,18 @@ class WorkerPool:
         Local processes (ignored with ``scheduler``).
     scheduler : str, optional
         Dask scheduler address (``tcp://host:8786``); needs ``distributed``.
+    connect_timeout_s : float
+        How long to try reaching the scheduler.
 
     Raises
     ------
     RuntimeError
         ``scheduler`` given but ``distributed`` is not installed.
+    OSError
+        The scheduler cannot be reached within ``connect_timeout_s``.
     """
 
-    def __init__(self, workers: int, scheduler: str | None = None):
+    def __init__(self, workers: int, scheduler: str | None = None, *, connect_timeout_s: float = 10.0):
         self.size = workers
         self.scheduler = scheduler
         self._client = None
@@ -126,7 +137,7 @@ class WorkerPool:
                     f"profile names Dask scheduler {scheduler!r} but 'distributed' is not installed "
                     "(pip install 'relief[dask]')"
                 ) from exc
-            self._client = Client(scheduler)
+            self._client = Client(scheduler, timeout=connect_timeout_s)
             self.size = sum(self._client.nthreads().values()) or 1
         else:
             self._start_local()

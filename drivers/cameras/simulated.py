@@ -14,6 +14,12 @@ capture costs 24 renders the first time and only sums afterwards.
 
 Fault injection (for rig tests): :meth:`SimulatedCamera.inject` makes the
 next grabs time out or report the camera unplugged.
+
+Calibration targets: :meth:`SimulatedCamera.show_target` puts a chrome
+sphere (``"chrome"``, :func:`algorithms.render.sphere_surface`) or a flat
+white Lambertian card (``"flat"``, :func:`algorithms.render.flat_surface`)
+in front of the camera instead of the part (``"part"``), as an operator
+would for a calibration capture.
 """
 
 from __future__ import annotations
@@ -28,9 +34,12 @@ from algorithms.render import Surface
 from drivers.cameras.base import Cue, Frame, ImagerInfo, crop_roi
 from drivers.errors import DeviceDisconnected, DeviceTimeout, DriverError
 
-__all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS"]
+__all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS", "TARGETS"]
 
 REFERENCE_EXPOSURE_MS = 10.0
+
+#: what the simulated camera can be shown: the part, a chrome sphere, a flat white card
+TARGETS = ("part", "chrome", "flat")
 
 LevelSource = Callable[[], Mapping[int, float] | Sequence[float]]
 
@@ -78,6 +87,8 @@ class SimulatedCamera:
         if noise_sigma < 0 or full_well < 0 or not 0 <= black_level < 1:
             raise ValueError("noise_sigma, full_well must be >= 0 and black_level in [0, 1)")
         self.surface = surface
+        self.target = "part"
+        self._part = surface
         self.lights = lights
         self.channels = [int(c) for c in channels]
         self._levels = levels
@@ -90,6 +101,7 @@ class SimulatedCamera:
         self._roi = None if roi is None else tuple(int(v) for v in roi)
         self._rng = np.random.default_rng(seed)
         self._cache: dict[int, np.ndarray] = {}
+        self._part_cache = self._cache
         self._faults: list[str] = []
         self._open = False
         self._count = 0
@@ -101,6 +113,34 @@ class SimulatedCamera:
         if fault not in ("timeout", "unplug"):
             raise ValueError(f"unknown camera fault {fault!r}; expected 'timeout' or 'unplug'")
         self._faults.extend([fault] * int(count))
+
+    # -- calibration targets ---------------------------------------------------
+    def show_target(self, target: str) -> None:
+        """Show ``target`` (one of :data:`TARGETS`) to the camera from the next grab on.
+
+        ``"chrome"``: a mirror sphere of radius 0.4 min(h, w) centred in the
+        field; ``"flat"``: a white (albedo 1) flat Lambertian card filling
+        it; ``"part"``: the part again (its cached renders are kept).
+
+        Raises
+        ------
+        ValueError
+            Unknown target.
+        """
+        if target not in TARGETS:
+            raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+        if target == self.target:
+            return
+        if target == "part":
+            self.surface, self._cache = self._part, self._part_cache
+        else:
+            from algorithms.render import flat_surface, sphere_surface
+
+            ps, shape = self._part.pixel_size_mm, self._part.shape
+            self.surface = (sphere_surface(shape, chrome=True, pixel_size_mm=ps) if target == "chrome"
+                            else flat_surface(shape, pixel_size_mm=ps))
+            self._cache = {}
+        self.target = target
 
     # -- Imager -----------------------------------------------------------------
     def open(self) -> None:

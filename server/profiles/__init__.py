@@ -19,6 +19,7 @@ Units: millimetres for lengths, milliseconds for ``settle_ms`` and
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -287,6 +288,12 @@ class SimulationConfig(_Table):
     noise_sigma: NonNegFloat = Field(0.002, description="sensor read noise, fraction of full scale")
     full_well: NonNegFloat = Field(50000.0, description="electrons at full scale (shot noise); 0: none")
     black_level: float = Field(0.01, ge=0, lt=1, description="dark offset, fraction of full scale")
+    light_gains: list[PosFloat] | None = Field(
+        None, description="true relative intensity of each simulated light, in light order (LED non-uniformity "
+                          "that flat-field calibration measures); default: as [geometry]")
+    directions: list[Vec3] | None = Field(
+        None, description="true directions of the simulated distant lights when they differ from [geometry] "
+                          "(what chrome-sphere calibration measures)")
 
 
 class StationProfile(_Table):
@@ -316,7 +323,28 @@ class StationProfile(_Table):
             raise ValueError(f"sequence.exposure has {len(exp)} values for {k} lights")
         if self.imager.kind == "simulated" and self.simulation is None:
             object.__setattr__(self, "simulation", SimulationConfig())
+        sim = self.simulation
+        if sim is not None and sim.light_gains is not None and len(sim.light_gains) != k:
+            raise ValueError(f"simulation.light_gains has {len(sim.light_gains)} values for {k} lights")
+        if sim is not None and sim.directions is not None:
+            if self.geometry.model != "distant":
+                raise ValueError("simulation.directions needs geometry.model = 'distant'")
+            if len(sim.directions) != k:
+                raise ValueError(f"simulation.directions has {len(sim.directions)} entries for {k} lights")
         return self
+
+    def true_light_model(self) -> LightModel:
+        """The lights a simulated imager really sees: ``[geometry]`` with ``[simulation]``'s
+        ``directions`` and ``light_gains`` applied (the nominal model when neither is given)."""
+        model = self.geometry.light_model()
+        sim = self.simulation
+        if sim is None:
+            return model
+        if sim.directions is not None:
+            model = DistantLights(np.asarray(sim.directions, dtype=np.float64), model.intensities)
+        if sim.light_gains is not None:
+            model = dataclasses.replace(model, intensities=model.intensities * np.asarray(sim.light_gains))
+        return model
 
     @property
     def k(self) -> int:

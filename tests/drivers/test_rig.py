@@ -217,13 +217,38 @@ def test_light_test_and_devices():
         seen = []
         orig = lights.set_exclusive
         lights.set_exclusive = lambda c, l: (orig(c, l), seen.append(lights.state()[c]))
-        assert rig.light_test(5, 128, 0.01) == {"channel": 5, "level": 128, "duration_s": 0.01}
+        assert rig.light_test(5, 128, 0.01) == {"light": 5, "channel": 5, "level": 128, "duration_s": 0.01}
         assert seen == [pytest.approx(128 / 255)] and not any(lights.state())
+        assert rig.light_test(level=9, duration_s=0.01, light=2)["channel"] == 2
+        assert rig.light_test(20, 9, 0.01)["light"] is None  # a controller channel no light of this rig uses
         with pytest.raises(ValueError, match="level"):
             rig.light_test(5, 300, 0.1)
+        with pytest.raises(ValueError, match="exactly one"):
+            rig.light_test(5, 10, 0.1, light=5)
+        with pytest.raises(ValueError, match=r"light must be 0\.\.7"):
+            rig.light_test(level=10, duration_s=0.1, light=8)
+        with pytest.raises(ValueError, match=r"channel must be 0\.\.27"):
+            rig.light_test(28, 10, 0.01)
+        assert not any(lights.state())
         kinds = {d.kind: d for d in rig.devices()}
         assert kinds["lights"].healthy and kinds["lights"].identity["serial"] == "SIM-0001"
         assert kinds["imager"].identity["kind"] == "simulated"
+
+
+def test_capture_of_a_calibration_target_then_the_part_again():
+    rig, lights = _rig()
+    with rig:
+        part = rig.capture()
+        card = rig.capture(target="flat")
+        assert card.meta["target"] == "flat" and rig.imager.target == "part"
+        # a white card shows what the light model predicts for n = +z (noise-free SMALL profile, 12 bit)
+        ps = rig.geometry.pixel_vectors(np.array([40.0]), np.array([48.0]), (80, 96))[0, :, 2]
+        assert card.frames[:, 40, 48] == pytest.approx(ps, abs=2e-3)
+        sphere = rig.capture(target="chrome")
+        assert sphere.frames[:, 0, 0].max() < 1e-3 and sphere.frames[:, 40, 48].max() < 0.1  # dark corner, mirror
+        assert np.array_equal(rig.capture().frames, part.frames)  # the part is back, same renders
+        with pytest.raises(ValueError, match="unknown target"):
+            rig.imager.show_target("mirror")
 
 
 def test_rig_rejects_mismatched_geometry():

@@ -16,7 +16,7 @@ import uvicorn
 
 from server.app import create_app
 from server.config import load_settings
-from tests.server._profiles import small_profile
+from bench._daemon import small_profile
 
 TOKEN = "test-token-0123456789"
 HERE = Path(__file__).parent

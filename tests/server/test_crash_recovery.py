@@ -13,8 +13,7 @@ import time
 import httpx
 import pytest
 
-from tests.server._daemon import free_port, start, stop, wait_final
-from tests.server._profiles import small_profile
+from bench._daemon import free_port, small_profile, start, stop, wait_final
 
 TOKEN = "crash-test-token-42"
 

@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from tests.server.conftest import TOKEN, LiveServer
-from tests.server._profiles import small_profile
+from bench._daemon import small_profile
 
 TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
 
@@ -99,7 +99,7 @@ def test_station_resource_and_readiness(live):
 def test_light_test_runs_on_the_station(live):
     r = live.client.post("/v1/station/lights", json={"channel": 3, "level": 128, "duration_s": 0.05})
     assert r.status_code == 200, r.text
-    assert r.json()["channel"] == 3 and r.json()["level"] == 128
+    assert r.json() == {"light": 3, "channel": 3, "level": 128, "duration_s": 0.05}  # ring24: light i = channel i
     assert live.client.post("/v1/station/lights", json={"channel": 3, "level": 999}).status_code == 422
 
 
