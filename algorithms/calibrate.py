@@ -338,6 +338,23 @@ def chrome_sphere_lights(
 # --------------------------------------------------------------------------- SVD (uncalibrated)
 
 
+#: pixels per block of the SVD's Gram accumulation; pixels used for the uniform-albedo fit
+_SVD_BLOCK = 1 << 16
+_ALBEDO_FIT_PIXELS = 200_000
+
+
+def _lit_pixels(flat: np.ndarray, mask: np.ndarray | None, lo: float, hi: float) -> np.ndarray:
+    """Flat indices of the pixels whose every observation lies in ``(lo, hi)`` (and in ``mask``), blockwise."""
+    k, n = flat.shape
+    keep = np.empty(n, bool)
+    for s in range(0, n, _SVD_BLOCK):
+        sub = flat[:, s : s + _SVD_BLOCK]
+        keep[s : s + _SVD_BLOCK] = ((sub > lo) & (sub < hi)).all(axis=0)
+    if mask is not None:
+        keep &= mask
+    return np.flatnonzero(keep)
+
+
 def _unit_quadratic_form(v: np.ndarray, what: str) -> np.ndarray:
     """Symmetric positive-definite ``M`` (3x3) with ``v_i^T M v_i ~ 1`` for the rows of ``v`` (least squares)."""
     rows = np.column_stack([
@@ -476,18 +493,18 @@ def estimate_lights_svd(
         raise ValueError("resolve='reference' needs reference_lights")
 
     flat = frames.reshape(k, h * w)
-    usable = np.all((flat > min_intensity) & (flat < max_intensity), axis=0)
-    if mask is not None:
-        usable &= mask.ravel()
-    idx = np.flatnonzero(usable)
+    idx = _lit_pixels(flat, None if mask is None else mask.ravel(), min_intensity, max_intensity)
     if idx.size < 10 * k:
         raise CalibrationError(
             f"only {idx.size} pixels are lit in every image within ({min_intensity}, {max_intensity}); "
             f"need >= {10 * k}"
         )
-    i_mat = flat[:, idx].astype(np.float64)
-    # k x k Gram matrix: the SVD of a short, wide matrix without forming V for all pixels at once
-    gram = i_mat @ i_mat.T
+    # k x k Gram matrix, accumulated in float64 over pixel blocks (no float64 copy of the stack):
+    # the SVD of a short, wide matrix without forming V for all pixels at once
+    gram = np.zeros((k, k))
+    for s in range(0, idx.size, _SVD_BLOCK):
+        sub = flat[:, idx[s : s + _SVD_BLOCK]].astype(np.float64)
+        gram += sub @ sub.T
     evals, evecs = np.linalg.eigh(gram)
     order = np.argsort(evals)[::-1]
     evals, evecs = np.clip(evals[order], 0, None), evecs[:, order]
@@ -495,7 +512,11 @@ def estimate_lights_svd(
     if sv[2] <= 1e-9 * sv[0]:
         raise CalibrationError("the images have rank < 3 (lights coplanar or all the same)")
     l_raw = evecs[:, :3] * np.sqrt(sv[:3])  # U_3 S_3^(1/2)
-    n_raw = (evecs[:, :3].T @ i_mat) / np.sqrt(sv[:3])[:, None]  # S_3^(1/2) V_3^T = S^(-1/2) U^T I
+    # S_3^(1/2) V_3^T = S_3^(-1/2) U_3^T I, float32 like the frames, block by block
+    proj = (evecs[:, :3].T / np.sqrt(sv[:3])[:, None]).astype(np.float32)
+    n_raw = np.empty((3, idx.size), np.float32)
+    for s in range(0, idx.size, _SVD_BLOCK):
+        np.matmul(proj, flat[:, idx[s : s + _SVD_BLOCK]], out=n_raw[:, s : s + _SVD_BLOCK])
 
     if resolve == "none":
         a = np.eye(3)
@@ -508,7 +529,8 @@ def estimate_lights_svd(
             a = _sqrt_spd(_unit_quadratic_form(l_raw, "equal-intensity"))
             assumed = "equal light intensities"
         else:
-            a = _sqrt_spd(np.linalg.inv(_unit_quadratic_form(n_raw.T, "uniform-albedo")))
+            step = max(1, idx.size // _ALBEDO_FIT_PIXELS)  # an even subsample is plenty for 6 unknowns
+            a = _sqrt_spd(np.linalg.inv(_unit_quadratic_form(n_raw[:, ::step].T.astype(np.float64), "uniform-albedo")))
             assumed = "uniform albedo"
         l_eq = l_raw @ a
         if ref is not None:
@@ -525,7 +547,7 @@ def estimate_lights_svd(
     if np.linalg.matrix_rank(a) < 3:
         raise CalibrationError("the fitted transform is singular")
     lights_vec = l_raw @ a
-    normals_vec = np.linalg.solve(a, n_raw)
+    normals_vec = np.linalg.inv(a).astype(np.float32) @ n_raw
     if resolve == "none" and np.median(normals_vec[2]) < 0:
         # (L A)(A^-1 N) is unchanged by A -> -A; pick the sign with normals facing the camera
         a, lights_vec, normals_vec = -a, -lights_vec, -normals_vec
