@@ -35,7 +35,6 @@ never calibrated). The worker copies it into ``report.json``.
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 from dataclasses import dataclass, field, replace
@@ -43,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from algorithms.encode import write_atomic
 from algorithms.lights import DistantLights, LightModel
 from algorithms.stack import ImageStack
 
@@ -51,15 +51,6 @@ __all__ = ["KINDS", "Calibration", "CalibrationStore", "run_calibration"]
 #: calibration kinds, in the order they are applied
 KINDS = ("chrome", "flat-field")
 _NAME = re.compile(r"^(\d{4,})-(chrome|flat-field)\.json$")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -152,14 +143,9 @@ class CalibrationStore:
 
             buf = io.BytesIO()
             np.savez_compressed(buf, **arrays)
-            _write_atomic(self.folder / f"{stem}.npz", buf.getvalue())
+            write_atomic(self.folder / f"{stem}.npz", buf.getvalue())
             record["arrays"] = f"{stem}.npz"
-        _write_atomic(self.folder / f"{stem}.json", json.dumps(record, indent=2).encode())
-        fd = os.open(self.folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        write_atomic(self.folder / f"{stem}.json", json.dumps(record, indent=2).encode())
         return record
 
     def active(self) -> Calibration:

@@ -6,6 +6,8 @@ camera from ``drivers``), with small frames so the suite stays quick.
 
 from __future__ import annotations
 
+import json
+import queue
 import threading
 import time
 from pathlib import Path
@@ -51,6 +53,26 @@ class LiveServer:
         self.anon.close()
         self.server.should_exit = True
         self.thread.join(30)
+
+    def events(self) -> queue.Queue:
+        """Subscribe to ``/v1/events``: a queue of ``(event name, data)`` filled by a reader thread."""
+        events: queue.Queue = queue.Queue()
+
+        def listen():
+            try:
+                with httpx.stream("GET", f"{self.url}/v1/events", timeout=60) as r:
+                    assert r.headers["content-type"].startswith("text/event-stream")
+                    name = None
+                    for line in r.iter_lines():
+                        if line.startswith("event: "):
+                            name = line[7:]
+                        elif line.startswith("data: "):
+                            events.put((name, json.loads(line[6:])))
+            except httpx.HTTPError:  # the server shut down
+                return
+
+        threading.Thread(target=listen, daemon=True).start()
+        return events
 
     @property
     def daemon(self):

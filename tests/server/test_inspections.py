@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import json
-import queue
-import threading
 import time
 
-import httpx
 import pytest
 
 from tests.server.conftest import TOKEN, LiveServer
@@ -111,19 +107,7 @@ def test_metrics_count_finished_inspections(live, carton):
 
 
 def test_events_stream_inspection_changes(live):
-    events: queue.Queue = queue.Queue()
-
-    def listen():
-        with httpx.stream("GET", f"{live.url}/v1/events", timeout=60) as r:
-            assert r.headers["content-type"].startswith("text/event-stream")
-            name = None
-            for line in r.iter_lines():
-                if line.startswith("event: "):
-                    name = line[7:]
-                elif line.startswith("data: "):
-                    events.put((name, json.loads(line[6:])))
-
-    threading.Thread(target=listen, daemon=True).start()
+    events = live.events()
     name, data = events.get(timeout=10)
     assert name == "station" and "state" in data
     job_id = live.client.post("/v1/inspections", json={"part_id": "sse-1"}).json()["id"]
@@ -167,6 +151,8 @@ def test_faulted_station_is_503_with_reason(tmp_path):
         assert "relief-no-such-port" in r.json()["detail"]
         assert srv.anon.get("/readyz").status_code == 503
         assert srv.client.post("/v1/station/lights", json={"channel": 0}).status_code == 503
+        r = srv.client.post("/v1/station/calibrate", json={"kind": "flat-field"})
+        assert r.status_code == 503 and r.json()["error"] == "station_fault" and "relief-no-such-port" in r.json()["detail"]
 
 
 def test_protected_reads(tmp_path):

@@ -112,3 +112,20 @@ def test_bad_toml_and_missing_profiles(tmp_path):
     f.write_text(MINIMAL)
     p = load_profile(f)
     assert p.source == f and p.k == 8
+
+
+def test_simulation_deviations_give_the_true_light_model():
+    nominal = parse_profile(MINIMAL).true_light_model()
+    gains = [0.5, 1, 1, 1, 1, 1, 1, 2]
+    prof = parse_profile(MINIMAL + f"[simulation]\nlight_gains = {gains}\n")
+    true = prof.true_light_model()
+    assert isinstance(true, NearFieldLights) and np.allclose(true.intensities, np.asarray(gains) * nominal.intensities)
+    assert np.allclose(prof.geometry.light_model().intensities, nominal.intensities)  # nominal unchanged
+    with pytest.raises(ProfileError, match="simulation.light_gains has 2 values for 8 lights"):
+        parse_profile(MINIMAL + "[simulation]\nlight_gains = [1, 1]\n")
+    with pytest.raises(ProfileError, match="needs geometry.model = 'distant'"):
+        parse_profile(MINIMAL + "[simulation]\ndirections = [[0, 0, 1]]\n")
+    scanner = load_profile("scanner4-simulated")
+    text = scanner.text + "directions = [[1, 0, 1], [0, 1, 1], [-1, 0, 1], [0, -1, 1]]\n"
+    true = parse_profile(text).true_light_model()
+    assert isinstance(true, DistantLights) and np.allclose(true.directions[0], [0.7071, 0, 0.7071], atol=1e-4)

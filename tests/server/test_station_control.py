@@ -13,7 +13,6 @@ import queue
 import threading
 import time
 
-import httpx
 import numpy as np
 import pytest
 
@@ -30,27 +29,6 @@ from tests.server.conftest import LiveServer
 TRUE_DIRECTIONS = [[0.82, 0.1, 0.56], [0.0, 0.866, 0.5], [-0.866, 0.0, 0.5], [0.1, -0.85, 0.52]]
 #: ring24's simulated LEDs: every third one at 75 %
 LED_GAINS = [0.75 if i % 3 == 0 else 1.0 for i in range(24)]
-
-
-def _events(url: str) -> queue.Queue:
-    """Server-sent events of ``url``/v1/events as (name, data) in a queue (reader thread)."""
-    events: queue.Queue = queue.Queue()
-
-    def listen():
-        try:
-            with httpx.stream("GET", f"{url}/v1/events", timeout=60) as r:
-                name = None
-                for line in r.iter_lines():
-                    if line.startswith("event: "):
-                        name = line[7:]
-                    elif line.startswith("data: "):
-                        events.put((name, json.loads(line[6:])))
-        except httpx.HTTPError:  # the server shut down at the end of the module
-            return
-
-    threading.Thread(target=listen, daemon=True).start()
-    assert events.get(timeout=10)[0] == "station"
-    return events
 
 
 def _drain(events: queue.Queue, until: float = 0.5) -> list:
@@ -82,7 +60,8 @@ def test_no_calibration_is_404_and_bad_bodies_are_422(scanner):
 
 
 def test_chrome_calibration_finds_the_true_lights_and_inspections_use_them(scanner):
-    events = _events(scanner.url)
+    events = scanner.events()
+    assert events.get(timeout=10)[0] == "station"
     r = scanner.client.post("/v1/station/calibrate", json={"kind": "chrome"}, timeout=120)
     assert r.status_code == 200, r.text
     cal = r.json()
@@ -159,18 +138,6 @@ def test_flat_field_measures_led_gains_and_corrects_the_next_inspection(ring):
     # stored, and what a restarted daemon loads
     cal = CalibrationStore(ring.daemon.settings.data_dir, "ring24-cal").active()
     assert cal.flat.gains.shape == (24, 16, 16) and cal.flat.shape == (64, 64) and cal.lights is None
-
-
-def test_faulted_station_cannot_calibrate(tmp_path):
-    prof = small_profile(tmp_path, "ring24-broken", lights_port="/dev/relief-no-such-port")
-    with LiveServer(tmp_path / "data", profile=str(prof), workers=1) as srv:
-        deadline = time.monotonic() + 30
-        while srv.client.get("/v1/station").json()["state"] != "fault":
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        r = srv.client.post("/v1/station/calibrate", json={"kind": "flat-field"})
-        assert r.status_code == 503 and r.json()["error"] == "station_fault"
-        assert "relief-no-such-port" in r.json()["detail"]
 
 
 class _SpyController(SimulatedLightController):
