@@ -5,7 +5,8 @@ Two ways to get a distant light model for a stack:
 :func:`chrome_sphere_lights`
     From a stack of a mirror sphere under the same lights (one image per
     light). The sphere's centre and radius come from its mask (a robust
-    circle fit to the mask boundary), each image's highlight is located to a
+    circle fit to the mask boundary), refined on the sphere's silhouette in
+    the images when it shows; each image's highlight is located to a
     fraction of a pixel, and the light is the reflection of the view vector
     about the sphere normal at the highlight.
 :func:`estimate_lights_svd`
@@ -72,9 +73,12 @@ class CalibrationResult:
     normals : (k, 3) float ndarray
         Sphere normal at each highlight (x right, y up, z towards the camera).
     stats : dict
-        ``circle_rms_px`` (radial RMS residual of the boundary fit),
-        ``disc_iou`` (mask vs fitted disc), ``boundary_points``,
-        ``peaks`` (brightest value per image), ``blob_pixels`` (highlight size).
+        ``circle_rms_px`` (radial RMS residual of the mask boundary fit),
+        ``disc_iou`` (mask vs its fitted disc), ``boundary_points``,
+        ``mask_centre_px`` / ``mask_radius_px`` (the mask's circle), ``limb``
+        (``"image"`` when the circle was refined on the images' silhouette,
+        with ``limb_rms_px`` and ``limb_rays``, else ``"mask"``), ``peaks``
+        (brightest value per image), ``blob_pixels`` (highlight size).
     """
 
     lights: DistantLights
@@ -224,6 +228,39 @@ def _sphere_from_mask(mask: np.ndarray, min_iou: float) -> tuple[np.ndarray, flo
     return centre, radius, stats
 
 
+def _refine_limb(frames: np.ndarray, centre: np.ndarray, radius: float, band: float) -> tuple[np.ndarray, float, dict] | None:
+    """Sub-pixel sphere limb from the images: a circle through the strongest radial edge of each ray.
+
+    The mean of the frames (log-scaled, so a dim rim against a dim background
+    still shows) is sampled along 720 rays from ``centre`` over
+    ``radius +- band`` px; each ray's edge is its largest ``|dI/dr|`` if that
+    stands out (> 4x the ray's median), and a robust circle fit through the
+    edges gives the limb. Returns None (keep the mask's circle) when too few
+    rays see an edge, the fit is loose, or it moves by more than ``band / 2``.
+    """
+    from scipy import ndimage
+
+    mean = frames.mean(axis=0, dtype=np.float32)
+    img = np.log(mean + max(float(mean.max()), 1e-6) * 0.01)
+    angles = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    radii = np.arange(radius - band, radius + band, 0.1)
+    xs = centre[0] + np.outer(np.cos(angles), radii)
+    ys = centre[1] - np.outer(np.sin(angles), radii)
+    prof = ndimage.map_coordinates(img, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
+    grad = np.abs(np.gradient(prof, axis=1))
+    j = grad.argmax(axis=1)
+    rows = np.arange(angles.size)
+    strong = grad[rows, j] > 4 * np.maximum(np.median(grad, axis=1), 1e-9)
+    if strong.mean() < 0.25:
+        return None
+    pts = np.column_stack([xs[rows, j], ys[rows, j]])[strong]
+    new_c, new_r, keep = fit_circle(pts)
+    rms = float(np.sqrt(np.mean((np.hypot(*(pts[keep] - new_c).T) - new_r) ** 2)))
+    if rms > 1.0 or abs(new_r - radius) > band / 2 or np.hypot(*(new_c - centre)) > band / 2:
+        return None
+    return new_c, float(new_r), {"limb_rms_px": rms, "limb_rays": int(keep.sum())}
+
+
 def _highlight(frame: np.ndarray, region: np.ndarray, *, threshold: float, min_peak: float,
                ambiguity_ratio: float, index: int) -> tuple[np.ndarray, float, int]:
     """Sub-pixel highlight ``(x, y)`` of one frame inside ``region``: weighted centroid of the brightest blob."""
@@ -256,6 +293,8 @@ def chrome_sphere_lights(
     min_peak: float = 0.2,
     ambiguity_ratio: float = 0.25,
     min_iou: float = 0.95,
+    refine_limb: bool = True,
+    limb_band: float = 6.0,
 ) -> CalibrationResult:
     """Distant light directions from a chrome (mirror) sphere stack.
 
@@ -278,6 +317,14 @@ def chrome_sphere_lights(
         weight makes the highlight ambiguous.
     min_iou : float
         Minimum intersection-over-union of the mask with the fitted disc.
+    refine_limb : bool
+        Refine the mask's circle on the sphere's silhouette in the images
+        (a mask is an integer-pixel, often hand-drawn outline; the limb in the
+        images is located to a fraction of a pixel). Falls back to the mask's
+        circle when the images show no clear limb; ``stats['limb']`` says
+        which was used.
+    limb_band : float
+        Search band (px) around the mask's circle for the limb.
 
     Returns
     -------
@@ -314,6 +361,12 @@ def chrome_sphere_lights(
     if not 0 < threshold < 1:
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     centre, radius, stats = _sphere_from_mask(mask, min_iou)
+    stats.update({"mask_centre_px": centre.tolist(), "mask_radius_px": radius, "limb": "mask"})
+    if refine_limb:
+        limb = _refine_limb(frames, centre, radius, limb_band)
+        if limb is not None:
+            centre, radius, limb_stats = limb
+            stats.update(limb_stats, limb="image")
     k = frames.shape[0]
     highlights = np.empty((k, 2))
     peaks, blobs = [], []

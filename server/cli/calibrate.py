@@ -59,6 +59,7 @@ def chrome(
     out: Path = typer.Option(..., "--out", "-o", help="Light file to write (count, then x y z per light)."),
     mask: Optional[Path] = typer.Option(None, "--mask", help="Sphere mask image (default FOLDER/mask.png)."),
     threshold: float = typer.Option(0.8, help="Highlight blob: pixels >= THRESHOLD x the image's peak."),
+    refine_limb: bool = typer.Option(True, "--refine-limb/--mask-circle", help="Refine the mask's circle on the sphere's silhouette in the images (falls back to the mask's circle when no clear limb shows)."),
     compare: Optional[Path] = typer.Option(None, "--compare", help="Reference light file to report the angular difference to."),
 ) -> None:
     """Light directions from the highlights on a mirror sphere (orthographic camera)."""
@@ -70,13 +71,16 @@ def chrome(
         fail(f"{folder}: no sphere mask: add mask.png or pass --mask")
     ref = _reference(compare, stack.k)
     try:
-        res = chrome_sphere_lights(stack, threshold=threshold)
+        res = chrome_sphere_lights(stack, threshold=threshold, refine_limb=refine_limb)
     except (ReliefError, ValueError) as exc:
         fail(str(exc))
     cx, cy = res.centre_px
+    mx, my = res.stats["mask_centre_px"]
+    source = (f"limb in the images, RMS {res.stats['limb_rms_px']:.2f} px" if res.stats["limb"] == "image"
+              else "mask circle")
     typer.echo(
-        f"sphere centre ({cx:.2f}, {cy:.2f}) px, radius {res.radius_px:.2f} px "
-        f"(boundary RMS {res.stats['circle_rms_px']:.2f} px, disc IoU {res.stats['disc_iou']:.3f})",
+        f"sphere centre ({cx:.2f}, {cy:.2f}) px, radius {res.radius_px:.2f} px ({source}; mask circle "
+        f"({mx:.2f}, {my:.2f}) px, radius {res.stats['mask_radius_px']:.2f} px, IoU {res.stats['disc_iou']:.3f})",
         err=True,
     )
     _write(out, res.lights, ref)

@@ -90,23 +90,58 @@ def test_uw_psm_chrome_against_reference_lights():
     ref = load_lights_txt(DATA / "lights_reference.txt")
     res = chrome_sphere_lights(stack)
     err = angular_errors_deg(res.lights.directions, ref.directions)
-    # measured: mean 3.05, median 2.15, max 8.5 deg. Issue #2 asks <= 3 deg; the gap is the
-    # reference itself: its lights imply a sphere at centre (255.5, 149.3) px, radius 130 px,
-    # while the mask and the sphere's visible silhouette both give (253.2, 147.7), 120 px.
-    assert err.mean() <= 3.1
-    assert np.median(err) <= 2.5
-    np.testing.assert_allclose(res.centre_px, [253.2, 147.7], atol=0.5)
-    assert abs(res.radius_px - 120.1) < 0.5
+    # measured: mean 2.74, median 1.82, max 8.4 deg (issue #2 asks <= 3)
+    assert res.stats["limb"] == "image" and res.stats["limb_rms_px"] < 0.5
+    assert err.mean() <= 3.0
+    assert np.median(err) <= 2.0
+    # the limb in the images lies ~1.3 px inside the hand-drawn mask's circle
+    np.testing.assert_allclose(res.stats["mask_centre_px"], [253.2, 147.7], atol=0.1)
+    assert abs(res.stats["mask_radius_px"] - 120.1) < 0.1
+    np.testing.assert_allclose(res.centre_px, [253.74, 146.61], atol=0.1)
+    assert abs(res.radius_px - 118.88) < 0.1
+    # on the mask's circle alone: mean 3.05 deg
+    mask_only = chrome_sphere_lights(stack, refine_limb=False)
+    assert mask_only.stats["limb"] == "mask"
+    assert 3.0 < angular_errors_deg(mask_only.lights.directions, ref.directions).mean() < 3.1
 
 
 def test_uw_psm_buddha_with_chrome_lights():
     lights = chrome_sphere_lights(load_stack(DATA / "chrome")).lights
     buddha = load_stack(DATA / "buddha", lights=lights)
-    ref = np.load(DATA / "buddha" / "normals_reference.npz")["normals"]
-    err = angular_errors_deg(solve(buddha, "l2").normals[buddha.mask], ref[buddha.mask])
-    # measured: mean 6.77, median 5.1 deg (reference lights give 4.63); issue #2 asks <= 6
-    assert err.mean() <= 7.0
-    assert np.median(err) <= 5.5
+    ref = np.load(DATA / "buddha" / "normals_reference.npz")["normals"][buddha.mask]
+    plain = angular_errors_deg(solve(buddha, "l2").normals[buddha.mask], ref)
+    shadow = angular_errors_deg(solve(buddha, "l2", shadow_threshold=0.05).normals[buddha.mask], ref)
+    # measured: plain L2 mean 6.58 (median 4.85); with shadow_threshold=0.05 mean 5.95 (median 4.72).
+    # Issue #2 asks <= 6; the reference lights themselves give 4.63 plain, 3.94 with the threshold.
+    assert plain.mean() <= 6.7 and np.median(plain) <= 5.0
+    assert shadow.mean() <= 6.0
+
+
+def test_chrome_limb_refinement_corrects_a_loose_mask():
+    rng = np.random.default_rng(7)
+    truth = random_lights(8, rng, max_tilt_deg=35)
+    shape, centre, radius = (200, 200), (101.3, 97.8), 70.0
+    yy, xx = np.mgrid[0:200, 0:200].astype(float)
+    dist = np.hypot(xx - centre[0], yy - centre[1])
+    # a dark mirror ball in front of a grey wall, with its limb anti-aliased over one pixel
+    body = np.clip(radius + 0.5 - dist, 0, 1)
+    frames = highlight_images(shape, centre, radius, truth) + (0.25 * (1 - body) + 0.02 * body)[None]
+    loose = disc(shape, centre[0] + 1.0, centre[1] - 1.0, radius + 2.0)  # a generous, offset hand mask
+    refined = chrome_sphere_lights(frames.astype(np.float32), loose)
+    assert refined.stats["limb"] == "image"
+    np.testing.assert_allclose(refined.centre_px, centre, atol=0.15)
+    assert abs(refined.radius_px - radius) < 0.3
+    err_refined = angular_errors_deg(refined.lights.directions, truth).mean()
+    err_mask = angular_errors_deg(chrome_sphere_lights(frames.astype(np.float32), loose, refine_limb=False).lights.directions, truth).mean()
+    assert err_refined < 0.3 < err_mask
+
+
+def test_chrome_limb_falls_back_to_mask_without_a_visible_limb():
+    rng = np.random.default_rng(8)
+    truth = random_lights(6, rng)
+    shape, centre, radius = (120, 120), (60.0, 60.0), 45.0
+    res = chrome_sphere_lights(highlight_images(shape, centre, radius, truth), disc(shape, *centre, radius))
+    assert res.stats["limb"] == "mask"
 
 
 def test_chrome_errors():

@@ -24,10 +24,15 @@ def test_calibrate_chrome_writes_lights(tmp_path):
                               "--compare", str(DATA / "lights_reference.txt")])
     assert res.exit_code == 0, res.output
     assert "wrote 12 light directions" in res.output
-    assert "vs reference: mean 3.0" in res.output
+    assert "vs reference: mean 2.7" in res.output
     lights = load_lights_txt(out, k=12)
     ref = load_lights_txt(DATA / "lights_reference.txt")
-    assert angular_errors_deg(lights.directions, ref.directions).mean() < 3.1
+    assert angular_errors_deg(lights.directions, ref.directions).mean() <= 3.0
+    # the mask's own circle instead of the images' limb
+    res = runner.invoke(app, ["calibrate", "chrome", str(DATA / "chrome"), "--out", str(out), "--mask-circle",
+                              "--compare", str(DATA / "lights_reference.txt")])
+    assert res.exit_code == 0, res.output
+    assert "(mask circle;" in res.output and "vs reference: mean 3.05" in res.output
     # the written file is a valid lights.txt for the object stack
     res = runner.invoke(app, ["calibrate", "svd", str(DATA / "buddha"), "--out", str(tmp_path / "svd.txt"),
                               "--resolve", "reference", "--reference", str(out)])
@@ -66,5 +71,5 @@ def test_relief_console_script_runs_calibrate(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "server.cli", "calibrate", "chrome", str(DATA / "chrome"), "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert "sphere centre (253.2" in proc.stderr
+    assert "sphere centre (253.74, 146.61) px, radius 118.88 px (limb in the images" in proc.stderr
     assert np.isclose(np.linalg.norm(load_lights_txt(out).directions, axis=1), 1).all()
