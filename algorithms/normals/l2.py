@@ -75,8 +75,9 @@ def _distant_block(i: np.ndarray, p4: np.ndarray, m4: np.ndarray, keep: np.ndarr
     the least-squares ``g``, ``||I - L g||^2 = ||I||^2 - g^T M g``. ``keep``
     (n,) bool zeroes pixels outside the mask (``None``: keep all). Writes unit
     ``normals`` (n, 3), ``albedo``, ``conf`` and RMS ``resid`` (n,) in place;
-    every step runs on the block while it is in cache. Returns the number of
-    pixels with a non-zero albedo.
+    every step runs on the block while it is still in cache (L3 for the
+    default 65536-pixel blocks). Returns the number of pixels with a
+    non-zero albedo.
     """
     k = i.shape[0]
     g4 = p4 @ i  # (4, n) planar: every following op is on contiguous rows
