@@ -13,7 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 __all__ = [
     "ErrorBody", "InspectionCreate", "AnalysisParams", "Links", "InspectionAccepted", "ArtifactPublic",
     "Timings", "InspectionPublic", "InspectionsPublic", "StationPublic", "LightTest", "LightTestResult",
-    "CalibrateRequest", "CalibratePublicDoc", "ChromeFigures", "FlatFieldFigures", "CalibrationPublic", "StationCalibrationPublic",
+    "CalibrateRequest", "CALIBRATE_DOC", "ChromeFigures", "FlatFieldFigures", "CalibrationPublic",
+    "StationCalibrationPublic",
     "Ready",
 ]
 
@@ -168,7 +169,7 @@ class CalibrateRequest(BaseModel):
 
 
 #: OpenAPI description of ``POST /v1/station/calibrate``
-CalibratePublicDoc = """Capture a calibration target with the profile's own sequence, on the station thread
+CALIBRATE_DOC = """Capture a calibration target with the profile's own sequence, on the station thread
 (between captures: the station state is ``calibrating`` and queued inspections wait), compute the
 calibration, store it as the next version in ``<data>/calibration/<profile>/`` and put it in force.
 
@@ -183,8 +184,10 @@ was not found in the images (the reason says which); 503 station faulted or the 
 
 
 class ChromeFigures(BaseModel):
-    directions: list[list[float]] = Field(description="unit light directions in capture order (x right, y up, z to camera)")
-    nominal_difference_deg: list[float] = Field(description="angle of each light to the profile's nominal direction, deg")
+    directions: list[list[float]] = Field(
+        description="unit light directions in capture order (x right, y up, z to camera)")
+    nominal_difference_deg: list[float] = Field(
+        description="angle of each light to the profile's nominal direction, deg")
     mean_difference_deg: float
     max_difference_deg: float
     sphere_centre_px: list[float] = Field(description="(x, y) = (column, row), pixels")
@@ -227,7 +230,8 @@ class StationCalibrationPublic(BaseModel):
 
     profile: str
     chrome: CalibrationPublic | None = Field(None, description="newest chrome record: its lights replace the profile's")
-    flat_field: CalibrationPublic | None = Field(None, description="newest flat-field record: frames are divided by its gains")
+    flat_field: CalibrationPublic | None = Field(
+        None, description="newest flat-field record: frames are divided by its gains")
 
 
 class Ready(BaseModel):

@@ -32,17 +32,17 @@ def test_kill_9_mid_processing_loses_nothing(tmp_path):
             assert r.status_code == 202, r.text
             ids.append(r.json()["id"])
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            states = [c.get(f"/v1/inspections/{i}").json()["state"] for i in ids]
-            if "processing" in states:
-                break
-            time.sleep(0.05)
-        else:
-            raise AssertionError(f"nothing reached processing: {states}")
+        # kill as soon as one inspection is seen processing (one GET later it may be done)
+        while not any(c.get(f"/v1/inspections/{i}").json()["state"] == "processing" for i in ids):
+            assert time.monotonic() < deadline, "nothing reached processing"
+            time.sleep(0.02)
     finally:
         c.close()
         banner = stop(proc, signal.SIGKILL)
     assert TOKEN.encode() in banner and f"http://127.0.0.1:{port}/".encode() in banner
+    with sqlite3.connect(data / "jobs.sqlite") as db:
+        processing = [r[0] for r in db.execute("SELECT id FROM jobs WHERE state = 'processing'")]
+    assert processing, "the kill came only after processing had finished"
 
     proc = start(profile, data, port, TOKEN, "--workers", "1")
     c = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
@@ -69,7 +69,8 @@ def test_kill_9_mid_processing_loses_nothing(tmp_path):
     db = sqlite3.connect(data / "jobs.sqlite")
     assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 5
-    # the part that was processing at the kill was submitted again after the restart
-    assert db.execute("SELECT MAX(attempts) FROM jobs").fetchone()[0] >= 2
+    # the parts that were processing at the kill were submitted again after the restart
+    attempts = dict(db.execute("SELECT id, attempts FROM jobs").fetchall())
+    assert all(attempts[i] >= 2 for i in processing), (processing, attempts)
     interrupted = [j for j in jobs if j["error"] == "interrupted"]
     assert all(j["state"] == "failed" for j in interrupted)

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from server.api.deps import DaemonDep, ReadAuth, WriteAuth
 from server.errors import ApiError
-from server.models import (CalibratePublicDoc, CalibrateRequest, CalibrationPublic, ErrorBody, LightTest,
+from server.models import (CALIBRATE_DOC, CalibrateRequest, CalibrationPublic, ErrorBody, LightTest,
                            LightTestResult, StationCalibrationPublic, StationPublic)
 from server.station import CalibrationRunning, StationBusy
 
@@ -63,7 +63,7 @@ def light_test(body: LightTest, daemon: DaemonDep):
 
 @router.post("/calibrate", response_model=CalibrationPublic, dependencies=[WriteAuth],
              responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}},
-             description=CalibratePublicDoc)
+             description=CALIBRATE_DOC)
 def calibrate(body: CalibrateRequest, daemon: DaemonDep):
     """Capture a calibration target and make the result the profile's calibration."""
     from algorithms.errors import CalibrationError
