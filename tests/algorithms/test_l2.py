@@ -229,3 +229,36 @@ def test_invalid_input():
     bad[0, 0, 0] = np.nan
     with pytest.raises(StackError, match="NaN"):
         ImageStack(bad, lights)
+
+
+def test_map_blocks_bounds_pending_work_and_reraises():
+    import threading
+
+    from algorithms.normals._common import map_blocks
+
+    produced, done = [], []
+    lock = threading.Lock()
+
+    def items():
+        for n in range(50):
+            with lock:
+                # at most 2 x workers submitted but unfinished blocks at any time
+                assert n - len(done) <= 4
+            produced.append(n)
+            yield n
+
+    def work(n):
+        with lock:
+            done.append(n)
+
+    map_blocks(work, items(), 2)
+    assert sorted(done) == list(range(50))
+
+    def boom(n):
+        if n == 7:
+            raise ValueError("block 7 failed")
+
+    with pytest.raises(ValueError, match="block 7 failed"):
+        map_blocks(boom, range(100), 2)
+    with pytest.raises(ValueError, match="workers"):
+        map_blocks(work, range(3), 0)
