@@ -20,7 +20,6 @@ faster than letting OpenBLAS split each call.
 
 from __future__ import annotations
 
-import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -29,8 +28,8 @@ from typing import Callable, Iterable, Iterator, TypeVar
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from algorithms.normals._common import Block, ResultBuilder, iter_blocks
-from algorithms.normals._linalg import outer6, solve_sym3
+from algorithms.normals._common import Block, ResultBuilder, block_spans, default_workers, make_block
+from algorithms.normals._linalg import outer6
 from algorithms.normals._registry import NormalResult
 from algorithms.stack import ImageStack
 
@@ -39,14 +38,6 @@ R = TypeVar("R")
 
 #: pixels per block of the robust solvers (k x 16384 float32 = 1.5 MB for k = 24)
 ROBUST_CHUNK = 1 << 14
-
-
-def default_workers() -> int:
-    """Threads for the block loop: the CPUs this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
 
 
 class BlockPool:
@@ -118,17 +109,21 @@ def check_common(stack: ImageStack, *, chunk_pixels: int, workers: int | None, m
 
 def solve_blocks(
     stack: ImageStack,
-    kernel: Callable[[Block], BlockOut],
+    kernel: Callable[[Block, "PixelLights"], BlockOut],
     *,
     chunk_pixels: int,
     workers: int,
     spans: list[np.ndarray] | None = None,
 ) -> tuple[NormalResult, dict]:
-    """Run ``kernel`` on every pixel block and assemble the result.
+    """Run ``kernel(block, lights)`` on every pixel block and assemble the result.
 
-    Blocks run on ``workers`` threads (:class:`BlockPool`). The blocks are
-    those of :func:`~algorithms.normals._common.iter_blocks`, or one per
-    array of flat pixel indices in ``spans`` (e.g. image tiles).
+    Blocks run on ``workers`` threads (:class:`BlockPool`); each worker cuts
+    its block (and its near-field light vectors) and writes its outputs
+    itself, so the calling thread only hands out block descriptors. The
+    blocks are those of :func:`~algorithms.normals._common.block_spans`, or
+    one per array of flat pixel indices in ``spans`` (e.g. image tiles).
+    Distant lights are wrapped in one :class:`PixelLights` shared by all
+    blocks.
 
     Returns
     -------
@@ -140,41 +135,33 @@ def solve_blocks(
     """
     out = ResultBuilder(stack.shape)
     gather = stack.mask is not None and stack.mask.mean() < 0.6
-    n_pix = 0
-    it_sum = 0.0
-    it_max = 0
-    n_conv = 0
+    grey = stack.grey()
+    mask = stack.mask.ravel() if stack.mask is not None else None
+    shared = PixelLights(stack.lights.matrix()) if stack.lights.is_distant else None
 
-    def collect(blk: Block, res: BlockOut) -> None:
-        nonlocal n_pix, it_sum, it_max, n_conv
-        out.put(blk.index, res.g, res.confidence, res.residual)
-        keep = stack.mask.ravel()[blk.index] if stack.mask is not None else slice(None)
+    def run(span) -> tuple[int, float, int, int]:
+        blk = make_block(stack, span, grey)
+        res = kernel(blk, shared or PixelLights(blk.lights))
+        idx = blk.index
+        out.put(span if isinstance(span, slice) else idx, res.g, res.confidence, res.residual)
+        keep = mask[idx] if mask is not None else slice(None)
         its = res.iterations[keep]
-        n_pix += its.size
-        it_sum += float(its.sum())
-        it_max = max(it_max, int(its.max(initial=0)))
-        n_conv += int(res.converged[keep].sum())
+        return its.size, float(its.sum()), int(its.max(initial=0)), int(res.converged[keep].sum())
 
-    blocks = iter_blocks(stack, chunk_pixels, masked=gather) if spans is None else (
-        _index_block(stack, idx) for idx in spans)
+    n_pix, it_sum, it_max, n_conv = 0, 0.0, 0, 0
     with BlockPool(workers) as pool:
-        for blk, res in pool.imap(lambda b: (b, kernel(b)), blocks):
-            collect(blk, res)
+        for n, i_sum, i_max, conv in pool.imap(run, block_spans(stack, chunk_pixels, masked=gather) if spans is None
+                                               else spans):
+            n_pix += n
+            it_sum += i_sum
+            it_max = max(it_max, i_max)
+            n_conv += conv
     summary = {
         "iterations": it_max,
         "mean_iterations": it_sum / n_pix if n_pix else 0.0,
         "converged_fraction": n_conv / n_pix if n_pix else 1.0,
     }
     return out.finish({}, stack.mask), summary
-
-
-def _index_block(stack: ImageStack, idx: np.ndarray) -> Block:
-    """The :class:`Block` of flat pixel indices ``idx``."""
-    h, w = stack.shape
-    flat = stack.grey().reshape(stack.k, h * w)
-    lights = stack.lights
-    lv = lights.matrix() if lights.is_distant else lights.pixel_vectors(idx // w, idx % w, (h, w))
-    return Block(idx, flat[:, idx], lv)
 
 
 def normalise(i: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -201,7 +188,7 @@ class PixelLights:
     Works in the "pixels last" layout: scaled normals are ``gT (3, n)``,
     normal equations ``(6, n)`` / ``(3, n)``; for a shared ``(k, 3)`` light
     matrix every product is then one BLAS call on contiguous rows, and the
-    3x3 solves of :func:`~algorithms.normals._linalg.solve_sym3` read
+    3x3 inverses of :func:`sym3_inverse` read
     contiguous columns.
 
     Parameters
@@ -212,13 +199,15 @@ class PixelLights:
     def __init__(self, l: np.ndarray, _o6: np.ndarray | None = None):
         self.l = l
         self.shared = l.ndim == 2
-        self._m9 = None
         if _o6 is not None:
             self.o6 = _o6
         elif self.shared:
             self.o6 = np.ascontiguousarray(outer6(l).T)  # (6, k)
         else:
             self.o6 = outer6(l)  # (n, k, 6)
+        if self.shared:  # [o6; 1]: the weight sum comes with A from one product
+            self._o7 = np.vstack([self.o6, np.ones((1, l.shape[0]), np.float32)]).astype(np.float32)
+            self._lt = np.ascontiguousarray(l.T, dtype=np.float32)
 
     def take(self, keep: np.ndarray) -> "PixelLights":
         """The lights of the pixels selected by ``keep`` (index or bool mask)."""
@@ -226,28 +215,28 @@ class PixelLights:
             return self
         return PixelLights(self.l[keep], self.o6[keep])
 
-    def predict(self, gT: np.ndarray) -> np.ndarray:
-        """``(k, n)`` float32 ``l_j . g`` for ``gT (3, n)``."""
+    def predict(self, gT: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``(k, n)`` float32 ``l_j . g`` for ``gT (3, n)`` (into ``out`` if given)."""
         if self.shared:
-            return self.l @ gT
-        return np.einsum("nkc,cn->kn", self.l, gT, optimize=True)
+            return np.matmul(self.l, gT, out=out)
+        return np.einsum("nkc,cn->kn", self.l, gT, out=out)
+
+    def moments(self, w: np.ndarray, wy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``A (6, n)`` (upper triangles of ``sum_j w l l^T``), ``b (3, n) = sum_j wy l`` and ``sum_j w (n,)``.
+
+        ``wy`` is ``w * y``, which callers often have at hand. For shared
+        lights these are two BLAS products, ``[O6; 1] @ w`` and ``L^T @ wy``.
+        """
+        if self.shared:
+            a7 = self._o7 @ w
+            return a7[:6], self._lt @ wy, a7[6]
+        return (np.einsum("kn,nkc->cn", w, self.o6, optimize=True),
+                np.einsum("kn,nkc->cn", wy, self.l, optimize=True), w.sum(axis=0))
 
     def normal_equations(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``A (6, n)`` (upper triangles of ``sum_j w l l^T``) and ``b (3, n) = sum_j w y l``."""
-        if self.shared:
-            k = self.l.shape[0]
-            if self._m9 is None:  # [A; b] = blockdiag(O6, L^T) @ [w; w y]: one BLAS call
-                m9 = np.zeros((9, 2 * k), np.float32)
-                m9[:6, :k] = self.o6
-                m9[6:, k:] = self.l.T
-                self._m9 = m9
-            wwy = np.empty((2 * k, w.shape[1]), np.float32)
-            wwy[:k] = w
-            np.multiply(w, y, out=wwy[k:])
-            ab = self._m9 @ wwy
-            return ab[:6], ab[6:]
-        return (np.einsum("kn,nkc->cn", w, self.o6, optimize=True),
-                np.einsum("kn,nkc->cn", w * y, self.l, optimize=True))
+        a, b, _ = self.moments(w, w * y)
+        return a, b
 
     def solve(self, w: np.ndarray | None, y: np.ndarray, *, double: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Weighted least squares ``min_g sum_j w_j (y_j - l_j . g)^2`` for every pixel.
@@ -264,23 +253,23 @@ class PixelLights:
         -------
         gT : (3, n) float32, zero where singular
         ok : (n,) bool
-        a : (6, n), the normal matrices (float64 when ``double``; None for
-            unit weights on shared lights, where one pseudo-inverse serves all)
+        inv : (6, n), inverses of the normal matrices (float64 when ``double``;
+            None for unit weights on shared lights, where one pseudo-inverse
+            serves all)
         """
         if w is None and self.shared:
-            a = self.o6.sum(axis=1, dtype=np.float64)[None, :]
-            pinv_t, ok = solve_sym3(a.repeat(self.l.shape[0], 0), self.l.astype(np.float64))
+            inv, ok = sym3_inverse(self.o6.sum(axis=1, dtype=np.float64)[:, None])
             if not ok.all():
                 raise ValueError("the light matrix is singular (lights are coplanar)")
-            g = pinv_t.T.astype(np.float32) @ y  # (L^T L)^-1 L^T y
+            g = sym3_apply(inv, self.l.T.astype(np.float64)).astype(np.float32) @ y  # (L^T L)^-1 L^T y
             return g, np.ones(y.shape[1], bool), None
         if w is None:
             w = np.ones_like(y)
         a, b = self.normal_equations(w, y)
         if double:
             a, b = a.astype(np.float64), b.astype(np.float64)
-        x, ok = solve_sym3(a.T, b.T)
-        return np.ascontiguousarray(x.T, dtype=np.float32), ok, a
+        inv, ok = sym3_inverse(a)
+        return sym3_apply(inv, b).astype(np.float32, copy=False), ok, inv
 
     def mean_norm(self) -> np.ndarray | np.float32:
         """Mean light-vector length: a scalar (shared) or ``(n,)`` (per pixel)."""
@@ -289,21 +278,44 @@ class PixelLights:
         return np.sqrt(np.einsum("nkc,nkc->nk", self.l, self.l)).mean(axis=1)
 
 
-def sym3_inverse(a: np.ndarray) -> np.ndarray:
-    """``(6, n)`` upper triangles of the inverses of symmetric 3x3 ``a (6, n)`` (zero where singular)."""
-    a00, a01, a02, a11, a12, a22 = a
-    c = np.stack([
-        a11 * a22 - a12 * a12,
-        a02 * a12 - a01 * a22,
-        a01 * a12 - a02 * a11,
-        a00 * a22 - a02 * a02,
-        a01 * a02 - a00 * a12,
-        a00 * a11 - a01 * a01,
-    ])
-    det = a00 * c[0] + a01 * c[1] + a02 * c[2]
-    tr = a00 + a11 + a22
-    ok = np.abs(det) > 1e-12 * np.maximum(tr, 1e-300) ** 3
-    return c * np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+#: gathers of the upper triangle (a00, a01, a02, a11, a12, a22) that give the cofactors in four products
+_COF = (np.array([3, 2, 1, 0, 1, 0]), np.array([5, 4, 4, 5, 2, 3]), np.array([4, 1, 2, 2, 0, 1]), np.array([4, 5, 3, 2, 4, 1]))
+#: full symmetric 3x3 rows from the upper triangle
+_FULL = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+
+
+def sym3_inverse(a: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of ``n`` symmetric 3x3 matrices in closed form (adjugate / determinant).
+
+    Parameters
+    ----------
+    a : (6, n) array
+        Upper triangles ``(a00, a01, a02, a11, a12, a22)``, one column per pixel.
+    eps : float
+        Matrices with ``|det| <= eps * trace**3`` count as singular.
+
+    Returns
+    -------
+    inv : (6, n) array
+        Upper triangles of the inverses, zero where singular.
+    ok : (n,) bool
+
+    Few numpy calls on stacked rows (four gathers, not 30 row products): the
+    robust solvers run it on threads, and every call hands the GIL over.
+    """
+    p, q, r, t = _COF
+    c = a[p] * a[q]
+    c -= a[r] * a[t]  # cofactors, upper triangle
+    det = np.einsum("cn,cn->n", a[:3], c[:3])
+    tr = a[0] + a[3] + a[5]
+    ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
+    c *= np.divide(1, det, out=np.zeros_like(det), where=ok)
+    return c, ok
+
+
+def sym3_apply(m: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(3, n)`` products ``M b`` of symmetric ``m (6, n)`` (upper triangles) and ``b (3, n)``."""
+    return np.einsum("ijn,jn->in", m[_FULL].reshape(3, 3, -1), b)
 
 
 def leverage(lights: PixelLights, inv6: np.ndarray) -> np.ndarray:

@@ -118,9 +118,8 @@ def solve_l1(
     if not (delta > 0):
         raise ValueError(f"delta must be > 0, got {delta}")
 
-    def kernel(blk: Block) -> BlockOut:
+    def kernel(blk: Block, lights: PixelLights) -> BlockOut:
         y, s, valid = normalise(blk.intensities)
-        lights = PixelLights(blk.lights)
         g, ok, iters, conv = l1_block(y, lights, max_iter=max_iter, tol=tol, delta=delta)
         valid &= ok
         conf, resid = inlier_summary(y, lights.predict(g), s, valid, inlier_threshold)

@@ -40,7 +40,6 @@ from algorithms.normals._robust_common import (
     normalise,
     relative_step,
     solve_blocks,
-    sym3_inverse,
 )
 from algorithms.stack import ImageStack
 
@@ -66,12 +65,12 @@ def sbl_block(
         if act.size == 0:
             break
         d = gamma + lam
-        gn, okn, a = la.solve(np.reciprocal(d), ya, double=True)
+        gn, okn, inv = la.solve(np.reciprocal(d), ya, double=True)
         if it == 0:
             ok = okn.copy()
         gn[:, ~okn] = ga[:, ~okn]
         r = ya - la.predict(gn)
-        u = leverage(la, sym3_inverse(a))
+        u = leverage(la, inv)
         u += r * r  # r^2 + q
         t = np.divide(gamma, d, out=d)
         u *= t
@@ -142,9 +141,8 @@ def solve_sbl(
     if not (gamma_min > 0 and np.isfinite(gamma_min)):
         raise ValueError(f"gamma_min must be > 0, got {gamma_min}")
 
-    def kernel(blk: Block) -> BlockOut:
+    def kernel(blk: Block, lights: PixelLights) -> BlockOut:
         y, s, valid = normalise(blk.intensities)
-        lights = PixelLights(blk.lights)
         g, ok, iters, conv = sbl_block(
             y, lights, max_iter=max_iter, tol=tol, noise_variance=noise_variance, gamma_min=gamma_min
         )
