@@ -68,7 +68,7 @@ class SimulatedFirmware:
         self.trigger_pulses: list[int] = []
         self._boot = self._ms()
         self._last_host = self._boot
-        self._trigger_until = self._boot
+        self._trigger_until = self._boot - 1  # no pulse in progress at power-on (firmware: trigger_active = 0)
         self._last: tuple[int, int] | None = None
         self._cache = b""
 

@@ -134,7 +134,7 @@ class SimulatedRig:
             time.sleep(0.01)
         return self.observed()
 
-    def trigger_pulses(self) -> list[float]:
+    def trigger_pulses(self, count: int = 0) -> list[float]:
         return [float(ms) for ms in self._device.firmware.trigger_pulses]
 
     def unplug(self) -> None:
@@ -180,9 +180,10 @@ class SimavrRig:
         assert state["bad_bits"] == 0 and state["bad_frames"] == 0, state
         return self.sim.levels(state)
 
-    def trigger_pulses(self) -> list[float]:
-        # the harness reports the count and the width of the last pulse
-        state = self.sim.wait_for(lambda s: s["trigger"] == 0, 5.0)
+    def trigger_pulses(self, count: int = 0) -> list[float]:
+        # the harness reports the count and the width of the last pulse; wait until
+        # ``count`` pulses have been seen and the output is low again
+        state = self.sim.wait_for(lambda s: s["trigger"] == 0 and s["trigger_pulses"] >= count, 5.0)
         return [state["trigger_last_ms"]] * state["trigger_pulses"]
 
     def unplug(self) -> None:

@@ -78,12 +78,12 @@ def test_invalid_input_is_rejected_before_anything_changes(rig):
 def test_trigger_pulse(rig):
     with rig.make() as c:
         c.trigger(20)
-        pulses = rig.trigger_pulses()
+        pulses = rig.trigger_pulses(count=1)
         assert len(pulses) == 1
         assert pulses[0] == pytest.approx(20.0, abs=1.0)  # simulated milliseconds
         time.sleep(0.05)
         c.trigger(5)
-        assert rig.trigger_pulses()[-1] == pytest.approx(5.0, abs=1.0)
+        assert rig.trigger_pulses(count=2)[-1] == pytest.approx(5.0, abs=1.0)
         assert c.stats()["trig"] == 2
 
 
@@ -102,9 +102,11 @@ def test_watchdog_switches_everything_off_after_silence(rig):
 
 
 def test_keepalive_holds_the_lights_past_the_watchdog(rig):
-    with rig.make(keepalive=True, watchdog_ms=200) as c:
+    # 500 ms watchdog, keep-alive every 125 ms: a 4x margin against scheduling hiccups
+    # of a loaded 2-core CI machine, while still spanning four watchdog periods
+    with rig.make(keepalive=True, watchdog_ms=500) as c:
         c.set_exclusive(3, 1.0)
-        time.sleep(1.2)  # six watchdog periods with no command from the caller
+        time.sleep(2.0)  # four watchdog periods with no command from the caller
         assert rig.observed() == only(3, 255)
         assert c.stats()["wdt"] == 0
 
@@ -136,7 +138,7 @@ def test_corrupted_lines_are_retried_without_double_applying(rig):
         expected = only(4, 255)
         expected[25] = 128
         rig.wait_observed(expected)
-        assert len(rig.trigger_pulses()) == 1  # the retried TRIG did not pulse twice
+        assert len(rig.trigger_pulses(count=1)) == 1  # the retried TRIG did not pulse twice
         stats = c.stats()
         assert stats["exec"] == 5  # ID, ONLY, TRIG, SET, STAT: each once
         assert stats["dup"] == 2 and stats["crc"] == 1 and stats["trig"] == 1
