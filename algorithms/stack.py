@@ -33,7 +33,8 @@ from algorithms.errors import (
     SizeMismatchError,
     StackError,
 )
-from algorithms.lights import DistantLights, LightModel, light_model_from_dict, load_lights_txt
+from algorithms.encode import png, write_atomic
+from algorithms.lights import DistantLights, LightModel, light_model_from_dict, load_lights_txt, save_lights_txt
 
 __all__ = ["ImageStack", "load_stack", "save_stack", "read_image", "IMAGE_SUFFIXES", "list_frames"]
 
@@ -323,9 +324,6 @@ def save_stack(stack: ImageStack, folder: str | Path, *, bits: int = 16, extra_m
     ``meta.json``); ``stack.meta`` plus ``extra_meta`` to ``meta.json``. Each
     file is written atomically. Returns the paths written.
     """
-    from algorithms.encode import png, write_atomic
-    from algorithms.lights import DistantLights, save_lights_txt
-
     if bits not in (8, 16):
         raise ValueError(f"bits must be 8 or 16, got {bits}")
     folder = Path(folder)

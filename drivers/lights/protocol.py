@@ -17,8 +17,6 @@ from drivers.errors import ProtocolError
 LINE_MAX = 48
 #: bytes of a reply line including the ``\n`` (firmware ``PROTO_REPLY_MAX``)
 REPLY_MAX = 128
-#: error codes answered with seq ``-``: the line was not trusted, resending it is safe
-FRAME_ERRORS = frozenset({"E_LONG", "E_FRAME", "E_CRC"})
 
 _REPLY = re.compile(rb"^(-|\d{1,3}) (OK|ERR)(?: (.*))?\*([0-9A-Fa-f]{2})\r?\n$")
 

@@ -47,7 +47,6 @@ from drivers.errors import (
 )
 from drivers.lights.base import ControllerInfo
 from drivers.lights.protocol import (
-    FRAME_ERRORS,
     FrameError,
     Reply,
     decode,
