@@ -23,14 +23,18 @@ import numpy as np
 
 from algorithms import encode, integrate, views
 from algorithms.normals import available, solve
+from algorithms.errors import StackError
 from algorithms.stack import ImageStack
 
-__all__ = ["Options", "Artifact", "PipelineResult", "run", "ARTIFACT_KINDS", "MEDIA_TYPES"]
+__all__ = ["Options", "Artifact", "PipelineResult", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES", "MIN_SIDE"]
 
 #: artifact kinds a caller can ask for in ``Options.outputs``
 ARTIFACT_KINDS = ("normal", "normal-npy", "sobel", "curvature", "albedo", "depth", "depth-npy", "relief", "gif", "foil")
 
 MEDIA_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
+
+#: smallest frame side, pixels: the derivative views and the depth solve need two samples per axis
+MIN_SIDE = 2
 
 Progress = Callable[[str, float], None]
 
@@ -148,6 +152,24 @@ def _angles_summary(normals: np.ndarray, mask: np.ndarray) -> dict:
     }
 
 
+def check_stack(stack: ImageStack) -> None:
+    """Refuse a stack :func:`run` cannot process, before any work is done.
+
+    Raises
+    ------
+    StackError
+        No light model, fewer than 3 frames, or a frame side below
+        :data:`MIN_SIDE` pixels.
+    """
+    if stack.lights is None:
+        raise StackError("the stack has no light model (add lights.txt, a profile, or calibrate)")
+    if stack.k < 3:
+        raise StackError(f"photometric stereo needs >= 3 images, got {stack.k}")
+    h, w = stack.shape
+    if min(h, w) < MIN_SIDE:
+        raise StackError(f"frames are {w}x{h} pixels; normal views and depth need at least {MIN_SIDE} per side")
+
+
 def run(
     stack: ImageStack,
     options: Options = Options(),
@@ -173,8 +195,14 @@ def run(
     -------
     PipelineResult
         ``report["timings"]`` has ``solve`` (normal solves only, s), per-step
-        times and ``total``.
+        times and ``pipeline`` (the whole run, s).
+
+    Raises
+    ------
+    StackError
+        The stack cannot be processed (:func:`check_stack`).
     """
+    check_stack(stack)
     t_start = time.perf_counter()
     col = _Collector()
     col.timings.update(timings or {})

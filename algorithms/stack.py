@@ -304,7 +304,7 @@ def load_stack(
     meta.pop("lights", None)
     meta["source"] = str(folder)
     meta["files"] = [f.name for f in files]
-    return ImageStack(frames, model, mask_arr, dark, ambient if ambient is None else ambient, meta)
+    return ImageStack(frames, model, mask_arr, dark, ambient, meta)
 
 
 def quantise(img: np.ndarray, bits: int) -> np.ndarray:

@@ -37,7 +37,7 @@ class _Processing(BaseModel):
                                       description="normal solvers (default: the profile's)")
     foil: bool | None = Field(None, description="extract the foil and measure its misalignment (default: profile)")
     outputs: list[str] | None = Field(None, description="artifact kinds (algorithms.pipeline.ARTIFACT_KINDS); default all")
-    profile: str | None = Field(None, max_length=200, description="station profile whose processing and verdict apply")
+    profile: str | None = Field(None, max_length=200, description="station profile (a shipped name) whose processing and verdict apply")
 
 
 class InspectionCreate(_Processing):
@@ -52,7 +52,8 @@ class AnalysisParams(_Processing):
     part_id: str = Field("upload", min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:/ -]*$")
     depth: bool | None = None
     gif: bool = True
-    pixel_size_mm: float | None = Field(None, gt=0, description="pixel pitch on the part (mm), for mm-valued metrics")
+    pixel_size_mm: float | None = Field(None, gt=0, le=100, allow_inf_nan=False,
+                                         description="pixel pitch on the part (mm, at most 100), for mm-valued metrics")
 
 
 class Links(BaseModel):

@@ -63,8 +63,11 @@ def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
         if station_only:
             raise ApiError(422, "invalid_request",
                            f"this station runs profile {profile.name!r}; it cannot capture with {body.profile!r}")
-        from server.profiles import ProfileError, load_profile
+        from server.profiles import ProfileError, list_profiles, load_profile
 
+        if body.profile not in list_profiles():  # a name, never a path on the station host
+            raise ApiError(422, "invalid_request",
+                           f"no profile named {body.profile!r}; shipped: {', '.join(list_profiles())}")
         try:
             profile = load_profile(body.profile)
         except ProfileError as exc:

@@ -5,12 +5,17 @@ from __future__ import annotations
 import io
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 from tests.server.conftest import BUDDHA
 
 EXPECTED_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
+
+
+def _png(img: np.ndarray) -> bytes:
+    return cv2.imencode(".png", img)[1].tobytes()
 
 
 def _buddha_files(n=None, params=None):
@@ -108,6 +113,15 @@ def test_too_many_frames_is_413(live):
     (lambda f, d: (f, {"params": "{nope"}), "JSON"),
     (lambda f, d: (f, {"params": json.dumps({"methods": ["nope"]})}), "unknown normal method"),
     (lambda f, d: (f, {"params": json.dumps({"pixel_size_mm": -1})}), "pixel_size_mm"),
+    (lambda f, d: (f, {"params": '{"pixel_size_mm": Infinity}'}), "pixel_size_mm"),
+    (lambda f, d: (f, {"params": json.dumps({"pixel_size_mm": 1e308})}), "pixel_size_mm"),
+    # a profile is a shipped name, never a file on the station host
+    (lambda f, d: (f, {"params": json.dumps({"profile": "/etc/passwd"})}), "no profile named '/etc/passwd'"),
+    (lambda f, d: (f, {"params": json.dumps({"profile": "../profiles/ring24.toml"})}), "shipped: "),
+    # stacks the pipeline cannot process are refused at upload, not as a failed job
+    (lambda f, d: (f[:2] + [("lights", ("lights.txt", b"0 0 1\n0.3 0 1\n", "text/plain"))], d), ">= 3 images"),
+    (lambda f, d: ([("frames", (f"{i:02d}.png", _png(np.full((1, 40), 90, np.uint8)), "image/png")) for i in range(3)]
+                   + [("lights", ("lights.txt", b"0 0 1\n0.3 0 1\n0 0.3 1\n", "text/plain"))], d), "at least 2 per side"),
 ])
 def test_bad_uploads_are_422_and_leave_nothing(live, mutate, needle):
     before = len(live.client.get("/v1/inspections", params={"limit": 500}).json()["items"])

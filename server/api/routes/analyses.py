@@ -63,7 +63,8 @@ async def create_analysis(request: Request, daemon: DaemonDep):
         raise
     except Exception as exc:  # multipart parser errors (too many files, bad framing)
         status = 413 if "Too many" in str(exc) else 422
-        raise ApiError(status, "too_large" if status == 413 else "invalid_request", f"bad multipart body: {exc}")
+        raise ApiError(status, "too_large" if status == 413 else "invalid_request",
+                       f"bad multipart body: {exc}") from None
     try:
         frames = [f for f in form.getlist("frames") if isinstance(f, UploadFile)]
         lights = form.get("lights")
@@ -130,6 +131,7 @@ def _stage(job_dir: Path, frames, lights, mask, params: AnalysisParams, max_pixe
     from PIL import Image
 
     from algorithms.errors import ReliefError
+    from algorithms.pipeline import check_stack
     from algorithms.stack import load_stack, save_stack
 
     up = job_dir / "upload.tmp"
@@ -150,6 +152,7 @@ def _stage(job_dir: Path, frames, lights, mask, params: AnalysisParams, max_pixe
         _copy(mask, up / "mask.png")
     try:
         stack = load_stack(up)
+        check_stack(stack)
     except ReliefError as exc:
         names = {p.name: f.filename for p, f in zip(sorted(up.glob("[0-9]*")), frames)}
         reason = getattr(exc, "reason", str(exc))
