@@ -129,13 +129,13 @@ class LightTest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    light: int | None = Field(None, ge=0, le=255, description=(
+    light: int | None = Field(None, ge=0, le=255, strict=True, description=(
         "light index in capture order, 0..k-1 (frame NN.png of a capture: 'light 3 of 4' is 2); mapped to the "
         "controller channel through the profile's lights.channels; out of range for the profile -> 422"))
-    channel: int | None = Field(None, ge=0, le=255, description=(
+    channel: int | None = Field(None, ge=0, le=255, strict=True, description=(
         "controller channel instead (0..23 ring LEDs, 24..27 strips), e.g. to check wiring of a channel "
         "the profile does not use; a channel the controller does not have -> 422"))
-    level: int = Field(255, ge=0, le=255, description="drive level, 0..255")
+    level: int = Field(255, ge=0, le=255, strict=True, description="drive level, 0..255")
     duration_s: float = Field(1.0, gt=0, le=30)
 
     @model_validator(mode="after")

@@ -167,7 +167,8 @@ def test_light_test_by_capture_index_or_controller_channel_on_quad4(tmp_path):
         assert r.status_code == 200 and r.json()["light"] is None and spy.lit[-1][0] == 3
         for body, words in (({"light": 4}, "4 lights (0..3)"), ({"channel": 40}, "channel must be 0..27"),
                             ({"light": 1, "channel": 25}, "exactly one"), ({}, "exactly one"),
-                            ({"light": -1}, "light")):
+                            ({"light": -1}, "light"), ({"light": True}, "light"), ({"channel": "3"}, "channel"),
+                            ({"light": 1e30}, "light")):
             r = post(body)
             assert r.status_code == 422 and words in r.json()["detail"], (body, r.text)
         spec = srv.anon.get("/openapi.json").json()
