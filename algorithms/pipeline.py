@@ -14,6 +14,7 @@ Artifact names (``<m>`` is a normal method)::
 
 from __future__ import annotations
 
+import inspect
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -21,8 +22,8 @@ from typing import Callable
 
 import numpy as np
 
-from algorithms import encode, integrate, views
-from algorithms.normals import available, solve
+from algorithms import encode, foil, integrate, views
+from algorithms.normals import available, get_solver, solve
 from algorithms.errors import StackError
 from algorithms.stack import ImageStack
 
@@ -83,6 +84,10 @@ class Options:
         extra = set(self.params) - set(self.methods)
         if extra:
             raise ValueError(f"parameters given for method(s) not run: {sorted(extra)}")
+        for method, params in self.params.items():
+            _check_params(method, params)
+        if self.foil_method not in foil.FOIL_METHODS:
+            raise ValueError(f"unknown foil method {self.foil_method!r}; expected one of {', '.join(foil.FOIL_METHODS)}")
         if self.outputs is not None:
             object.__setattr__(self, "outputs", tuple(self.outputs))
             bad = set(self.outputs) - set(ARTIFACT_KINDS)
@@ -91,6 +96,17 @@ class Options:
 
     def wants(self, kind: str) -> bool:
         return self.outputs is None or kind in self.outputs
+
+
+def _check_params(method: str, params: dict) -> None:
+    """Refuse parameter names solver ``method`` does not take (before any work is done)."""
+    sig = inspect.signature(get_solver(method))
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+        return
+    names = [n for n, p in sig.parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY]
+    unknown = sorted(set(params) - set(names))
+    if unknown:
+        raise ValueError(f"{method} takes no parameter(s) {unknown}; it takes {', '.join(names) or 'none'}")
 
 
 @dataclass
@@ -268,8 +284,6 @@ def run(
                 with col.timed("views"):
                     col.add("albedo.png", encode.png(views.albedo_view(res.albedo, mask=valid)))
     if options.foil and options.wants("foil"):
-        from algorithms import foil
-
         say("foil", (n_steps - 2) / n_steps)
         with col.timed("foil"):
             fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)

@@ -87,7 +87,9 @@ def _scanimage(exe: str | None) -> str:
 
 
 def list_sane_devices(*, scanimage: str | None = None, timeout: float = 20.0) -> list[dict]:
-    """``scanimage -L`` as ``[{"name", "vendor", "model", "type"}]`` (empty when none)."""
+    """``scanimage -L`` as ``[{"name", "vendor", "model", "type"}]`` (empty when none); ``timeout`` in s, > 0."""
+    if not timeout > 0:
+        raise ValueError(f"timeout must be > 0 s, got {timeout}")
     exe = _scanimage(scanimage)
     try:
         out = subprocess.run([exe, "-f", "%d\t%v\t%m\t%t\n"], capture_output=True, text=True,

@@ -75,12 +75,15 @@ def analyze(
         try:
             result = run(stack, options, timings={"load": load_s},
                          progress=lambda step, frac: bar.update(task, completed=frac, description=step))
-        except ReliefError as exc:
+        except (ReliefError, ValueError) as exc:  # algorithms raise ValueError for inputs they cannot use
             fail(str(exc))
-    out.mkdir(parents=True, exist_ok=True)
     t1 = time.perf_counter()
-    for art in result.artifacts.values():
-        write_atomic(out / art.name, art.data)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for art in result.artifacts.values():
+            write_atomic(out / art.name, art.data)
+    except OSError as exc:
+        fail(f"cannot write to {out}: {exc.strerror or exc}")
     typer.echo(f"wrote {len(result.artifacts)} files to {out} in {time.perf_counter() - t1:.2f} s")
     for m in options.methods:
         st = result.report["stats"][m]
@@ -113,7 +116,7 @@ def render(
 ) -> None:
     """Render a synthetic dataset with ground truth (normals_gt.npy, depth_gt.npy, foil_gt.png)."""
     from algorithms import render as rnd
-    from algorithms.encode import png, write_atomic
+    from algorithms.encode import npy, png, write_atomic
     from algorithms.stack import save_stack
 
     try:
@@ -132,9 +135,12 @@ def render(
             scene = make(size, model)
     except ValueError as exc:
         fail(str(exc))
-    save_stack(scene.stack, out, bits=bits, extra_meta={"scene": name.value, "seed": seed, "foil_offset_mm": [dx, dy]})
-    np.save(out / "normals_gt.npy", scene.normals.astype(np.float32))
-    np.save(out / "depth_gt.npy", scene.surface.depth_mm.astype(np.float32))
-    if scene.foil_mask is not None:
-        write_atomic(out / "foil_gt.png", png(scene.foil_mask.astype(np.uint8) * np.uint8(255)))
+    try:
+        save_stack(scene.stack, out, bits=bits, extra_meta={"scene": name.value, "seed": seed, "foil_offset_mm": [dx, dy]})
+        write_atomic(out / "normals_gt.npy", npy(scene.normals.astype(np.float32)))
+        write_atomic(out / "depth_gt.npy", npy(scene.surface.depth_mm.astype(np.float32)))
+        if scene.foil_mask is not None:
+            write_atomic(out / "foil_gt.png", png(scene.foil_mask.astype(np.uint8) * np.uint8(255)))
+    except OSError as exc:
+        fail(f"cannot write to {out}: {exc.strerror or exc}")
     typer.echo(f"wrote {scene.stack.k} frames ({size}x{size}, {lights}) and ground truth to {out}")

@@ -45,8 +45,11 @@ def _write(out: Path, lights, comparison) -> None:
     from algorithms.calibrate import angular_errors_deg
     from algorithms.lights import save_lights_txt
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_lights_txt(out, lights)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        save_lights_txt(out, lights)
+    except OSError as exc:
+        fail(f"cannot write {out}: {exc.strerror or exc}")
     typer.echo(f"wrote {lights.k} light directions to {out}")
     if comparison is not None:
         err = angular_errors_deg(lights.directions, comparison.directions)

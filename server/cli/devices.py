@@ -62,6 +62,8 @@ def devices(
     """List serial ports, V4L2 cameras, SANE scanners and USB devices; with --profile, the rig's devices."""
     from server.profiles import ProfileError, list_profiles, load_profile
 
+    if not sane_timeout > 0:  # also refuses NaN
+        raise typer.BadParameter(f"must be a positive number of seconds, got {sane_timeout}", param_hint="--sane-timeout")
     if profiles:
         for name in list_profiles():
             typer.echo(f"{name}\t{load_profile(name).description}")

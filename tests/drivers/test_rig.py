@@ -257,12 +257,7 @@ def test_rig_rejects_mismatched_geometry():
         Rig(SimulatedLightController(), None, prof.geometry.light_model(), SequenceConfig((0, 1, 2)))
 
 
-def test_relief_devices_lists_sane_and_profile_health(tmp_path, monkeypatch):
-    cfg = tmp_path / "sane.d"
-    cfg.mkdir()
-    (cfg / "dll.conf").write_text("test\n")
-    (cfg / "test.conf").write_text("number_of_devices 1\n")
-    monkeypatch.setenv("SANE_CONFIG_DIR", str(cfg))
+def test_relief_devices_lists_sane_and_profile_health(tmp_path, sane_test_backend):
     prof = tmp_path / "small.toml"
     prof.write_text(SMALL)
     r = runner.invoke(app, ["devices", "--json", "--profile", str(prof)])
@@ -280,3 +275,6 @@ def test_relief_devices_lists_sane_and_profile_health(tmp_path, monkeypatch):
     assert "open lights" in report["open_error"] and not report["rig"]["devices"][0]["healthy"]
     r = runner.invoke(app, ["devices", "--profiles"])
     assert r.exit_code == 0 and len(r.stdout.strip().splitlines()) == 6
+    for bad_timeout in ("nan", "0", "-1"):
+        r = runner.invoke(app, ["devices", "--sane-timeout", bad_timeout])
+        assert r.exit_code == 2 and "--sane-timeout" in r.output, r.output

@@ -122,6 +122,19 @@ def test_analyze_rejects_bad_options(carton_dir, tmp_path):
     assert proc.returncode == 2 and "unknown normal method" in proc.stderr
     proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), "-p", "shadow=1", check=False)
     assert proc.returncode == 2 and "METHOD.NAME=VALUE" in proc.stderr
+    for args, needle in ((["-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
+                         (["-p", "l2.min_observations=2"], "min_observations must be >= 3"),
+                         (["--foil", "--foil-method", "nope"], "unknown foil method 'nope'")):
+        proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), *args, check=False)
+        assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_analyze_and_render_report_an_unwritable_output(carton_dir, tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    for args in (["analyze", str(carton_dir), "--no-depth", "--no-gif"], ["render", "sphere", "--size", "32"]):
+        proc = relief(*args, "--out", str(tmp_path / "file" / "out"), check=False)
+        assert proc.returncode == 2 and "cannot write to" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_help_explains_every_command():

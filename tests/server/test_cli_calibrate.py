@@ -64,6 +64,9 @@ def test_calibrate_errors_exit_non_zero_with_reason(tmp_path):
     res = runner.invoke(app, ["calibrate", "chrome", str(no_mask), "--out", str(tmp_path / "x.txt")])
     assert res.exit_code == 2 and "no sphere mask" in res.output
     assert not (tmp_path / "x.txt").exists()
+    (tmp_path / "file").write_text("not a folder")
+    res = runner.invoke(app, ["calibrate", "chrome", str(DATA / "chrome"), "--out", str(tmp_path / "file" / "x.txt")])
+    assert res.exit_code == 2 and "cannot write" in res.output, res.output  # not an OSError traceback (exit 1)
 
 
 def test_relief_console_script_runs_calibrate(tmp_path):

@@ -18,7 +18,8 @@ from drivers.scanner.sane import SaneScanner, ScannerError, list_sane_devices, p
 from server.profiles import parse_profile
 from server.station_factory import build_rig
 
-pytestmark = pytest.mark.skipif(shutil.which("scanimage") is None, reason="sane-utils not installed")
+pytestmark = [pytest.mark.skipif(shutil.which("scanimage") is None, reason="sane-utils not installed"),
+              pytest.mark.usefixtures("sane_test_backend")]
 
 PROFILE = """
 name = "scanner4-sane-test"
@@ -43,15 +44,6 @@ dark_frame = false
 ambient_frame = false
 retries = 0
 """
-
-
-@pytest.fixture(autouse=True)
-def sane_test_backend(tmp_path, monkeypatch):
-    cfg = tmp_path / "sane.d"
-    cfg.mkdir()
-    (cfg / "dll.conf").write_text("test\n")
-    (cfg / "test.conf").write_text("number_of_devices 1\n")
-    monkeypatch.setenv("SANE_CONFIG_DIR", str(cfg))
 
 
 def test_discovery_lists_the_test_device():
