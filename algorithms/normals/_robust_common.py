@@ -36,6 +36,9 @@ from algorithms.stack import ImageStack
 T = TypeVar("T")
 R = TypeVar("R")
 
+#: iterative solvers compact their active set once fewer than this fraction of its pixels still iterate
+COMPACT_BELOW = 0.75
+
 #: pixels per block of the robust solvers (k x 16384 float32 = 1.5 MB for k = 24)
 ROBUST_CHUNK = 1 << 14
 
@@ -182,6 +185,25 @@ def normalise(i: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return i * (np.float32(1) / s), s, valid
 
 
+#: columns per BLAS call of :func:`matmul_cols`: operands of a (k, 4096) float32 product stay in L2
+GEMM_COLS = 4096
+
+
+def matmul_cols(m: np.ndarray, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``m @ x`` for a small ``m (r, k)`` and wide ``x (k, n)``, in column pieces of :data:`GEMM_COLS`.
+
+    OpenBLAS runs these skinny products about twice as fast on L2-resident
+    pieces as on a whole ``(k, 32768)`` block (measured 0.46 vs 0.92 ns per
+    element of ``x`` for ``r = 7, k = 24``).
+    """
+    n = x.shape[1]
+    if out is None:
+        out = np.empty((m.shape[0], n), np.result_type(m, x))
+    for c in range(0, n, GEMM_COLS):
+        np.matmul(m, x[:, c : c + GEMM_COLS], out=out[:, c : c + GEMM_COLS])
+    return out
+
+
 class PixelLights:
     """The light vectors of one block, with their ``l l^T`` terms cached.
 
@@ -206,6 +228,7 @@ class PixelLights:
         else:
             self.o6 = outer6(l)  # (n, k, 6)
         if self.shared:  # [o6; 1]: the weight sum comes with A from one product
+            self.o6t = np.ascontiguousarray(self.o6.T, dtype=np.float32)  # (k, 6)
             self._o7 = np.vstack([self.o6, np.ones((1, l.shape[0]), np.float32)]).astype(np.float32)
             self._lt = np.ascontiguousarray(l.T, dtype=np.float32)
 
@@ -218,7 +241,7 @@ class PixelLights:
     def predict(self, gT: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``(k, n)`` float32 ``l_j . g`` for ``gT (3, n)`` (into ``out`` if given)."""
         if self.shared:
-            return np.matmul(self.l, gT, out=out)
+            return matmul_cols(self.l, gT, out)
         return np.einsum("nkc,cn->kn", self.l, gT, out=out)
 
     def moments(self, w: np.ndarray, wy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -228,8 +251,8 @@ class PixelLights:
         lights these are two BLAS products, ``[O6; 1] @ w`` and ``L^T @ wy``.
         """
         if self.shared:
-            a7 = self._o7 @ w
-            return a7[:6], self._lt @ wy, a7[6]
+            a7 = matmul_cols(self._o7, w)
+            return a7[:6], matmul_cols(self._lt, wy), a7[6]
         return (np.einsum("kn,nkc->cn", w, self.o6, optimize=True),
                 np.einsum("kn,nkc->cn", wy, self.l, optimize=True), w.sum(axis=0))
 
@@ -278,8 +301,6 @@ class PixelLights:
         return np.sqrt(np.einsum("nkc,nkc->nk", self.l, self.l)).mean(axis=1)
 
 
-#: gathers of the upper triangle (a00, a01, a02, a11, a12, a22) that give the cofactors in four products
-_COF = (np.array([3, 2, 1, 0, 1, 0]), np.array([5, 4, 4, 5, 2, 3]), np.array([4, 1, 2, 2, 0, 1]), np.array([4, 5, 3, 2, 4, 1]))
 #: full symmetric 3x3 rows from the upper triangle
 _FULL = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 
@@ -299,15 +320,15 @@ def sym3_inverse(a: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndar
     inv : (6, n) array
         Upper triangles of the inverses, zero where singular.
     ok : (n,) bool
-
-    Few numpy calls on stacked rows (four gathers, not 30 row products): the
-    robust solvers run it on threads, and every call hands the GIL over.
     """
-    p, q, r, t = _COF
-    c = a[p] * a[q]
-    c -= a[r] * a[t]  # cofactors, upper triangle
+    a00, a01, a02, a11, a12, a22 = a
+    c = np.empty_like(a)  # cofactors, in place: few temporaries
+    for row, (p, q, r, t) in enumerate(((a11, a22, a12, a12), (a02, a12, a01, a22), (a01, a12, a02, a11),
+                                        (a00, a22, a02, a02), (a01, a02, a00, a12), (a00, a11, a01, a01))):
+        np.multiply(p, q, out=c[row])
+        c[row] -= r * t
     det = np.einsum("cn,cn->n", a[:3], c[:3])
-    tr = a[0] + a[3] + a[5]
+    tr = a00 + a11 + a22
     ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
     c *= np.divide(1, det, out=np.zeros_like(det), where=ok)
     return c, ok
@@ -318,17 +339,17 @@ def sym3_apply(m: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ijn,jn->in", m[_FULL].reshape(3, 3, -1), b)
 
 
-def leverage(lights: PixelLights, inv6: np.ndarray) -> np.ndarray:
-    """``(k, n)`` float32 quadratic forms ``l_j^T P^{-1} l_j`` for inverses ``inv6 (6, n)``.
+def leverage(lights: PixelLights, inv6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``(k, n)`` float32 quadratic forms ``l_j^T P^{-1} l_j`` for inverses ``inv6 (6, n)`` (into ``out``).
 
     ``l l^T`` is stored as its upper triangle, so the off-diagonal terms of
-    ``P^{-1}`` count twice.
+    ``P^{-1}`` count twice. The product is float32 (the forms are sums of
+    six well-scaled terms).
     """
-    twice = np.array([1, 2, 2, 1, 2, 1], inv6.dtype)[:, None]
-    m = inv6 * twice
+    m = (inv6 * np.array([1, 2, 2, 1, 2, 1], inv6.dtype)[:, None]).astype(np.float32)
     if lights.shared:
-        return (lights.o6.T.astype(m.dtype) @ m).astype(np.float32)
-    return np.einsum("nkc,cn->kn", lights.o6, m.astype(np.float32), optimize=True)
+        return matmul_cols(lights.o6t, m, out)
+    return np.einsum("nkc,cn->kn", lights.o6, m, out=out)
 
 
 def inlier_summary(
@@ -353,6 +374,17 @@ def finish_g(gT: np.ndarray, s: np.ndarray, valid: np.ndarray) -> np.ndarray:
     g = gT.T * s[:, None]
     g[~valid] = 0
     return g
+
+
+class Scratch:
+    """A reusable float32 buffer handing out contiguous ``(k, n)`` views (no page faults per iteration)."""
+
+    def __init__(self, k: int, n: int):
+        self._buf = np.empty(k * n, np.float32)
+        self.k = k
+
+    def view(self, n: int) -> np.ndarray:
+        return self._buf[: self.k * n].reshape(self.k, n)
 
 
 def relative_step(g_new: np.ndarray, g_old: np.ndarray) -> np.ndarray:

@@ -25,8 +25,10 @@ from algorithms.normals._common import Block
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
     ROBUST_CHUNK,
+    COMPACT_BELOW,
     BlockOut,
     PixelLights,
+    Scratch,
     check_common,
     finish_g,
     inlier_summary,
@@ -42,20 +44,26 @@ def l1_block(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IRLS for ``min_g ||y - L g||_1`` on normalised intensities ``y (k, n)``.
 
+    A pixel's result is frozen when it converges; the active columns are
+    compacted once fewer than :data:`COMPACT_BELOW`
+    of them still iterate (pixels are independent, so only the cost changes).
+
     Returns ``gT (3, n)``, ``ok (n,)`` (non-singular), ``iterations (n,)`` and
     ``converged (n,)``.
     """
-    n = y.shape[1]
+    k, n = y.shape
     g, ok, _ = lights.solve(None, y)  # least-squares start
     iters = np.zeros(n, np.int32)
     conv = np.zeros(n, bool)
     act = np.flatnonzero(ok)
+    live = np.ones(act.size, bool)
     ya, la, ga = y[:, act], lights.take(act), g[:, act]
     dlt = np.float32(delta)
+    w_buf = Scratch(k, act.size)
     for _ in range(max_iter):
         if act.size == 0:
             break
-        w = la.predict(ga)
+        w = la.predict(ga, out=w_buf.view(act.size))
         np.subtract(ya, w, out=w)
         np.abs(w, out=w)
         np.maximum(w, dlt, out=w)
@@ -63,14 +71,19 @@ def l1_block(
         gn, okn, _ = la.solve(w, ya, double=True)
         gn[:, ~okn] = ga[:, ~okn]
         step = relative_step(gn, ga)
-        iters[act] += 1
-        g[:, act] = gn
-        done = (step <= tol) | ~okn
+        fin = act[live]
+        iters[fin] += 1
+        g[:, fin] = gn[:, live]
+        done = live & ((step <= tol) | ~okn)
         conv[act[done & okn]] = True
-        if done.any():
-            keep = ~done
-            act, ya, gn, la = act[keep], ya[:, keep], gn[:, keep], la.take(keep)
+        live &= ~done
         ga = gn
+        n_live = int(live.sum())
+        if n_live == 0:
+            break
+        if n_live < COMPACT_BELOW * act.size:
+            act, ya, ga, la = act[live], ya[:, live], ga[:, live], la.take(live)
+            live = np.ones(n_live, bool)
     return g, ok, iters, conv
 
 

@@ -63,23 +63,27 @@ DEFAULT_SCHEDULE = (0.2, 0.1, 0.05)
 #: a pixel whose last pass moved its normal by less than this (radians) counts as converged
 STABLE_STEP = 1.7e-3
 
+#: pixels per piece of a sweep: the (k, piece) scratch arrays of a thread stay in its L2 cache
+PIECE = 4096
+
+#: stands in for shadowed observations: it fails every inlier test, and weight 0 times it is 0
+_DARK = np.float32(1e30)
+
 
 class _Fit:
-    """Per-pixel weighted least-squares state: ``g (3, n)``, ``A (6, n)``, ``b (3, n)``, counts, ``sum w i^2``."""
+    """Per-pixel weighted least squares from its moments: ``g (3, n)``, ``ok``, and what the residual needs."""
 
-    __slots__ = ("g", "a", "b", "count", "wii", "ok")
+    __slots__ = ("g", "b", "count", "wii", "ok")
 
-    def __init__(self, lights: PixelLights, w: np.ndarray, i: np.ndarray, wi: np.ndarray):
-        np.multiply(w, i, out=wi)
-        self.a, self.b, self.count = lights.moments(w, wi)
-        self.wii = np.einsum("kn,kn->n", wi, i)
-        inv, self.ok = sym3_inverse(self.a)
-        self.g = sym3_apply(inv, self.b)
+    def __init__(self, a: np.ndarray, b: np.ndarray, count: np.ndarray, wii: np.ndarray):
+        inv, self.ok = sym3_inverse(a)
+        self.g = sym3_apply(inv, b)
+        self.b, self.count, self.wii = b, count, wii
 
-    def put(self, pixels: np.ndarray, other: "_Fit", cols: np.ndarray | slice = slice(None)) -> None:
-        """Take ``other``'s values ``[..., cols]`` for the pixels ``pixels`` (index or mask)."""
+    def put(self, pixels: np.ndarray, other: "_Fit") -> None:
+        """Take ``other``'s values for the pixels ``pixels`` (bool mask)."""
         for name in self.__slots__:
-            getattr(self, name)[..., pixels] = getattr(other, name)[..., cols]
+            getattr(self, name)[..., pixels] = getattr(other, name)[..., pixels]
 
     def residual_sq(self) -> np.ndarray:
         """``sum_j w_j (i_j - l_j . g)^2 = sum w i^2 - g . b`` (``A g = b``), float64, >= 0."""
@@ -88,21 +92,64 @@ class _Fit:
 
 
 class Workspace:
-    """Reusable ``(k, n)`` scratch arrays of one thread (fresh large arrays cost page faults every pass)."""
+    """One thread's scratch arrays, reused by every block (fresh large arrays cost page faults)."""
 
     def __init__(self):
-        self._f32 = np.empty(0, np.float32)
-        self._bool = np.empty(0, bool)
+        self._k = 0
+        self._block = np.empty(0, np.float32)
 
-    def arrays(self, k: int, n: int) -> tuple[np.ndarray, ...]:
-        """Contiguous ``(k, n)`` views: three float32 and two bool arrays."""
-        size = k * n
-        if self._f32.size < 3 * size:
-            self._f32 = np.empty(3 * size, np.float32)
-            self._bool = np.empty(2 * size, bool)
-        f, b = self._f32, self._bool
-        return (f[:size].reshape(k, n), f[size:2 * size].reshape(k, n), f[2 * size:3 * size].reshape(k, n),
-                b[:size].reshape(k, n), b[size:2 * size].reshape(k, n))
+    def pieces(self, k: int) -> tuple[np.ndarray, ...]:
+        """``(k, PIECE)`` float32 weights, weighted intensities, residuals and a bool inlier array."""
+        if self._k != k:
+            self._k = k
+            self._pieces = tuple(np.empty((k, PIECE), np.float32) for _ in range(3)) + (np.empty((k, PIECE), bool),)
+        return self._pieces
+
+    def block(self, k: int, n: int) -> np.ndarray:
+        """A contiguous ``(k, n)`` float32 array."""
+        if self._block.size < k * n:
+            self._block = np.empty(k * n, np.float32)
+        return self._block[: k * n].reshape(k, n)
+
+
+def _sweep(
+    i: np.ndarray,
+    lights: PixelLights,
+    ws: Workspace,
+    *,
+    upper: np.ndarray | None = None,
+    g: np.ndarray | None = None,
+    band: np.ndarray | None = None,
+) -> tuple[np.ndarray, ...]:
+    """One pass over ``i (k, n)`` (shadows set to :data:`_DARK`), piece by piece: inlier weights and their moments.
+
+    An observation is an inlier when it stays below ``upper (n,)`` (the
+    trimmed start) or within ``band (n,)`` of the prediction of ``g (3, n)``.
+    Returns ``A (6, n)``, ``b (3, n)``, the inlier counts and
+    ``sum_j w_j i_j^2`` (float64).
+    """
+    k, n = i.shape
+    a7 = np.empty((7, n), np.float32)
+    b = np.empty((3, n), np.float32)
+    wii = np.empty(n, np.float64)
+    w_, wi_, r_, inl_ = ws.pieces(k)
+    for c in range(0, n, PIECE):
+        sl = slice(c, min(c + PIECE, n))
+        m = sl.stop - c
+        ic, w, wi, r, inl = i[:, sl], w_[:, :m], wi_[:, :m], r_[:, :m], inl_[:, :m]
+        lc = lights.take(sl)
+        if g is None:
+            np.less(ic, upper[sl], out=inl)
+        else:
+            lc.predict(g[:, sl], out=r)
+            np.subtract(ic, r, out=r)
+            np.abs(r, out=r)
+            np.less_equal(r, band[sl], out=inl)
+        np.copyto(w, inl)
+        np.multiply(w, ic, out=wi)
+        a7[:6, sl], b[:, sl], a7[6, sl] = lc.moments(w, wi)
+        wii[sl] = np.einsum("kn,kn->n", wi, ic)
+    return a7[:6], b, a7[6], wii
 
 
 def trimmed_block(
@@ -121,32 +168,28 @@ def trimmed_block(
     Returns the final :class:`_Fit` and ``stable (n,)`` (the last pass moved
     ``g`` by less than :data:`STABLE_STEP`).
     """
-    w, wi, r, lit, inl = ws.arrays(*i.shape)
-    np.greater(i, np.float32(shadow_threshold) * s, out=lit)
-    np.less(i, np.float32(highlight_threshold) * s, out=inl)
-    inl &= lit  # lit, and not a highlight
-    np.copyto(w, inl)
-    fit = _Fit(lights, w, i, wi)
-    few = np.flatnonzero(~fit.ok | (fit.count < min_observations))
-    if few.size:  # too few observations in the band: start from all of them
-        ones = np.ones((i.shape[0], few.size), np.float32)
-        fit.put(few, _Fit(lights.take(few), ones, i[:, few], np.empty_like(ones)))
+    k, n = i.shape
+    iz = ws.block(k, n)  # i with the shadows set to _DARK
+    np.copyto(iz, i)
+    np.copyto(iz, _DARK, where=i <= np.float32(shadow_threshold) * s)
+    a, b, count, wii = _sweep(iz, lights, ws, upper=np.float32(highlight_threshold) * s)
+    few = count < min_observations
+    if few.any():  # too few observations in the band: start from all of them
+        idx = np.flatnonzero(few)
+        ic = i[:, idx]
+        a[:, idx], b[:, idx], count[idx] = lights.take(idx).moments(np.ones_like(ic), ic)
+        wii[idx] = np.einsum("kn,kn->n", ic, ic)
+    fit = _Fit(a, b, count, wii)
     lbar = lights.mean_norm()
-    stable = np.zeros(i.shape[1], bool)
+    stable = np.zeros(n, bool)
     for t, tau in enumerate(schedule):
         band = np.float32(tau) * np.sqrt(np.einsum("cn,cn->n", fit.g, fit.g)) * lbar
-        lights.predict(fit.g, out=r)
-        np.subtract(i, r, out=r)
-        np.abs(r, out=r)
-        np.less_equal(r, band, out=inl)
-        inl &= lit
-        np.copyto(w, inl)
-        new = _Fit(lights, w, i, wi)
+        new = _Fit(*_sweep(iz, lights, ws, g=fit.g, band=band))
         bad = ~new.ok | (new.count < min_observations)
         if t == len(schedule) - 1:
             stable = relative_step(new.g, fit.g) < STABLE_STEP
         if bad.any():  # too few inliers left (or singular): keep the previous solution
-            new.put(bad, fit, bad)
+            new.put(bad, fit)
             stable |= bad
         fit = new
     return fit, stable
@@ -212,7 +255,7 @@ def solve_robust(
     opts = dict(schedule=schedule, shadow_threshold=shadow_threshold, highlight_threshold=highlight_threshold,
                 min_observations=min_observations)
 
-    local = threading.local()
+    local = threading.local()  # one Workspace per worker thread
 
     def kernel(blk: Block, lights: PixelLights) -> BlockOut:
         i = blk.intensities

@@ -31,8 +31,10 @@ from algorithms.normals._common import Block
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
     ROBUST_CHUNK,
+    COMPACT_BELOW,
     BlockOut,
     PixelLights,
+    Scratch,
     check_common,
     finish_g,
     inlier_summary,
@@ -49,44 +51,60 @@ def sbl_block(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """SBL on normalised intensities ``y (k, n)``.
 
+    A pixel's result and iteration count are frozen when it converges; the
+    active columns are compacted only when a quarter of them have finished
+    (each pixel's iteration is independent of the others, so this changes
+    nothing but the cost).
+
     Returns ``gT (3, n)``, ``ok (n,)``, ``iterations (n,)``, ``converged (n,)``.
     """
-    n = y.shape[1]
+    k, n = y.shape
     lam = np.float32(noise_variance)
     gmin = np.float32(gamma_min)
     g = np.zeros((3, n), np.float32)
-    ok = np.ones(n, bool)
     iters = np.zeros(n, np.int32)
     conv = np.zeros(n, bool)
-    act = np.arange(n)
-    ya, la, ga = y, lights, g
-    gamma = np.ones_like(y)  # first step: the least-squares solution
+    act = np.arange(n)  # columns still iterated ...
+    live = np.ones(n, bool)  # ... and which of them have not finished
+    ya, la, ga = y, lights, None
+    d_buf, r_buf, q_buf, gamma_buf = (Scratch(k, n) for _ in range(4))
+    gamma = gamma_buf.view(n)
+    gamma.fill(1)  # first step: the least-squares solution
     for it in range(max_iter):
-        if act.size == 0:
-            break
-        d = gamma + lam
-        gn, okn, inv = la.solve(np.reciprocal(d), ya, double=True)
-        if it == 0:
+        m = act.size
+        w = np.add(gamma, lam, out=d_buf.view(m))
+        np.reciprocal(w, out=w)  # 1 / (gamma + lambda)
+        gn, okn, inv = la.solve(w, ya, double=True)
+        if ga is None:
             ok = okn.copy()
-        gn[:, ~okn] = ga[:, ~okn]
-        r = ya - la.predict(gn)
-        u = leverage(la, inv)
-        u += r * r  # r^2 + q
-        t = np.divide(gamma, d, out=d)
-        u *= t
-        u += lam
-        u *= t  # t (t (r^2 + q) + lambda)
-        np.maximum(u, gmin, out=u)
-        gamma = u
-        step = relative_step(gn, ga) if it else np.full(act.size, np.inf, np.float32)
-        iters[act] += 1
-        g[:, act] = gn
-        done = (step <= tol) | ~okn
+        else:
+            gn[:, ~okn] = ga[:, ~okn]
+        r = la.predict(gn, out=r_buf.view(m))
+        np.subtract(ya, r, out=r)
+        np.square(r, out=r)
+        r += leverage(la, inv, out=q_buf.view(m))  # r^2 + q
+        t = np.multiply(gamma, w, out=gamma)  # gamma / (gamma + lambda)
+        r *= t
+        r += lam
+        r *= t  # t (t (r^2 + q) + lambda)
+        gamma = np.maximum(r, gmin, out=r)
+        gamma_buf, r_buf = r_buf, gamma_buf
+        step = relative_step(gn, ga) if ga is not None else np.full(m, np.inf, np.float32)
+        fin = act[live]
+        iters[fin] += 1
+        g[:, fin] = gn[:, live]
+        done = live & ((step <= tol) | ~okn)
         conv[act[done & okn]] = True
-        if done.any():
-            keep = ~done
-            act, ya, gn, gamma, la = act[keep], ya[:, keep], gn[:, keep], gamma[:, keep], la.take(keep)
+        live &= ~done
         ga = gn
+        n_live = int(live.sum())
+        if n_live == 0:
+            break
+        if n_live < COMPACT_BELOW * m:
+            act, ya, ga, la = act[live], ya[:, live], ga[:, live], la.take(live)
+            gamma = np.compress(live, gamma, axis=1, out=r_buf.view(n_live))
+            gamma_buf, r_buf = r_buf, gamma_buf
+            live = np.ones(n_live, bool)
     return g, ok, iters, conv
 
 
