@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
+import httpx
 import pytest
 
 from tests.server.conftest import TOKEN, LiveServer
@@ -108,7 +110,7 @@ def test_metrics_count_finished_inspections(live, carton):
 
 def test_events_stream_inspection_changes(live):
     events = live.events()
-    name, data = events.get(timeout=10)
+    name, data = events.get(timeout=60)
     assert name == "station" and "state" in data
     job_id = live.client.post("/v1/inspections", json={"part_id": "sse-1"}).json()["id"]
     seen = []
@@ -126,14 +128,24 @@ def test_events_stream_inspection_changes(live):
 def test_full_queue_is_429_with_retry_after(tmp_path):
     prof = small_profile(tmp_path, "ring24-q2", queue_size=2)
     with LiveServer(tmp_path / "data", profile=str(prof), workers=1) as srv:
+        # hold the station thread so nothing leaves the queue, however fast a capture is on this machine
+        running, release = threading.Event(), threading.Event()
+        hold = threading.Thread(target=srv.daemon.station.call,
+                                args=(lambda rig: running.set() or release.wait(60),), kwargs={"timeout": 90})
+        hold.start()
+        assert running.wait(60)
         codes, retry = [], None
-        for i in range(8):
-            r = srv.client.post("/v1/inspections", json={"part_id": f"q-{i}"})
-            codes.append(r.status_code)
-            if r.status_code == 429:
-                retry = r.headers["retry-after"]
-                assert r.json()["error"] == "queue_full"
-        assert 429 in codes and codes[:2] == [202, 202]
+        try:
+            for i in range(4):
+                r = srv.client.post("/v1/inspections", json={"part_id": f"q-{i}"})
+                codes.append(r.status_code)
+                if r.status_code == 429:
+                    retry = r.headers["retry-after"]
+                    assert r.json()["error"] == "queue_full"
+        finally:
+            release.set()
+            hold.join(30)
+        assert codes == [202, 202, 429, 429]
         assert retry is not None and int(retry) >= 1
 
 
@@ -163,7 +175,8 @@ def test_protected_reads(tmp_path):
         assert srv.client.get("/v1/station").status_code == 200
         login = srv.anon.get("/login", params={"token": TOKEN}, follow_redirects=False)
         assert login.status_code == 303
-        assert srv.anon.get("/", cookies={"relief_token": TOKEN}).status_code == 200
+        with httpx.Client(base_url=srv.url, cookies={"relief_token": login.cookies["relief_token"]}) as browser:
+            assert browser.get("/").status_code == 200
         assert srv.anon.get("/healthz").status_code == 200
 
 

@@ -91,17 +91,23 @@ def test_chrome_calibration_finds_the_true_lights_and_inspections_use_them(scann
 
 
 def test_a_second_calibration_while_one_is_queued_is_409(scanner):
-    # a light test holds the station thread; the first calibration queues behind it
-    hold = threading.Thread(target=scanner.client.post, args=("/v1/station/lights",),
-                            kwargs={"json": {"light": 0, "duration_s": 1.5}})
+    # a station command blocks the station thread until released; the first calibration queues behind it
+    station = scanner.daemon.station
+    running, release = threading.Event(), threading.Event()
+    hold = threading.Thread(target=station.call, args=(lambda rig: running.set() or release.wait(120),),
+                            kwargs={"timeout": 150})
     hold.start()
-    time.sleep(0.2)
+    assert running.wait(60)
     first: list = []
     t = threading.Thread(target=lambda: first.append(
         scanner.client.post("/v1/station/calibrate", json={"kind": "flat-field"}, timeout=120)))
     t.start()
-    time.sleep(0.4)
+    deadline = time.monotonic() + 60
+    while not station._cal_pending:  # the first request has been accepted and waits for the station thread
+        assert time.monotonic() < deadline and t.is_alive(), "the first calibration never queued"
+        time.sleep(0.01)
     second = scanner.client.post("/v1/station/calibrate", json={"kind": "chrome"})
+    release.set()
     t.join(120)
     hold.join(30)
     assert second.status_code == 409 and second.json()["error"] == "calibration_running"
