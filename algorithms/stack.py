@@ -20,6 +20,8 @@ of R, G and B.
 from __future__ import annotations
 
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -237,11 +239,17 @@ def load_stack(
     first = read_image(files[0], colour=colour)
     frames = np.empty((len(files),) + first.shape, np.float32)
     frames[0] = first
-    for i, f in enumerate(files[1:], 1):
-        img = read_image(f, colour=colour)
-        if img.shape[:2] != first.shape[:2]:
-            raise SizeMismatchError(f"image is {img.shape[:2]}, {files[0].name} is {first.shape[:2]}", f)
+
+    def _read_into(i: int) -> None:
+        img = read_image(files[i], colour=colour)
+        if img.shape != first.shape:
+            raise SizeMismatchError(f"image is {img.shape[:2]}, {files[0].name} is {first.shape[:2]}", files[i])
         frames[i] = img
+
+    # decoding (libpng/zlib in OpenCV) releases the GIL: two threads nearly halve the load time
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        for fut in [pool.submit(_read_into, i) for i in range(1, len(files))]:
+            fut.result()  # re-raises the first typed error, in file order
     shape = first.shape[:2]
 
     meta: dict = {}
