@@ -19,7 +19,7 @@ from typing import Protocol, Union, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Frame", "ImagerInfo", "Imager", "Cue", "to_unit_float", "crop_roi"]
+__all__ = ["Frame", "ImagerInfo", "Imager", "Cue", "CameraSettings", "to_unit_float", "crop_roi"]
 
 Cue = Union[int, str]
 """What the lights show for the next grab: a light index, ``"dark"`` or ``"ambient"``."""
@@ -112,6 +112,43 @@ class Imager(Protocol):
 
     def grab(self, timeout: float) -> Frame:
         """Deliver one frame within ``timeout`` s; raise ``DeviceTimeout`` otherwise."""
+
+
+class CameraSettings:
+    """:meth:`Imager.configure` for cameras that keep ``_exposure`` (ms), ``_gain`` and ``_roi``.
+
+    Values are checked before anything is stored; live cameras extend it to
+    push the new exposure and gain to the device.
+    """
+
+    _exposure: float | None
+    _gain: float | None
+    _roi: tuple[int, int, int, int] | None
+
+    def configure(self, *, exposure_ms: float | None = None, gain: float | None = None,
+                  roi: tuple[int, int, int, int] | None = None) -> None:
+        """Set exposure (ms, > 0), gain (> 0) and ROI ``(x, y, w, h)``; ``None`` keeps the current value.
+
+        Raises
+        ------
+        ValueError
+            A non-positive or NaN exposure or gain, or an ROI that is not four
+            integers with ``x, y >= 0`` and ``w, h >= 1``.
+        """
+        if exposure_ms is not None and not exposure_ms > 0:
+            raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
+        if gain is not None and not gain > 0:
+            raise ValueError(f"gain must be > 0, got {gain}")
+        if roi is not None:
+            roi = tuple(int(v) for v in roi)
+            if len(roi) != 4 or roi[0] < 0 or roi[1] < 0 or roi[2] < 1 or roi[3] < 1:
+                raise ValueError(f"roi must be (x >= 0, y >= 0, w >= 1, h >= 1), got {roi}")
+        if exposure_ms is not None:
+            self._exposure = float(exposure_ms)
+        if gain is not None:
+            self._gain = float(gain)
+        if roi is not None:
+            self._roi = roi
 
 
 def to_unit_float(img: np.ndarray) -> tuple[np.ndarray, int]:

@@ -31,7 +31,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from drivers.cameras.base import Cue, Frame, ImagerInfo, crop_roi, to_unit_float
+from drivers.cameras.base import CameraSettings, Cue, Frame, ImagerInfo, crop_roi, to_unit_float
 from drivers.errors import DeviceDisconnected, DeviceNotFound, DeviceTimeout, DriverError
 
 __all__ = ["OpenCVCamera", "EndOfStream"]
@@ -47,7 +47,7 @@ def _source(device: int | str) -> int | str:
     return device
 
 
-class OpenCVCamera:
+class OpenCVCamera(CameraSettings):
     """A ``cv2.VideoCapture`` source behind the :class:`~drivers.cameras.base.Imager` interface.
 
     Parameters
@@ -167,12 +167,7 @@ class OpenCVCamera:
 
     def configure(self, *, exposure_ms: float | None = None, gain: float | None = None,
                   roi: tuple[int, int, int, int] | None = None) -> None:
-        if exposure_ms is not None:
-            self._exposure = float(exposure_ms)
-        if gain is not None:
-            self._gain = float(gain)
-        if roi is not None:
-            self._roi = tuple(int(v) for v in roi)
+        super().configure(exposure_ms=exposure_ms, gain=gain, roi=roi)
         if self._cap is not None and (exposure_ms is not None or gain is not None):
             self._run(self._apply_settings, self._open_timeout, "configure")
 

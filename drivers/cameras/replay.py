@@ -18,13 +18,13 @@ import numpy as np
 
 from algorithms.errors import StackError
 from algorithms.stack import list_frames, read_image
-from drivers.cameras.base import Cue, Frame, ImagerInfo, crop_roi
+from drivers.cameras.base import CameraSettings, Cue, Frame, ImagerInfo, crop_roi
 from drivers.errors import DeviceNotFound, DriverError, NotSupported
 
 __all__ = ["ReplayCamera"]
 
 
-class ReplayCamera:
+class ReplayCamera(CameraSettings):
     """Serve the frames of a dataset folder.
 
     Parameters
@@ -75,15 +75,6 @@ class ReplayCamera:
             shape = (self._roi[3], self._roi[2])
         return ImagerInfo(self.kind, f"replay of {self.folder}",
                           {"folder": str(self.folder.resolve()), "frames": len(self._files)}, shape, self._bits)
-
-    def configure(self, *, exposure_ms: float | None = None, gain: float | None = None,
-                  roi: tuple[int, int, int, int] | None = None) -> None:
-        if exposure_ms is not None:
-            self._exposure = float(exposure_ms)
-        if gain is not None:
-            self._gain = float(gain)
-        if roi is not None:
-            self._roi = tuple(int(v) for v in roi)
 
     def cue(self, shot: Cue) -> None:
         self._next = shot

@@ -31,7 +31,7 @@ import numpy as np
 
 from algorithms.lights import LightModel
 from algorithms.render import Surface
-from drivers.cameras.base import Cue, Frame, ImagerInfo, crop_roi
+from drivers.cameras.base import CameraSettings, Cue, Frame, ImagerInfo, crop_roi
 from drivers.errors import DeviceDisconnected, DeviceTimeout, DriverError
 
 __all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS", "TARGETS"]
@@ -44,7 +44,7 @@ TARGETS = ("part", "chrome", "flat")
 LevelSource = Callable[[], Mapping[int, float] | Sequence[float]]
 
 
-class SimulatedCamera:
+class SimulatedCamera(CameraSettings):
     """A camera looking at a synthetic :class:`~algorithms.render.Surface`.
 
     Parameters
@@ -154,19 +154,6 @@ class SimulatedCamera:
         shape = (h, w) if self._roi is None else (self._roi[3], self._roi[2])
         return ImagerInfo(self.kind, "simulated camera", {"scene": self.surface.meta.get("scene", "surface"),
                                                           "sensor": [w, h]}, shape, self.bits)
-
-    def configure(self, *, exposure_ms: float | None = None, gain: float | None = None,
-                  roi: tuple[int, int, int, int] | None = None) -> None:
-        if exposure_ms is not None:
-            if not exposure_ms > 0:
-                raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
-            self._exposure = float(exposure_ms)
-        if gain is not None:
-            if not gain > 0:
-                raise ValueError(f"gain must be > 0, got {gain}")
-            self._gain = float(gain)
-        if roi is not None:
-            self._roi = tuple(int(v) for v in roi)
 
     def cue(self, shot: Cue) -> None:
         """Ignored: the simulated camera sees what the controller shows."""

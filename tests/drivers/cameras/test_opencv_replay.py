@@ -130,3 +130,20 @@ def test_replay_serves_frames_by_cue(tmp_path):
         cam.grab(1)
     with pytest.raises(DeviceNotFound):
         ReplayCamera(tmp_path / "nope").open()
+
+
+def test_configure_checks_values_before_storing_them(tmp_path):
+    frames = np.stack([np.full((12, 16), v / 255, np.float32) for v in _levels(3)])
+    save_stack(ImageStack(frames, DistantLights(np.eye(3) + [0, 0, 1])), tmp_path, bits=16)
+    for cam in (ReplayCamera(tmp_path), OpenCVCamera(str(tmp_path / "%02d.png"), flush_frames=0)):
+        cam.open()
+        try:
+            for bad in ({"exposure_ms": 0}, {"exposure_ms": float("nan")}, {"gain": -1.0},
+                        {"roi": (0, 0, 0, 4)}, {"roi": (-1, 0, 4, 4)}, {"roi": (0, 0, 4)}):
+                with pytest.raises(ValueError):
+                    cam.configure(**bad)
+            cam.configure(exposure_ms=12.5, roi=(2, 1, 8, 6))
+            f = cam.grab(5)
+            assert f.shape == (6, 8) and f.exposure_ms == 12.5 and cam.info().shape == (6, 8)
+        finally:
+            cam.close()
