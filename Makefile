@@ -27,5 +27,6 @@ bench: $(STAMP)  ## run the benchmarks (prints tables, writes bench/results/*.js
 firmware:  ## build the LED-controller firmware and its host tests
 	$(MAKE) -C firmware
 
-clean:
+clean:  ## remove .venv and the build outputs
 	rm -rf $(VENV) build *.egg-info
+	$(MAKE) -C firmware clean
