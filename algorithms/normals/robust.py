@@ -16,7 +16,9 @@ solution explains, all pixels of a block at once:
        |i_j - l_j . g| <= tau_t * rho,
 
    with ``rho = |g| * mean_j |l_j|`` the pixel's brightest Lambertian
-   intensity and ``tau_t`` an annealed schedule (default 0.2, 0.1, 0.05).
+   intensity and ``tau_t`` an annealed schedule (default 0.2, 0.05; a third
+   pass, 0.2, 0.1, 0.05, gains 0.1-0.15 deg on scenes with strong highlights
+   for 25 % more time).
 
 This is a hard-redescending (L0-like) M-estimator computed by a fixed number
 of weighted least-squares passes; a pass that would leave a pixel with fewer
@@ -47,7 +49,6 @@ import numpy as np
 from algorithms.normals._common import Block
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
-    ROBUST_CHUNK,
     BlockOut,
     PixelLights,
     check_common,
@@ -58,13 +59,18 @@ from algorithms.normals._robust_common import (
 )
 from algorithms.stack import ImageStack
 
-DEFAULT_SCHEDULE = (0.2, 0.1, 0.05)
+DEFAULT_SCHEDULE = (0.2, 0.05)
 
 #: a pixel whose last pass moved its normal by less than this (radians) counts as converged
 STABLE_STEP = 1.7e-3
 
-#: pixels per piece of a sweep: the (k, piece) scratch arrays of a thread stay in its L2 cache
-PIECE = 4096
+#: pixels per piece of a sweep: bounds a thread's (k, piece) scratch arrays. L2-resident pieces of
+#: 4096 cost 15 % less CPU, but their many short numpy calls make the two threads wait for the GIL
+#: in turn (measured on 24 x 1500 x 1500: 0.65 s with 4096, 0.53 s with 32768)
+PIECE = 1 << 15
+
+#: pixels per block (the per-pixel 3x3 work runs on whole blocks, the (k, n) work in pieces)
+ROBUST_BLOCK = 1 << 16
 
 #: stands in for shadowed observations: it fails every inlier test, and weight 0 times it is 0
 _DARK = np.float32(1e30)
@@ -117,15 +123,17 @@ def _sweep(
     lights: PixelLights,
     ws: Workspace,
     *,
-    upper: np.ndarray | None = None,
+    start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     g: np.ndarray | None = None,
     band: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """One pass over ``i (k, n)`` (shadows set to :data:`_DARK`), piece by piece: inlier weights and their moments.
+    """One pass over ``i (k, n)``, piece by piece: inlier weights and their moments.
 
-    An observation is an inlier when it stays below ``upper (n,)`` (the
-    trimmed start) or within ``band (n,)`` of the prediction of ``g (3, n)``.
-    Returns ``A (6, n)``, ``b (3, n)``, the inlier counts and
+    The start pass, ``start = (raw, shadow, upper)``, writes into ``i`` the
+    raw intensities with shadows (at most ``shadow (n,)``) set to
+    :data:`_DARK` and takes as inliers the observations below ``upper
+    (n,)``; later passes take those within ``band (n,)`` of the prediction of
+    ``g (3, n)``. Returns ``A (6, n)``, ``b (3, n)``, the inlier counts and
     ``sum_j w_j i_j^2`` (float64).
     """
     k, n = i.shape
@@ -138,7 +146,11 @@ def _sweep(
         m = sl.stop - c
         ic, w, wi, r, inl = i[:, sl], w_[:, :m], wi_[:, :m], r_[:, :m], inl_[:, :m]
         lc = lights.take(sl)
-        if g is None:
+        if start is not None:
+            raw, shadow, upper = start
+            np.less_equal(raw[:, sl], shadow[sl], out=inl)
+            np.copyto(ic, raw[:, sl])
+            np.copyto(ic, _DARK, where=inl)
             np.less(ic, upper[sl], out=inl)
         else:
             lc.predict(g[:, sl], out=r)
@@ -169,10 +181,9 @@ def trimmed_block(
     ``g`` by less than :data:`STABLE_STEP`).
     """
     k, n = i.shape
-    iz = ws.block(k, n)  # i with the shadows set to _DARK
-    np.copyto(iz, i)
-    np.copyto(iz, _DARK, where=i <= np.float32(shadow_threshold) * s)
-    a, b, count, wii = _sweep(iz, lights, ws, upper=np.float32(highlight_threshold) * s)
+    iz = ws.block(k, n)  # i with the shadows set to _DARK, by the start pass
+    band = (i, np.float32(shadow_threshold) * s, np.float32(highlight_threshold) * s)
+    a, b, count, wii = _sweep(iz, lights, ws, start=band)
     few = count < min_observations
     if few.any():  # too few observations in the band: start from all of them
         idx = np.flatnonzero(few)
@@ -203,7 +214,7 @@ def solve_robust(
     shadow_threshold: float = 0.05,
     highlight_threshold: float = 1.3,
     min_observations: int = 4,
-    chunk_pixels: int = ROBUST_CHUNK,
+    chunk_pixels: int = ROBUST_BLOCK,
     workers: int | None = None,
 ) -> NormalResult:
     """Fast robust normals: trimmed least-squares start, then annealed inlier trimming.

@@ -66,8 +66,8 @@ from algorithms.normals._robust_common import (
 )
 from algorithms.stack import ImageStack
 
-#: pixels per column chunk of the ALM passes (k x 65536 float32 = 6 MB for k = 24)
-RPCA_CHUNK = 1 << 16
+#: pixels per column chunk of the ALM passes (k x 32768 float32 = 3 MB for k = 24; 65536 ran 1.8x slower)
+RPCA_CHUNK = 1 << 15
 
 
 def _spans(n: int, chunk: int, workers: int) -> list[slice]:
