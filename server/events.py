@@ -60,10 +60,6 @@ class EventBroker:
         with self._lock:
             self._subs = {s for s in self._subs if s[1] is not q}
 
-    @property
-    def subscribers(self) -> int:
-        return len(self._subs)
-
     def publish(self, name: str, data: dict) -> None:
         """Send one event to every subscriber (from any thread)."""
         item = (next(self._ids), name, data)

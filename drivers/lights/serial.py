@@ -224,17 +224,6 @@ class SerialLightController:
             self._drop_transport()
             raise
 
-    def reconnect(self) -> None:
-        """Close and reopen the port and identify the controller again.
-
-        The controller may have been reset: its lights are off afterwards
-        unless it kept its state, and the driver does not re-apply anything.
-        """
-        with self._lock:
-            self._drop_transport()
-            self._connect()
-            self._wanted_open = True
-
     def close(self) -> None:
         """Switch all lights off (best effort), stop the keep-alive, release the port."""
         self._stop.set()
@@ -404,10 +393,6 @@ class SerialLightController:
             raise ValueError(f"watchdog must be 0 or 50..60000 ms, got {ms!r}")
         with self._lock:
             self._set_watchdog_locked(ms)
-
-    def ping(self) -> None:
-        """Keep-alive round trip."""
-        self._command("PING")
 
     def state(self) -> list[float]:
         """Levels the controller holds, per channel, in [0, 1] (1/255 steps)."""

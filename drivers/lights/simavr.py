@@ -99,10 +99,6 @@ class FirmwareSim:
         proc.stderr.close()
 
     @property
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    @property
     def state(self) -> dict | None:
         """The last decoded state (``ring`` [[g, r, b]] x24, ``strips`` [4], ``trigger_*``, ``bad_*``)."""
         with self._cond:
