@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import json
+import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -96,6 +98,28 @@ def test_oversized_upload_is_413(live):
     r = live.client.post("/v1/analyses", files=big + [("lights", ("lights.txt", b"1 0 1\n" * 3, "text/plain"))])
     assert r.status_code == 413 and r.json()["error"] == "too_large"
     assert "limit" in r.json()["detail"]
+
+
+def _png_header(w: int, h: int) -> bytes:
+    """A PNG that declares ``w x h`` pixels with one row of data: what a decompression bomb shows first."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\0" * (w + 1))) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("side,where", [(5000, "frames"), (20000, "frames"), (20000, "mask")])
+def test_frames_declaring_too_many_pixels_are_413_before_decoding(live, side, where):
+    """Up to PIL's own bomb limit the size is read and compared; past it PIL refuses, and so do we."""
+    files, _ = _buddha_files()
+    if where == "frames":
+        files = [("frames", (f"{i:02d}.png", _png_header(side, side), "image/png")) for i in range(3)]
+        files.append(("lights", ("lights.txt", b"0 0 1\n0.3 0 1\n0 0.3 1\n", "text/plain")))
+    else:
+        files = [f for f in files if f[0] != "mask"] + [("mask", ("mask.png", _png_header(side, side), "image/png"))]
+    r = live.client.post("/v1/analyses", files=files)
+    assert r.status_code == 413 and r.json()["error"] == "too_large", r.text
+    assert "pixels" in r.json()["detail"]
 
 
 def test_too_many_frames_is_413(live):

@@ -126,10 +126,24 @@ def _copy(src: UploadFile, dst: Path) -> None:
         shutil.copyfileobj(src.file, out, _CHUNK)
 
 
-def _stage(job_dir: Path, frames, lights, mask, params: AnalysisParams, max_pixels: int) -> None:
-    """Write, check and load the upload; leave a complete ``frames/`` (runs in a thread)."""
+def _check_pixels(path: Path, what: str, max_pixels: int) -> None:
+    """413 if the image header at ``path`` declares more than ``max_pixels`` (read before anything decodes it)."""
     from PIL import Image
 
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except Image.DecompressionBombError:  # PIL refuses headers past 2 x its own limit
+        raise ApiError(413, "too_large", f"{what} declares more than {2 * Image.MAX_IMAGE_PIXELS} pixels; "
+                                         f"the limit is {max_pixels} pixels") from None
+    except Exception:  # undecodable: load_stack names the file with its own message
+        return
+    if w * h > max_pixels:
+        raise ApiError(413, "too_large", f"{what} is {w}x{h}; the limit is {max_pixels} pixels")
+
+
+def _stage(job_dir: Path, frames, lights, mask, params: AnalysisParams, max_pixels: int) -> None:
+    """Write, check and load the upload; leave a complete ``frames/`` (runs in a thread)."""
     from algorithms.errors import ReliefError
     from algorithms.pipeline import check_stack
     from algorithms.stack import load_stack, save_stack
@@ -140,16 +154,11 @@ def _stage(job_dir: Path, frames, lights, mask, params: AnalysisParams, max_pixe
     for i, f in enumerate(frames):
         dst = up / f"{i:0{width}d}{_suffix(f)}"
         _copy(f, dst)
-        try:
-            with Image.open(dst) as im:
-                w, h = im.size
-        except Exception:  # undecodable: load_stack below names the file with its own message
-            continue
-        if w * h > max_pixels:
-            raise ApiError(413, "too_large", f"frame {f.filename!r} is {w}x{h}; the limit is {max_pixels} pixels")
+        _check_pixels(dst, f"frame {f.filename!r}", max_pixels)
     _copy(lights, up / "lights.txt")
     if mask is not None:
         _copy(mask, up / "mask.png")
+        _check_pixels(up / "mask.png", "mask", max_pixels)
     try:
         stack = load_stack(up)
         check_stack(stack)
