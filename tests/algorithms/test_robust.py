@@ -174,7 +174,8 @@ def test_invalid_method_params():
     st = domes_scene(16, 8).stack
     for m, kw, msg in [("l1", {"delta": 0}, "delta"), ("l1", {"tol": -1}, "tol"), ("sbl", {"noise_variance": 0}, "noise_variance"),
                        ("rpca", {"rho": 1.0}, "rho"), ("rpca", {"lam": -1}, "lam"), ("robust", {"schedule": ()}, "schedule"),
-                       ("robust", {"min_observations": 2}, "min_observations"), ("sbl", {"max_iter": 0}, "max_iter")]:
+                       ("robust", {"min_observations": 2}, "min_observations"), ("sbl", {"max_iter": 0}, "max_iter"),
+                       ("robust", {"highlight_threshold": 1.0}, "highlight_threshold")]:
         with pytest.raises(ValueError, match=msg):
             solve(st, m, **kw)
 
@@ -204,3 +205,39 @@ def test_cli_analyze_records_iterations(tmp_path, domes):
         st = report["stats"][m]
         assert st["iterations"] >= 1 and 0 <= st["converged_fraction"] <= 1
         assert (out / f"normal-{m}.png").is_file()
+
+
+@pytest.mark.parametrize("method", ["l1", "sbl"])
+def test_iterations_do_not_depend_on_blocks(domes, method):
+    """Pixels iterate independently: results frozen at convergence, compaction only changes the cost."""
+    st = domes[24].stack
+    one = solve(st, method, chunk_pixels=st.shape[0] * st.shape[1], workers=1).stats
+    many = solve(st, method, chunk_pixels=777, workers=2).stats
+    for key in ("iterations", "mean_iterations", "converged_fraction"):
+        assert one[key] == pytest.approx(many[key], rel=1e-6), key
+
+
+@pytest.mark.parametrize("k", [24, 50])
+def test_rpca_converges_with_low_rank(cartons, k):
+    # a float32 Gram matrix resolves singular values only to ~2.4e-4 sigma_1: the SVT then kept
+    # noise (rank 27 of 50) and the ALM stalled near a residual of 2e-4 (54 iterations here, 70 on
+    # the bench object); the float64 Gram converges in about 20
+    st = solve(cartons[k].stack, "rpca").stats
+    assert st["converged_fraction"] == 1.0 and st["stop_criterion"] < 1e-4
+    assert st["iterations"] <= 30 and st["rank"] <= 12
+
+
+def test_sym3_inverse_matches_numpy():
+    from algorithms.normals._robust_common import sym3_apply, sym3_inverse
+
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(500, 3, 5))
+    full = np.einsum("nik,njk->nij", m, m)
+    full[:3] = [[1, 2, 3], [2, 4, 6], [3, 6, 9]]  # singular (rank 1)
+    iu = np.triu_indices(3)
+    inv, ok = sym3_inverse(full[:, iu[0], iu[1]].T.copy())
+    assert not ok[:3].any() and ok[3:].all() and (inv[:, :3] == 0).all()
+    ref = np.linalg.inv(full[3:])
+    np.testing.assert_allclose(inv[:, 3:].T, ref[:, iu[0], iu[1]], rtol=1e-9, atol=1e-12)
+    b = rng.normal(size=(3, 497))
+    np.testing.assert_allclose(sym3_apply(inv[:, 3:], b).T, np.einsum("nij,jn->ni", ref, b), rtol=1e-9, atol=1e-12)
