@@ -4,7 +4,10 @@ Two cases from the issue: a 24 x 1500 x 1500 float32 stack (a rendered
 carton tile, repeated to size, so the outlier structure is realistic) and a
 256 x 256 object under 50 lights with about 20k foreground pixels (a rendered
 carton under ``distant50`` with a disc mask). ``peak_x_stack`` is the peak
-traced allocation over the stack's size.
+traced allocation over the stack's size (``tracemalloc`` sees the numpy
+buffers of every thread, so the worker threads' blocks are counted).
+``robust 3-pass`` is the fast robust solver with the longer schedule
+(0.2, 0.1, 0.05).
 """
 
 from __future__ import annotations
@@ -16,7 +19,15 @@ from algorithms.render import carton
 from algorithms.stack import ImageStack
 from bench._util import measure
 
-METHODS = ("l2", "robust", "rpca", "l1", "sbl")
+#: (row label, method, parameters)
+METHODS = (
+    ("l2", "l2", {}),
+    ("robust", "robust", {}),
+    ("robust 3-pass", "robust", {"schedule": (0.2, 0.1, 0.05)}),
+    ("rpca", "rpca", {}),
+    ("l1", "l1", {}),
+    ("sbl", "sbl", {}),
+)
 
 
 def _big_stack(side: int) -> ImageStack:
@@ -39,17 +50,17 @@ def run(quick: bool) -> list[dict]:
     side = 500 if quick else 1500
     cases.append((f"24x{side}x{side}", _big_stack(side), 1 if quick else 3))
     for name, st, rep in cases:
-        for m in METHODS:
+        for label, m, params in METHODS:
             holder = {}
 
-            def call(m=m):
-                holder["res"] = solve(st, m)
+            def call(m=m, params=params):
+                holder["res"] = solve(st, m, **params)
 
             r = measure(call, repeat=rep)
             stats = holder["res"].stats
             rows.append({
                 "case": name,
-                "method": m,
+                "method": label,
                 "median_s": r["median_s"],
                 "min_s": r["min_s"],
                 "peak_MB": r["peak_bytes"] / 2**20,
