@@ -5,17 +5,19 @@ lights ``(k, 3)`` (shared, distant) or ``(n, k, 3)`` (per pixel, near-field).
 
 Exposure invariance
 -------------------
-Every per-pixel solver works on intensities divided by the pixel's RMS
-intensity ``s`` (:func:`normalise`), so its thresholds and variances are
-relative and the result scales exactly with the exposure; ``g`` is scaled
-back by ``s`` at the end.
+``l1`` and ``sbl`` work on intensities divided by the pixel's RMS intensity
+``s`` (:func:`normalise`) and scale ``g`` back by ``s`` at the end;
+``robust`` sets its levels from ``s`` and ``|g|``. Either way thresholds and
+variances are relative and the result scales exactly with the exposure.
 
 Threads
 -------
 :func:`solve_blocks` runs the per-block kernel on a few threads (numpy and
-small BLAS calls release the GIL) and limits BLAS to one thread meanwhile:
-for the small ``(k, 3)`` products of these solvers that is several times
-faster than letting OpenBLAS split each call.
+BLAS calls release the GIL) and limits BLAS to one thread meanwhile: for
+the small ``(k, 3)`` products of these solvers that is several times faster
+than letting OpenBLAS split each call. Each GIL hand-over is expensive on
+the 2-vCPU VM (calls under ~0.1 ms do not overlap), so kernels prefer few
+large numpy calls, in place, into reused buffers.
 """
 
 from __future__ import annotations
