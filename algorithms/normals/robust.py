@@ -151,13 +151,12 @@ def _sweep(
             np.less_equal(raw[:, sl], shadow[sl], out=inl)
             np.copyto(ic, raw[:, sl])
             np.copyto(ic, _DARK, where=inl)
-            np.less(ic, upper[sl], out=inl)
+            np.less(ic, upper[sl], out=w)  # 0/1 weights straight from the comparison
         else:
             lc.predict(g[:, sl], out=r)
             np.subtract(ic, r, out=r)
             np.abs(r, out=r)
-            np.less_equal(r, band[sl], out=inl)
-        np.copyto(w, inl)
+            np.less_equal(r, band[sl], out=w)
         np.multiply(w, ic, out=wi)
         a7[:6, sl], b[:, sl], a7[6, sl] = lc.moments(w, wi)
         wii[sl] = np.einsum("kn,kn->n", wi, ic)
