@@ -29,15 +29,21 @@ def serve(
 
     from server.app import create_app
     from server.config import load_settings
+    from server.errors import validation_detail
     from server.profiles import ProfileError, load_profile
 
+    levels = sorted(uvicorn.config.LOG_LEVELS)
+    if log_level.lower() not in levels:
+        raise typer.BadParameter(f"{log_level!r}: choose one of {', '.join(levels)}", param_hint="--log-level")
     try:
         settings = load_settings(
             profile=profile, host=host, port=port, data_dir=data, workers=workers,
             open_reads=False if protect_reads else None, pipelined=False if no_pipeline else None,
         )
         load_profile(settings.profile)
-    except (ValidationError, ValueError, ProfileError, OSError) as exc:
+    except ValidationError as exc:  # before ValueError, its base: one line per bad setting
+        fail(validation_detail(exc.errors()))
+    except (ValueError, ProfileError, OSError) as exc:
         fail(str(exc))
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
     url = f"http://{shown_host}:{settings.port}/"
