@@ -74,7 +74,8 @@ def on(
     ctx: typer.Context,
     channel: int = typer.Argument(..., help="Channel: 0..23 ring LEDs, 24..27 strips."),
     level: float = typer.Argument(1.0, help="Level 0..1."),
-    hold: float = typer.Option(5.0, "--hold", min=0.0, help="Seconds to keep it on before the all-off at exit."),
+    hold: float = typer.Option(5.0, "--hold", min=0.0, max=86400.0,
+                               help="Seconds to keep it on before the all-off at exit (at most a day)."),
 ):
     """Light one channel alone (all others off) for --hold seconds."""
 
@@ -106,7 +107,7 @@ def off(ctx: typer.Context):
 def sweep(
     ctx: typer.Context,
     level: float = typer.Option(1.0, "--level", help="Level 0..1 of each channel."),
-    dwell: float = typer.Option(0.3, "--dwell", min=0.0, help="Seconds per channel."),
+    dwell: float = typer.Option(0.3, "--dwell", min=0.0, max=60.0, help="Seconds per channel (at most 60)."),
 ):
     """Light each channel alone in turn, and check the controller holds exactly that."""
 

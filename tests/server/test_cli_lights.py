@@ -30,6 +30,9 @@ def test_bad_channel_and_missing_port_are_clear_errors(tmp_path):
     assert res.exit_code == 2 and "channel must be 0..27" in res.output
     res = relief("--port", str(tmp_path / "nope"), "identify")
     assert res.exit_code == 1 and "port does not exist" in res.output
+    for args in (["on", "0", "1", "--hold", "inf"], ["on", "0", "1", "--hold", "nan"], ["sweep", "--dwell", "inf"]):
+        res = relief("--port", "sim", *args)
+        assert res.exit_code == 2 and "Invalid value for '--" in res.output, (args, res.output)
 
 
 @pytest.mark.timeout(120)
