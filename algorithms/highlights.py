@@ -159,7 +159,20 @@ def _csum(a: np.ndarray) -> np.ndarray:
 
 
 def _masks(norm: np.ndarray, raw: np.ndarray, saturation: float, dark_level: float, achromatic: float):
-    """``(saturated, lit, valid, chromatic)`` pixel masks of a normalised image."""
+    """``(saturated, lit, valid, chromatic)`` pixel masks of a normalised image.
+
+    Raises
+    ------
+    ValueError
+        ``saturation`` outside (0, 1], ``dark_level`` outside [0, saturation)
+        or a negative ``achromatic`` (NaN included).
+    """
+    if not 0 < saturation <= 1:
+        raise ValueError(f"saturation must be in (0, 1], got {saturation}")
+    if not 0 <= dark_level < saturation:
+        raise ValueError(f"dark_level must be in [0, saturation={saturation}), got {dark_level}")
+    if not achromatic >= 0:
+        raise ValueError(f"achromatic must be >= 0, got {achromatic}")
     raw_max = _cmax(raw)
     saturated = raw_max >= saturation
     lit = ~saturated & (raw_max >= dark_level)

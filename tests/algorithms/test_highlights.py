@@ -159,6 +159,10 @@ def test_dehighlight_stack_on_a_colour_stack():
         (None, {"log_thresholds": ()}, ValueError, "log_thresholds"),
         (None, {"scales": (0,)}, ValueError, "scales"),
         (None, {"fill_margin": -1}, ValueError, "fill_margin"),
+        (None, {"saturation": float("nan")}, ValueError, "saturation"),
+        (None, {"saturation": 1.5}, ValueError, "saturation"),
+        (None, {"dark_level": 0.99}, ValueError, "dark_level"),
+        (None, {"achromatic": -0.1}, ValueError, "achromatic"),
     ],
 )
 def test_invalid_input(image, kwargs, exc, match, scene_small):
