@@ -101,14 +101,15 @@ class Workspace:
     """One thread's scratch arrays, reused by every block (fresh large arrays cost page faults)."""
 
     def __init__(self):
-        self._k = 0
+        self._shape = (0, 0)
         self._block = np.empty(0, np.float32)
 
-    def pieces(self, k: int) -> tuple[np.ndarray, ...]:
-        """``(k, PIECE)`` float32 weights, weighted intensities, residuals and a bool inlier array."""
-        if self._k != k:
-            self._k = k
-            self._pieces = tuple(np.empty((k, PIECE), np.float32) for _ in range(3)) + (np.empty((k, PIECE), bool),)
+    def pieces(self, k: int, n: int) -> tuple[np.ndarray, ...]:
+        """``(k, min(n, PIECE))`` (at least) float32 weights, weighted intensities, residuals and a bool array."""
+        width = min(n, PIECE)
+        if self._shape[0] != k or self._shape[1] < width:
+            self._shape = (k, width)
+            self._pieces = tuple(np.empty((k, width), np.float32) for _ in range(3)) + (np.empty((k, width), bool),)
         return self._pieces
 
     def block(self, k: int, n: int) -> np.ndarray:
@@ -140,7 +141,7 @@ def _sweep(
     a7 = np.empty((7, n), np.float32)
     b = np.empty((3, n), np.float32)
     wii = np.empty(n, np.float64)
-    w_, wi_, r_, inl_ = ws.pieces(k)
+    w_, wi_, r_, inl_ = ws.pieces(k, n)
     for c in range(0, n, PIECE):
         sl = slice(c, min(c + PIECE, n))
         m = sl.stop - c
