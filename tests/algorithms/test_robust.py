@@ -241,3 +241,17 @@ def test_sym3_inverse_matches_numpy():
     np.testing.assert_allclose(inv[:, 3:].T, ref[:, iu[0], iu[1]], rtol=1e-9, atol=1e-12)
     b = rng.normal(size=(3, 497))
     np.testing.assert_allclose(sym3_apply(inv[:, 3:], b).T, np.einsum("nij,jn->ni", ref, b), rtol=1e-9, atol=1e-12)
+
+
+def test_robust_sweeps_in_pieces_equal_one_piece(domes, monkeypatch):
+    """Blocks larger than a sweep piece (only on big images by default) give the same answer."""
+    import algorithms.normals.robust as robust
+
+    st = domes[24].stack
+    whole = solve(st, "robust", workers=1)
+    monkeypatch.setattr(robust, "PIECE", 1000)  # 6400-pixel block: 7 pieces, the last one short
+    pieces = solve(st, "robust", workers=1)
+    np.testing.assert_array_equal(pieces.albedo > 0, whole.albedo > 0)
+    # (not angular_error_deg: arccos of float32 dots near 1 has a ~0.03 deg floor)
+    np.testing.assert_allclose(pieces.normals, whole.normals, atol=1e-6)
+    np.testing.assert_allclose(pieces.confidence, whole.confidence)
