@@ -65,7 +65,7 @@ class Options:
         Artifact kinds to produce (see ``ARTIFACT_KINDS``); ``None`` = all.
     """
 
-    methods: tuple[str, ...] = ("l2",)
+    methods: tuple[str, ...] = ("robust",)
     params: dict = field(default_factory=dict)
     foil: bool = False
     foil_method: str = "stack"

@@ -16,6 +16,8 @@ from html import escape
 from pathlib import Path
 from string import Template
 
+from algorithms.pipeline import Options
+
 __all__ = ["page", "station_fragment", "inspections_fragment", "detail_fragment"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
@@ -62,7 +64,7 @@ def station_fragment(st: dict) -> str:
 
 def _thumb(job: dict) -> str:
     arts = {a["name"]: a["href"] for a in job["artifacts"]}
-    method = (job["options"].get("methods") or ["l2"])[0]
+    method = (job["options"].get("methods") or list(Options().methods))[0]
     for name in (f"normal-{method}.png", "foil-overlay.png", "albedo.png"):
         if name in arts:
             return f'<img class="thumb" loading="lazy" alt="{_e(name)}" src="{_e(arts[name])}">'

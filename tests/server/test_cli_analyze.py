@@ -46,24 +46,24 @@ def test_analyze_writes_every_view_and_recovers_normals(carton_dir, tmp_path):
     out = tmp_path / "out"
     proc = relief("analyze", str(carton_dir), "--out", str(out))
     assert "wrote" in proc.stdout
-    expected = ["normal-l2.png", "normal-l2.npy", "sobel-l2.png", "curvature-l2.png", "albedo.png",
-                "depth-l2.npy", "depth-l2.png", "relief-l2.png", "stack.gif", "report.json"]
+    expected = ["normal-robust.png", "normal-robust.npy", "sobel-robust.png", "curvature-robust.png", "albedo.png",
+                "depth-robust.npy", "depth-robust.png", "relief-robust.png", "stack.gif", "report.json"]
     for name in expected:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    rgb = cv2.imread(str(out / "normal-l2.png"), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.imread(str(out / "normal-robust.png"), cv2.IMREAD_UNCHANGED)
     assert rgb.shape == (160, 160, 3) and rgb.dtype == np.uint8
     assert (out / "stack.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
     report = json.loads((out / "report.json").read_text())
-    assert report["method"] == "l2"
+    assert report["method"] == "robust"
     assert report["inputs"]["frames"] == 24 and report["inputs"]["light_model"] == "near"
     for key in ("load", "solve", "pipeline"):
         assert isinstance(report["timings"][key], float) and report["timings"][key] >= 0
-    normals = np.load(out / "normal-l2.npy")
+    normals = np.load(out / "normal-robust.npy")
     gt = np.load(carton_dir / "normals_gt.npy")
     # noise-free, specular-free, shadow-free near-field render + near-field model: < 0.5 deg
     err = angular_error_deg(normals, gt, np.ones(gt.shape[:2], bool))
     assert err.mean() < 0.5, err.mean()
-    depth = np.load(out / "depth-l2.npy")
+    depth = np.load(out / "depth-robust.npy")
     assert depth.shape == (160, 160) and np.isfinite(depth).all()
 
 
@@ -122,8 +122,8 @@ def test_analyze_rejects_bad_options(carton_dir, tmp_path):
     assert proc.returncode == 2 and "unknown normal method" in proc.stderr
     proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), "-p", "shadow=1", check=False)
     assert proc.returncode == 2 and "METHOD.NAME=VALUE" in proc.stderr
-    for args, needle in ((["-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
-                         (["-p", "l2.min_observations=2"], "min_observations must be >= 3"),
+    for args, needle in ((["-m", "l2", "-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
+                         (["-m", "l2", "-p", "l2.min_observations=2"], "min_observations must be >= 3"),
                          (["--foil", "--foil-method", "nope"], "unknown foil method 'nope'")):
         proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), *args, check=False)
         assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
