@@ -54,7 +54,6 @@ import numpy as np
 from algorithms.normals._common import ResultBuilder
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
-    ROBUST_CHUNK,
     BlockOut,
     PixelLights,
     check_common,

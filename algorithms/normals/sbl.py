@@ -70,7 +70,7 @@ def sbl_block(
     d_buf, r_buf, q_buf, gamma_buf = (Scratch(k, n) for _ in range(4))
     gamma = gamma_buf.view(n)
     gamma.fill(1)  # first step: the least-squares solution
-    for it in range(max_iter):
+    for _ in range(max_iter):
         m = act.size
         w = np.add(gamma, lam, out=d_buf.view(m))
         np.reciprocal(w, out=w)  # 1 / (gamma + lambda)
