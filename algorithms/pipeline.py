@@ -17,6 +17,7 @@ from __future__ import annotations
 import inspect
 import json
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -142,17 +143,14 @@ class _Collector:
     def add(self, name: str, data: bytes) -> None:
         self.artifacts[name] = Artifact(name, _media_type(name), data)
 
+    @contextmanager
     def timed(self, key: str):
-        col = self
-
-        class _T:
-            def __enter__(self):
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                col.timings[key] = col.timings.get(key, 0.0) + time.perf_counter() - self.t0
-
-        return _T()
+        """Add the time spent in the ``with`` block to ``timings[key]`` (s)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
 
 
 def _angles_summary(normals: np.ndarray, mask: np.ndarray) -> dict:
@@ -289,7 +287,7 @@ def run(
             fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
             mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
             overlay = foil.foil_overlay(views.normal_rgb(primary.normals, mask=mask & (primary.albedo > 0)), fres.mask)
-        col.add("foil-mask.png", encode.png((fres.mask * np.uint8(255)).astype(np.uint8)))
+        col.add("foil-mask.png", encode.png(fres.mask))  # bool -> 0/255
         col.add("foil-overlay.png", encode.png(overlay))
         report["foil"] = {
             "method": options.foil_method,
