@@ -269,14 +269,16 @@ LightModel = Union[DistantLights, NearFieldLights]
 
 
 def light_model_from_dict(d: dict) -> LightModel:
-    """Inverse of ``to_dict()`` of either model."""
+    """Inverse of ``to_dict()`` of either model (missing optional keys take their defaults)."""
+    def opt(key):
+        return None if d.get(key) is None else np.asarray(d[key], dtype=np.float64)
+
     if d.get("kind") == "distant":
-        return DistantLights(np.asarray(d["directions"]), np.asarray(d.get("intensities", None) or np.ones(len(d["directions"]))))
+        return DistantLights(np.asarray(d["directions"], dtype=np.float64), opt("intensities"))
     if d.get("kind") == "near":
         return NearFieldLights(
-            np.asarray(d["positions_mm"]), d["working_distance_mm"], d["pixel_size_mm"],
-            np.asarray(d["intensities"]) if d.get("intensities") is not None else None,
-            np.asarray(d.get("mu", 0.0)), np.asarray(d["axes"]) if d.get("axes") is not None else None,
+            np.asarray(d["positions_mm"], dtype=np.float64), d["working_distance_mm"], d["pixel_size_mm"],
+            opt("intensities"), d.get("mu", 0.0), opt("axes"),
         )
     raise LightsError(f"unknown light model kind {d.get('kind')!r}")
 
@@ -285,8 +287,8 @@ def ring_positions(n: int, radius_mm: float, height_mm: float, phase_deg: float 
     """``(n, 3)`` positions of ``n`` LEDs evenly on a ring around the optical axis.
 
     LED ``i`` sits at angle ``phase_deg + 360 * i / n`` counter-clockwise from +x,
-    ``height_mm`` below the optical centre is *not* implied: ``z = -height_mm``
-    is the LED plane's z (use 0 for a ring flush with the lens).
+    in the plane ``z = -height_mm`` (mm below the optical centre; 0 for a ring
+    flush with the lens).
     """
     if n < 1 or radius_mm <= 0:
         raise LightsError(f"a ring needs n >= 1 LEDs and radius > 0, got n={n}, radius={radius_mm}")
