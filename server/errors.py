@@ -19,7 +19,7 @@ __all__ = ["ApiError", "install", "validation_detail"]
 log = logging.getLogger("relief.api")
 
 _CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
-          409: "conflict", 413: "too_large", 415: "unsupported_media_type", 422: "invalid_request",
+          409: "conflict", 413: "too_large", 415: "unsupported_media_type", 416: "range_not_satisfiable", 422: "invalid_request",
           429: "queue_full", 503: "unavailable"}
 
 

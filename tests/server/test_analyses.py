@@ -13,7 +13,7 @@ import pytest
 
 from tests.server.conftest import BUDDHA
 
-EXPECTED_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
+EXPECTED_TYPES = {".png": "image/png", ".tif": "image/tiff", ".npy": "application/x-npy", ".gif": "image/gif", ".json": "application/json"}
 
 
 def _png(img: np.ndarray) -> bytes:
@@ -81,6 +81,33 @@ def test_etag_and_range_requests(live, buddha_job):
     part = live.client.get(href, headers={"Range": "bytes=100-199"})
     assert part.status_code == 206 and part.content == full.content[100:200]
     assert part.headers["content-range"] == f"bytes 100-199/{len(full.content)}"
+    multi = live.client.get(href, headers={"Range": "bytes=0-9, 200-209"})
+    assert multi.status_code == 206 and multi.headers["content-type"].startswith("multipart/byteranges")
+    assert full.content[:10] in multi.content and full.content[200:210] in multi.content
+    # an If-Range naming another version: the whole file, the Range is not looked at
+    stale = live.client.get(href, headers={"Range": "bytes=banana", "If-Range": '"stale"'})
+    assert stale.status_code == 200 and stale.content == full.content
+
+
+@pytest.mark.parametrize("rng, status, code", [
+    ("bytes=banana", 400, "bad_range"),          # no range in it
+    ("100-199", 400, "bad_range"),               # no unit
+    ("items=0-5", 400, "bad_range"),             # not bytes
+    ("bytes=50-10", 400, "bad_range"),           # end before start
+    ("bytes=10-20, 30-10", 400, "bad_range"),    # one bad range of several
+    ("bytes=999999999-", 416, "range_not_satisfiable"),
+    ("bytes=0-9, 999999999-", 416, "range_not_satisfiable"),
+])
+def test_bad_ranges_get_json_errors(live, buddha_job, rng, status, code):
+    href = f"/v1/inspections/{buddha_job['id']}/artifacts/normal-l2.npy"
+    size = next(a["bytes"] for a in buddha_job["artifacts"] if a["name"] == "normal-l2.npy")
+    r = live.client.get(href, headers={"Range": rng})
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == "application/json"
+    body = r.json()
+    assert body["error"] == code and rng in body["detail"]
+    if status == 416:
+        assert r.headers["content-range"] == f"bytes */{size}"
 
 
 @pytest.mark.parametrize("name", [
@@ -162,3 +189,48 @@ def test_bad_uploads_are_422_and_leave_nothing(live, mutate, needle):
 def test_analysis_needs_multipart(live):
     r = live.client.post("/v1/analyses", json={"frames": []})
     assert r.status_code == 415 and r.json()["error"] == "unsupported_media_type"
+
+
+def _tiff(img: np.ndarray) -> bytes:
+    import tifffile
+
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, img)
+    return buf.getvalue()
+
+
+def test_float_tiff_upload_is_kept_losslessly(live, tmp_path):
+    """Float TIFF frames with values above 1 are staged as float32 TIFF, not clipped into 16-bit PNG."""
+    import tifffile
+
+    from algorithms.lights import save_lights_txt
+    from algorithms.normals import solve
+    from algorithms.render import lambertian_sphere
+    from algorithms.stack import ImageStack
+
+    scene = lambertian_sphere(40, albedo=0.9)
+    frames = scene.stack.frames * np.float32(4.1)  # radiance up to ~3.7, not [0, 1] grey levels
+    clipped = np.clip(frames, 0, 1)  # what a 16-bit PNG would have held
+    assert (clipped != frames)[:, scene.mask].mean() > 0.3
+    save_lights_txt(tmp_path / "lights.txt", scene.stack.lights)
+    files = [("frames", (f"{i:02d}.tif", _tiff(f), "image/tiff")) for i, f in enumerate(frames)]
+    files.append(("lights", ("lights.txt", (tmp_path / "lights.txt").read_bytes(), "text/plain")))
+    files.append(("mask", ("mask.png", _png(scene.mask.astype(np.uint8) * 255), "image/png")))
+    r = live.client.post("/v1/analyses", files=files,
+                         data={"params": json.dumps({"part_id": "radiance", "methods": ["l2"], "foil": False,
+                                                     "depth": False, "gif": False})})
+    assert r.status_code == 202, r.text
+    job = live.wait(r.json()["id"])
+    assert job["state"] == "done", job["error"]
+    stored = [a for a in job["artifacts"] if a["name"].startswith("frames/")]
+    assert [a["name"] for a in stored] == [f"frames/{i:02d}.tif" for i in range(len(frames))]
+    got = live.client.get(stored[-1]["href"])
+    assert got.headers["content-type"] == "image/tiff"
+    assert np.array_equal(tifffile.imread(io.BytesIO(got.content)), frames[-1])  # bit for bit
+    # the served normals are the solve of the uploaded values, not of the clipped ones
+    served = np.load(io.BytesIO(live.client.get(f"/v1/inspections/{job['id']}/artifacts/normal-l2.npy").content))
+    m = scene.mask
+    exact = solve(ImageStack(frames, scene.stack.lights, m), "l2").normals
+    lossy = solve(ImageStack(clipped, scene.stack.lights, m), "l2").normals
+    assert np.allclose(served[m], exact[m], atol=1e-4)
+    assert np.abs(lossy[m] - exact[m]).max() > 0.05
