@@ -86,13 +86,16 @@ def process_job(job_dir: str, options: dict) -> dict:
             "process_s": time.perf_counter() - t0}
 
 
+_FRAME_TYPES = {".png": "image/png", ".tif": "image/tiff"}
+
+
 def _frame_listing(frames: Path) -> list[dict]:
-    """The stack's frames as ``frames/NN.png`` artifacts (served from ``frames/``)."""
+    """The stack's frames as ``frames/NN.png`` (16-bit) or ``frames/NN.tif`` (float32) artifacts."""
     out = []
-    for p in sorted(frames.glob("*.png")):
-        if p.stem.isdigit():
+    for p in sorted(frames.iterdir()):
+        if p.stem.isdigit() and p.suffix in _FRAME_TYPES:
             data = p.read_bytes()
-            out.append({"name": f"frames/{p.name}", "media_type": "image/png", "bytes": len(data),
+            out.append({"name": f"frames/{p.name}", "media_type": _FRAME_TYPES[p.suffix], "bytes": len(data),
                         "etag": hashlib.sha256(data).hexdigest()[:32]})
     return out
 
