@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from server.api.solver_params import check_solver_params
 from server.errors import ApiError
 from server.metrics import timings
 from server.models import ArtifactPublic, InspectionAccepted, InspectionPublic, Links, Timings
@@ -49,7 +50,8 @@ def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
     Returns
     -------
     profile_name, options : str, dict
-        ``options`` are validated keyword arguments of ``algorithms.pipeline.Options``.
+        ``options`` are validated keyword arguments of ``algorithms.pipeline.Options``
+        (solver parameter values by :func:`server.api.solver_params.check_solver_params`).
 
     Raises
     ------
@@ -80,9 +82,11 @@ def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
         "depth": proc.depth if getattr(body, "depth", None) is None else body.depth,
         "gif": getattr(body, "gif", True),
         "outputs": body.outputs,
+        "params": body.params or {},
     }
     try:
         Options(**opts)
+        opts["params"] = check_solver_params(opts["params"])
     except (ValueError, TypeError) as exc:
         raise ApiError(422, "invalid_request", str(exc)) from None
     return profile.name, opts

@@ -166,6 +166,9 @@ def test_too_many_frames_is_413(live):
     (lambda f, d: (f, {"params": json.dumps({"pixel_size_mm": -1})}), "pixel_size_mm"),
     (lambda f, d: (f, {"params": '{"pixel_size_mm": Infinity}'}), "pixel_size_mm"),
     (lambda f, d: (f, {"params": json.dumps({"pixel_size_mm": 1e308})}), "pixel_size_mm"),
+    (lambda f, d: (f, {"params": '{"methods": ["l2"], "params": {"l2": {"workers": 1e9}}}'}), "params.l2.workers"),
+    (lambda f, d: (f, {"params": '{"params": {"robust": {"chunk_pixels": -1}}}'}), "params.robust.chunk_pixels"),
+    (lambda f, d: (f, {"params": '{"params": {"robust": {"shadow_threshold": NaN}}}'}), "shadow_threshold"),
     # a profile is a shipped name, never a file on the station host
     (lambda f, d: (f, {"params": json.dumps({"profile": "/etc/passwd"})}), "no profile named '/etc/passwd'"),
     (lambda f, d: (f, {"params": json.dumps({"profile": "../profiles/ring24.toml"})}), "shipped: "),
@@ -213,15 +216,17 @@ def test_float_tiff_upload_is_kept_losslessly(live, tmp_path):
     clipped = np.clip(frames, 0, 1)  # what a 16-bit PNG would have held
     assert (clipped != frames)[:, scene.mask].mean() > 0.3
     save_lights_txt(tmp_path / "lights.txt", scene.stack.lights)
+    solver = {"chunk_pixels": 300, "workers": 1, "shadow_threshold": 0.0}
     files = [("frames", (f"{i:02d}.tif", _tiff(f), "image/tiff")) for i, f in enumerate(frames)]
     files.append(("lights", ("lights.txt", (tmp_path / "lights.txt").read_bytes(), "text/plain")))
     files.append(("mask", ("mask.png", _png(scene.mask.astype(np.uint8) * 255), "image/png")))
     r = live.client.post("/v1/analyses", files=files,
                          data={"params": json.dumps({"part_id": "radiance", "methods": ["l2"], "foil": False,
-                                                     "depth": False, "gif": False})})
+                                                     "depth": False, "gif": False, "params": {"l2": solver}})})
     assert r.status_code == 202, r.text
     job = live.wait(r.json()["id"])
     assert job["state"] == "done", job["error"]
+    assert job["options"]["params"] == {"l2": solver}
     stored = [a for a in job["artifacts"] if a["name"].startswith("frames/")]
     assert [a["name"] for a in stored] == [f"frames/{i:02d}.tif" for i in range(len(frames))]
     got = live.client.get(stored[-1]["href"])
@@ -230,7 +235,7 @@ def test_float_tiff_upload_is_kept_losslessly(live, tmp_path):
     # the served normals are the solve of the uploaded values, not of the clipped ones
     served = np.load(io.BytesIO(live.client.get(f"/v1/inspections/{job['id']}/artifacts/normal-l2.npy").content))
     m = scene.mask
-    exact = solve(ImageStack(frames, scene.stack.lights, m), "l2").normals
-    lossy = solve(ImageStack(clipped, scene.stack.lights, m), "l2").normals
+    exact = solve(ImageStack(frames, scene.stack.lights, m), "l2", **solver).normals
+    lossy = solve(ImageStack(clipped, scene.stack.lights, m), "l2", **solver).normals
     assert np.allclose(served[m], exact[m], atol=1e-4)
     assert np.abs(lossy[m] - exact[m]).max() > 0.05

@@ -51,6 +51,31 @@ def test_bad_bodies_are_422_with_reason(live, body, field):
     assert field in _is_error(live.client.post("/v1/inspections", json=body), 422, "invalid_request")["detail"]
 
 
+@pytest.mark.parametrize("params,needle", [
+    ('{"l2": {"workers": 1e9}}', "params.l2.workers: must be an integer"),
+    ('{"l2": {"workers": 1000000000}}', "params.l2.workers: must be an integer from 1 to"),
+    ('{"l2": {"workers": NaN}}', "params.l2.workers"),
+    ('{"l2": {"workers": true}}', "params.l2.workers"),
+    ('{"robust": {"chunk_pixels": -1}}', "params.robust.chunk_pixels"),
+    ('{"robust": {"shadow_threshold": NaN}}', "params.robust.shadow_threshold: must be a finite number"),
+    ('{"robust": {"highlight_threshold": Infinity}}', "params.robust.highlight_threshold"),
+    ('{"robust": {"schedule": []}}', "params.robust.schedule: must be a list"),
+    ('{"robust": {"schedule": [0.2, -1]}}', "params.robust.schedule[1]"),
+    ('{"robust": {"shadow_threshold": null}}', "null is not allowed"),
+    ('{"robust": {"shadow_threshold": "high"}}', "params.robust.shadow_threshold"),
+    ('{"robust": {"min_observations": 2}}', "params.robust: min_observations must be >= 3"),  # the solver's rule
+    ('{"robust": {"no_such": 1}}', "takes no parameter"),
+    ('{"l1": {"tol": 0.1}}', "not run"),
+    ('{"robust": 3}', "params.robust"),
+])
+def test_absurd_solver_params_are_422_before_a_job_exists(live, params, needle):
+    before = live.client.get("/v1/inspections", params={"limit": 500}).json()["count"]
+    body = f'{{"part_id": "p-1", "methods": ["robust", "l2"], "params": {params}}}'.encode()
+    r = live.client.post("/v1/inspections", content=body, headers={"Content-Type": "application/json"})
+    assert needle in _is_error(r, 422, "invalid_request")["detail"]
+    assert live.client.get("/v1/inspections", params={"limit": 500}).json()["count"] == before
+
+
 def test_non_json_body_is_422(live):
     r = live.client.post("/v1/inspections", content=b"{not json", headers={"Content-Type": "application/json"})
     _is_error(r, 422)
