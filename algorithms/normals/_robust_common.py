@@ -31,7 +31,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from algorithms.normals._common import Block, ResultBuilder, block_spans, default_workers, make_block
-from algorithms.normals._linalg import outer6
+from algorithms.normals._linalg import _TRIU, outer6
 from algorithms.normals._registry import NormalResult
 from algorithms.stack import ImageStack
 
@@ -123,8 +123,8 @@ def solve_blocks(
     """Run ``kernel(block, lights)`` on every pixel block and assemble the result.
 
     Blocks run on ``workers`` threads (:class:`BlockPool`); each worker cuts
-    its block (and its near-field light vectors) and writes its outputs
-    itself, so the calling thread only hands out block descriptors. The
+    its block (and its near-field light vectors, planar ``(3, k, n)``: see
+    :func:`planar_block`) and writes its outputs itself, so the calling thread only hands out block descriptors. The
     blocks are those of :func:`~algorithms.normals._common.block_spans`, or
     one per array of flat pixel indices in ``spans`` (e.g. image tiles).
     Distant lights are wrapped in one :class:`PixelLights` shared by all
@@ -145,7 +145,7 @@ def solve_blocks(
     shared = PixelLights(stack.lights.matrix()) if stack.lights.is_distant else None
 
     def run(span) -> tuple[int, float, int, int]:
-        blk = make_block(stack, span, grey)
+        blk = make_block(stack, span, grey) if shared else planar_block(stack, span, grey)
         res = kernel(blk, shared or PixelLights(blk.lights))
         idx = blk.index
         out.put(span if isinstance(span, slice) else idx, res.g, res.confidence, res.residual)
@@ -167,6 +167,50 @@ def solve_blocks(
         "converged_fraction": n_conv / n_pix if n_pix else 1.0,
     }
     return out.finish({}, stack.mask), summary
+
+
+def planar_block(stack: ImageStack, span: np.ndarray | slice, grey: np.ndarray) -> Block:
+    """The near-field :class:`Block` of one block descriptor, with ``(3, k, n)`` planar light vectors.
+
+    :func:`~algorithms.normals._common.make_block` gives ``(n, k, 3)``
+    vectors, transposed from the planar ones the lights compute;
+    :class:`PixelLights` wants the planar layout, so this skips both copies.
+    """
+    h, w = stack.shape
+    idx = np.arange(span.start, span.stop) if isinstance(span, slice) else span
+    inten = grey.reshape(stack.k, h * w)[:, span]
+    return Block(idx, inten, stack.lights.planar_vectors(idx // w, idx % w, (h, w)))
+
+
+def solve_normalised(
+    stack: ImageStack,
+    method: str,
+    block_fn: Callable[[np.ndarray, "PixelLights"], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    params: dict,
+    *,
+    inlier_threshold: float,
+    chunk_pixels: int,
+    workers: int,
+) -> NormalResult:
+    """Run an iterative solver on RMS-normalised blocks (``l1``, ``sbl``) and fill its stats.
+
+    ``block_fn(y, lights)`` solves normalised intensities ``y (k, n)``
+    (:func:`normalise`) and returns ``gT (3, n)``, ``ok (n,)``,
+    ``iterations (n,)`` and ``converged (n,)``; ``g`` is scaled back to
+    intensity units, ``confidence`` / ``residual`` come from
+    :func:`inlier_summary`. ``params`` go to ``stats['params']`` as given.
+    """
+
+    def kernel(blk: Block, lights: PixelLights) -> BlockOut:
+        y, s, valid = normalise(blk.intensities)
+        g, ok, iters, conv = block_fn(y, lights)
+        valid &= ok
+        conf, resid = inlier_summary(y, lights.predict(g), s, valid, inlier_threshold)
+        return BlockOut(finish_g(g, s, valid), conf, resid, iters, conv)
+
+    res, summary = solve_blocks(stack, kernel, chunk_pixels=chunk_pixels, workers=workers)
+    res.stats.update(method=method, params=params, light_model=stack.lights.kind, **summary)
+    return res
 
 
 def normalise(i: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -210,41 +254,54 @@ class PixelLights:
     """The light vectors of one block, with their ``l l^T`` terms cached.
 
     Works in the "pixels last" layout: scaled normals are ``gT (3, n)``,
-    normal equations ``(6, n)`` / ``(3, n)``; for a shared ``(k, 3)`` light
-    matrix every product is then one BLAS call on contiguous rows, and the
-    3x3 inverses of :func:`sym3_inverse` read
-    contiguous columns.
+    normal equations ``(6, n)`` / ``(3, n)``. For a shared ``(k, 3)`` light
+    matrix every product is then one BLAS call on contiguous rows. Per-pixel
+    (near-field) lights are stored component-major, ``(3, k, n)`` planes, with
+    the six ``l l^T`` planes before them in one ``(9, k, n)`` array: every
+    product is then a sum over ``k`` of contiguous ``(k, n)`` planes (one
+    ``einsum`` each, several times faster than the batched ``(n, k, 3)``
+    products), and a block's terms are computed once and serve all passes.
 
     Parameters
     ----------
-    l : (k, 3) shared or (n, k, 3) per-pixel float32 light vectors
+    l : (k, 3) shared or (3, k, n) per-pixel (component-major) float32 light vectors
     """
 
-    def __init__(self, l: np.ndarray, _o6: np.ndarray | None = None):
-        self.l = l
-        self.shared = l.ndim == 2
-        if _o6 is not None:
-            self.o6 = _o6
-        elif self.shared:
+    def __init__(self, l: np.ndarray | None, _o9: np.ndarray | None = None):
+        self.shared = l is not None and l.ndim == 2
+        if self.shared:
+            self.l = l
             self.o6 = np.ascontiguousarray(outer6(l).T)  # (6, k)
-        else:
-            self.o6 = outer6(l)  # (n, k, 6)
-        if self.shared:  # [o6; 1]: the weight sum comes with A from one product
             self.o6t = np.ascontiguousarray(self.o6.T, dtype=np.float32)  # (k, 6)
+            # [o6; 1]: the weight sum comes with A from one product
             self._o7 = np.vstack([self.o6, np.ones((1, l.shape[0]), np.float32)]).astype(np.float32)
             self._lt = np.ascontiguousarray(l.T, dtype=np.float32)
+            return
+        if _o9 is None:
+            _o9 = np.empty((9,) + l.shape[1:], np.float32)
+            for row, (c, d) in enumerate(_TRIU):
+                np.multiply(l[c], l[d], out=_o9[row])
+            _o9[6:] = l
+        self._o9 = _o9
+        self.o6 = _o9[:6]  # (6, k, n) planes of l l^T
+        self.l = _o9[6:]  # (3, k, n)
 
-    def take(self, keep: np.ndarray) -> "PixelLights":
-        """The lights of the pixels selected by ``keep`` (index or bool mask)."""
+    def take(self, keep: np.ndarray | slice) -> "PixelLights":
+        """The lights of the pixels selected by ``keep`` (slice: a view; index or bool mask: a copy)."""
         if self.shared:
             return self
-        return PixelLights(self.l[keep], self.o6[keep])
+        if isinstance(keep, slice):
+            return PixelLights(None, self._o9[:, :, keep])
+        # take / compress keep the copy component-major (o9[:, :, idx] would put the pixels first)
+        if keep.dtype == bool:
+            return PixelLights(None, np.compress(keep, self._o9, axis=2))
+        return PixelLights(None, np.take(self._o9, keep, axis=2))
 
     def predict(self, gT: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``(k, n)`` float32 ``l_j . g`` for ``gT (3, n)`` (into ``out`` if given)."""
         if self.shared:
             return matmul_cols(self.l, gT, out)
-        return np.einsum("nkc,cn->kn", self.l, gT, out=out)
+        return np.einsum("ckn,cn->kn", self.l, gT, out=out)
 
     def moments(self, w: np.ndarray, wy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``A (6, n)`` (upper triangles of ``sum_j w l l^T``), ``b (3, n) = sum_j wy l`` and ``sum_j w (n,)``.
@@ -255,8 +312,7 @@ class PixelLights:
         if self.shared:
             a7 = matmul_cols(self._o7, w)
             return a7[:6], matmul_cols(self._lt, wy), a7[6]
-        return (np.einsum("kn,nkc->cn", w, self.o6, optimize=True),
-                np.einsum("kn,nkc->cn", wy, self.l, optimize=True), w.sum(axis=0))
+        return np.einsum("kn,ckn->cn", w, self.o6), np.einsum("kn,ckn->cn", wy, self.l), w.sum(axis=0)
 
     def normal_equations(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``A (6, n)`` (upper triangles of ``sum_j w l l^T``) and ``b (3, n) = sum_j w y l``."""
@@ -296,11 +352,15 @@ class PixelLights:
         inv, ok = sym3_inverse(a)
         return sym3_apply(inv, b).astype(np.float32, copy=False), ok, inv
 
+    def norms(self) -> np.ndarray:
+        """Light-vector lengths: ``(k,)`` (shared) or ``(k, n)`` (per pixel)."""
+        if self.shared:
+            return np.sqrt((self.l * self.l).sum(axis=1))
+        return np.sqrt(self.o6[0] + self.o6[3] + self.o6[5])  # the diagonal of l l^T
+
     def mean_norm(self) -> np.ndarray | np.float32:
         """Mean light-vector length: a scalar (shared) or ``(n,)`` (per pixel)."""
-        if self.shared:
-            return np.float32(np.sqrt((self.l * self.l).sum(axis=1)).mean())
-        return np.sqrt(np.einsum("nkc,nkc->nk", self.l, self.l)).mean(axis=1)
+        return np.float32(self.norms().mean()) if self.shared else self.norms().mean(axis=0)
 
 
 #: full symmetric 3x3 rows from the upper triangle
@@ -351,7 +411,7 @@ def leverage(lights: PixelLights, inv6: np.ndarray, out: np.ndarray | None = Non
     m = (inv6 * np.array([1, 2, 2, 1, 2, 1], inv6.dtype)[:, None]).astype(np.float32)
     if lights.shared:
         return matmul_cols(lights.o6t, m, out)
-    return np.einsum("nkc,cn->kn", lights.o6, m, out=out)
+    return np.einsum("ckn,cn->kn", lights.o6, m, out=out)
 
 
 def inlier_summary(
@@ -387,6 +447,62 @@ class Scratch:
 
     def view(self, n: int) -> np.ndarray:
         return self._buf[: self.k * n].reshape(self.k, n)
+
+
+class ActiveSet:
+    """Per-pixel convergence bookkeeping of the iterative solvers (``l1``, ``sbl``).
+
+    The solver iterates the columns ``act`` of its block; a pixel's result
+    and iteration count are frozen when it finishes, and the iterated
+    columns are compacted only once fewer than :data:`COMPACT_BELOW` of
+    them still iterate (each compaction copies the solver's ``(k, m)``
+    state; pixels are independent, so this changes nothing but the cost).
+
+    Parameters
+    ----------
+    g : (3, n) array
+        The block's results, written in place as pixels iterate.
+    act : (m,) int array
+        Columns of the block to iterate.
+    """
+
+    def __init__(self, g: np.ndarray, act: np.ndarray):
+        n = g.shape[1]
+        self.g, self.act = g, act
+        self.iterations = np.zeros(n, np.int32)
+        self.converged = np.zeros(n, bool)
+        self.live = np.ones(act.size, bool)  # which of the iterated columns have not finished
+
+    def record(self, gn: np.ndarray, ok: np.ndarray, finished: np.ndarray) -> bool:
+        """Record one iteration's ``gn (3, m)`` of the iterated columns; return whether any pixel goes on.
+
+        ``finished (m,)`` marks the pixels that met the stopping rule;
+        singular ones (``~ok``) stop too, not converged.
+        """
+        live = self.live
+        fin = self.act[live]
+        self.iterations[fin] += 1
+        self.g[:, fin] = gn[:, live]
+        done = live & (finished | ~ok)
+        self.converged[self.act[done & ok]] = True
+        live &= ~done
+        return bool(live.any())
+
+    def compact(self, y: np.ndarray, g: np.ndarray, lights: "PixelLights") -> tuple[
+            np.ndarray, np.ndarray, "PixelLights", np.ndarray | None]:
+        """The solver's state ``y (k, m)``, ``g (3, m)``, ``lights`` for the next iteration.
+
+        Compacted to the still-iterating columns when it is time (then the
+        last value is that bool selection over the previous columns, for the
+        caller's other state), else unchanged with None.
+        """
+        keep = self.live
+        n_live = int(keep.sum())
+        if n_live >= COMPACT_BELOW * keep.size:
+            return y, g, lights, None
+        self.act = self.act[keep]
+        self.live = np.ones(n_live, bool)
+        return y[:, keep], g[:, keep], lights.take(keep), keep
 
 
 def relative_step(g_new: np.ndarray, g_old: np.ndarray) -> np.ndarray:

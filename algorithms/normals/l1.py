@@ -19,22 +19,19 @@ References
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from algorithms.normals._common import Block
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
     ROBUST_CHUNK,
-    COMPACT_BELOW,
-    BlockOut,
+    ActiveSet,
     PixelLights,
     Scratch,
     check_common,
-    finish_g,
-    inlier_summary,
-    normalise,
     relative_step,
-    solve_blocks,
+    solve_normalised,
 )
 from algorithms.stack import ImageStack
 
@@ -44,47 +41,29 @@ def l1_block(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IRLS for ``min_g ||y - L g||_1`` on normalised intensities ``y (k, n)``.
 
-    A pixel's result is frozen when it converges; the active columns are
-    compacted once fewer than :data:`COMPACT_BELOW`
-    of them still iterate (pixels are independent, so only the cost changes).
+    A pixel's result is frozen when it converges (:class:`ActiveSet`).
 
     Returns ``gT (3, n)``, ``ok (n,)`` (non-singular), ``iterations (n,)`` and
     ``converged (n,)``.
     """
-    k, n = y.shape
+    k = y.shape[0]
     g, ok, _ = lights.solve(None, y)  # least-squares start
-    iters = np.zeros(n, np.int32)
-    conv = np.zeros(n, bool)
-    act = np.flatnonzero(ok)
-    live = np.ones(act.size, bool)
-    ya, la, ga = y[:, act], lights.take(act), g[:, act]
+    track = ActiveSet(g, np.flatnonzero(ok))
+    ya, la, ga = y[:, track.act], lights.take(track.act), g[:, track.act]
     dlt = np.float32(delta)
-    w_buf = Scratch(k, act.size)
-    for _ in range(max_iter):
-        if act.size == 0:
-            break
-        w = la.predict(ga, out=w_buf.view(act.size))
+    w_buf = Scratch(k, track.act.size)
+    for _ in range(max_iter if track.act.size else 0):
+        w = la.predict(ga, out=w_buf.view(track.act.size))
         np.subtract(ya, w, out=w)
         np.abs(w, out=w)
         np.maximum(w, dlt, out=w)
         np.reciprocal(w, out=w)
         gn, okn, _ = la.solve(w, ya, double=True)
         gn[:, ~okn] = ga[:, ~okn]
-        step = relative_step(gn, ga)
-        fin = act[live]
-        iters[fin] += 1
-        g[:, fin] = gn[:, live]
-        done = live & ((step <= tol) | ~okn)
-        conv[act[done & okn]] = True
-        live &= ~done
-        ga = gn
-        n_live = int(live.sum())
-        if n_live == 0:
+        if not track.record(gn, okn, relative_step(gn, ga) <= tol):
             break
-        if n_live < COMPACT_BELOW * act.size:
-            act, ya, ga, la = act[live], ya[:, live], ga[:, live], la.take(live)
-            live = np.ones(n_live, bool)
-    return g, ok, iters, conv
+        ya, ga, la, _ = track.compact(ya, gn, la)
+    return g, ok, track.iterations, track.converged
 
 
 @register("l1")
@@ -131,19 +110,9 @@ def solve_l1(
     if not (delta > 0):
         raise ValueError(f"delta must be > 0, got {delta}")
 
-    def kernel(blk: Block, lights: PixelLights) -> BlockOut:
-        y, s, valid = normalise(blk.intensities)
-        g, ok, iters, conv = l1_block(y, lights, max_iter=max_iter, tol=tol, delta=delta)
-        valid &= ok
-        conf, resid = inlier_summary(y, lights.predict(g), s, valid, inlier_threshold)
-        return BlockOut(finish_g(g, s, valid), conf, resid, iters, conv)
-
-    res, summary = solve_blocks(stack, kernel, chunk_pixels=chunk_pixels, workers=nw)
-    res.stats.update(
-        method="l1",
-        params={"max_iter": max_iter, "tol": tol, "delta": delta, "inlier_threshold": inlier_threshold,
-                "chunk_pixels": chunk_pixels, "workers": nw},
-        light_model=stack.lights.kind,
-        **summary,
+    return solve_normalised(
+        stack, "l1", partial(l1_block, max_iter=max_iter, tol=tol, delta=delta),
+        {"max_iter": max_iter, "tol": tol, "delta": delta, "inlier_threshold": inlier_threshold,
+         "chunk_pixels": chunk_pixels, "workers": nw},
+        inlier_threshold=inlier_threshold, chunk_pixels=chunk_pixels, workers=nw,
     )
-    return res

@@ -326,7 +326,7 @@ def _rpca_near(stack: ImageStack, opts: dict, inlier_threshold: float, tile: int
     ranks, its, conv = [], [], []
 
     def kernel(blk, lights: PixelLights) -> BlockOut:
-        mag = np.sqrt(np.einsum("nkc,nkc->kn", blk.lights, blk.lights))  # (k, n) fall-off
+        mag = lights.norms()  # (k, n) fall-off
         d = blk.intensities / mag
         a_out, info = ialm(np.ascontiguousarray(d), project=None, **tile_opts)
         ranks.append(info["rank"])

@@ -25,23 +25,20 @@ References
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from algorithms.normals._common import Block
 from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
     ROBUST_CHUNK,
-    COMPACT_BELOW,
-    BlockOut,
+    ActiveSet,
     PixelLights,
     Scratch,
     check_common,
-    finish_g,
-    inlier_summary,
     leverage,
-    normalise,
     relative_step,
-    solve_blocks,
+    solve_normalised,
 )
 from algorithms.stack import ImageStack
 
@@ -51,10 +48,8 @@ def sbl_block(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """SBL on normalised intensities ``y (k, n)``.
 
-    A pixel's result and iteration count are frozen when it converges; the
-    active columns are compacted only when a quarter of them have finished
-    (each pixel's iteration is independent of the others, so this changes
-    nothing but the cost).
+    A pixel's result and iteration count are frozen when it converges
+    (:class:`ActiveSet`).
 
     Returns ``gT (3, n)``, ``ok (n,)``, ``iterations (n,)``, ``converged (n,)``.
     """
@@ -62,16 +57,13 @@ def sbl_block(
     lam = np.float32(noise_variance)
     gmin = np.float32(gamma_min)
     g = np.zeros((3, n), np.float32)
-    iters = np.zeros(n, np.int32)
-    conv = np.zeros(n, bool)
-    act = np.arange(n)  # columns still iterated ...
-    live = np.ones(n, bool)  # ... and which of them have not finished
+    track = ActiveSet(g, np.arange(n))
     ya, la, ga = y, lights, None
     d_buf, r_buf, q_buf, gamma_buf = (Scratch(k, n) for _ in range(4))
     gamma = gamma_buf.view(n)
     gamma.fill(1)  # first step: the least-squares solution
     for _ in range(max_iter):
-        m = act.size
+        m = track.act.size
         w = np.add(gamma, lam, out=d_buf.view(m))
         np.reciprocal(w, out=w)  # 1 / (gamma + lambda)
         gn, okn, inv = la.solve(w, ya, double=True)
@@ -89,23 +81,13 @@ def sbl_block(
         r *= t  # t (t (r^2 + q) + lambda)
         gamma = np.maximum(r, gmin, out=r)
         gamma_buf, r_buf = r_buf, gamma_buf
-        step = relative_step(gn, ga) if ga is not None else np.full(m, np.inf, np.float32)
-        fin = act[live]
-        iters[fin] += 1
-        g[:, fin] = gn[:, live]
-        done = live & ((step <= tol) | ~okn)
-        conv[act[done & okn]] = True
-        live &= ~done
-        ga = gn
-        n_live = int(live.sum())
-        if n_live == 0:
+        if not track.record(gn, okn, relative_step(gn, ga) <= tol if ga is not None else np.zeros(m, bool)):
             break
-        if n_live < COMPACT_BELOW * m:
-            act, ya, ga, la = act[live], ya[:, live], ga[:, live], la.take(live)
-            gamma = np.compress(live, gamma, axis=1, out=r_buf.view(n_live))
+        ya, ga, la, keep = track.compact(ya, gn, la)
+        if keep is not None:
+            gamma = np.compress(keep, gamma, axis=1, out=r_buf.view(int(keep.sum())))
             gamma_buf, r_buf = r_buf, gamma_buf
-            live = np.ones(n_live, bool)
-    return g, ok, iters, conv
+    return g, ok, track.iterations, track.converged
 
 
 @register("sbl")
@@ -159,21 +141,10 @@ def solve_sbl(
     if not (gamma_min > 0 and np.isfinite(gamma_min)):
         raise ValueError(f"gamma_min must be > 0, got {gamma_min}")
 
-    def kernel(blk: Block, lights: PixelLights) -> BlockOut:
-        y, s, valid = normalise(blk.intensities)
-        g, ok, iters, conv = sbl_block(
-            y, lights, max_iter=max_iter, tol=tol, noise_variance=noise_variance, gamma_min=gamma_min
-        )
-        valid &= ok
-        conf, resid = inlier_summary(y, lights.predict(g), s, valid, inlier_threshold)
-        return BlockOut(finish_g(g, s, valid), conf, resid, iters, conv)
-
-    res, summary = solve_blocks(stack, kernel, chunk_pixels=chunk_pixels, workers=nw)
-    res.stats.update(
-        method="sbl",
-        params={"max_iter": max_iter, "tol": tol, "noise_variance": noise_variance, "gamma_min": gamma_min,
-                "inlier_threshold": inlier_threshold, "chunk_pixels": chunk_pixels, "workers": nw},
-        light_model=stack.lights.kind,
-        **summary,
+    return solve_normalised(
+        stack, "sbl", partial(sbl_block, max_iter=max_iter, tol=tol, noise_variance=noise_variance,
+                              gamma_min=gamma_min),
+        {"max_iter": max_iter, "tol": tol, "noise_variance": noise_variance, "gamma_min": gamma_min,
+         "inlier_threshold": inlier_threshold, "chunk_pixels": chunk_pixels, "workers": nw},
+        inlier_threshold=inlier_threshold, chunk_pixels=chunk_pixels, workers=nw,
     )
-    return res

@@ -137,6 +137,53 @@ def test_near_field_per_pixel_lights(ring):
         assert mean_err(solve(ring.stack, m), ring) < 0.8 * e_l2, m
 
 
+def test_planar_pixel_lights_match_per_pixel_reference(ring):
+    """Near-field kernels on (3, k, n) planes == float64 sums over each pixel's own (k, 3) light vectors."""
+    from algorithms.normals._robust_common import PixelLights, leverage
+
+    st = ring.stack
+    h, w = st.shape
+    rng = np.random.default_rng(3)
+    idx = np.sort(rng.choice(h * w, 500, replace=False))
+    rows, cols = idx // w, idx % w
+    lv = st.lights.pixel_vectors(rows, cols, (h, w)).astype(np.float64)  # (n, k, 3)
+    wt = rng.random((st.k, idx.size)).astype(np.float32)
+    y = rng.random((st.k, idx.size)).astype(np.float32)
+    g = rng.normal(size=(3, idx.size)).astype(np.float32)
+    m6 = rng.normal(size=(6, idx.size))
+    full = PixelLights(st.lights.planar_vectors(rows, cols, (h, w)))
+    sel = rng.random(idx.size) < 0.5
+    for lights, keep in ((full, slice(None)), (full.take(sel), sel), (full.take(np.flatnonzero(sel)), sel),
+                         (full.take(slice(100, 300)), slice(100, 300))):
+        l, ww, yy, gg, mm = lv[keep], wt[:, keep], y[:, keep], g[:, keep], m6[:, keep]
+        a, b, wsum = lights.moments(ww, ww * yy)
+        ll = np.einsum("nki,nkj->nkij", l, l)
+        a_ref = np.einsum("kn,nkij->ijn", ww, ll)[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+        np.testing.assert_allclose(a, a_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(b, np.einsum("kn,nkc->cn", ww * yy, l), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(wsum, ww.sum(axis=0), rtol=1e-6)
+        np.testing.assert_allclose(lights.predict(gg), np.einsum("nkc,cn->kn", l, gg), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(lights.norms(), np.linalg.norm(l, axis=2).T, rtol=1e-5)
+        inv = mm[[0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(3, 3, -1)  # full symmetric from upper triangles
+        q_ref = np.einsum("nki,ijn,nkj->kn", l, inv, l)
+        np.testing.assert_allclose(leverage(lights, mm), q_ref, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["robust", "l1", "sbl"])
+def test_near_field_masked_chunks_equal_single_block(ring, method):
+    """Near-field light vectors cut per block (index blocks of a mask) == one block over the image."""
+    st = ring.stack
+    mask = np.zeros(st.shape, bool)
+    mask[8:90, 5:70] = True
+    masked = ImageStack(st.frames, st.lights, mask)
+    one = solve(st, method, chunk_pixels=st.shape[0] * st.shape[1], workers=1)
+    many = solve(masked, method, chunk_pixels=999, workers=2)
+    valid = mask & (one.albedo > 0) & (many.albedo > 0)
+    assert valid.sum() > 0.95 * mask.sum()
+    assert angular_error_deg(many.normals, one.normals, valid).mean() < 0.05
+    assert not many.albedo[~mask].any()
+
+
 def test_rpca_near_field_tiles(ring):
     """Near-field RPCA: fall-off compensated, per-tile decompositions, per-pixel L2 on the low-rank part."""
     res = solve(ring.stack, "rpca", tile=32)
