@@ -13,7 +13,6 @@ from contextlib import asynccontextmanager
 from typing import Callable
 
 from fastapi import FastAPI
-from fastapi.staticfiles import StaticFiles
 
 from server import errors
 from server.calibration import CalibrationStore
@@ -125,5 +124,7 @@ def create_app(settings: Settings, *, rig_factory: Callable | None = None) -> Fa
     app.include_router(ui.router)
     from pathlib import Path
 
-    app.mount("/static", StaticFiles(directory=Path(__file__).parent / "static"), name="static")
+    from server.api.files import JsonRangeStaticFiles
+
+    app.mount("/static", JsonRangeStaticFiles(directory=Path(__file__).parent / "static"), name="static")
     return app

@@ -89,6 +89,19 @@ def test_unknown_ids_and_routes_are_404(live):
     _is_error(live.client.get("/inspections/nope"), 404)
 
 
+def test_static_files_answer_bad_ranges_in_json(live):
+    full = live.anon.get("/static/relief.js")
+    assert full.status_code == 200 and len(full.content) > 20
+    part = live.anon.get("/static/relief.js", headers={"Range": "bytes=0-9"})
+    assert part.status_code == 206 and part.content == full.content[:10]
+    assert "bytes=x" in _is_error(live.anon.get("/static/relief.js", headers={"Range": "bytes=x"}),
+                                  400, "bad_range")["detail"]
+    r = live.anon.get("/static/relief.js", headers={"Range": f"bytes={len(full.content)}-"})
+    _is_error(r, 416, "range_not_satisfiable")
+    assert r.headers["content-range"] == f"bytes */{len(full.content)}"
+    _is_error(live.anon.get("/static/nothing.js"), 404, "not_found")
+
+
 def test_list_query_validation(live):
     _is_error(live.client.get("/v1/inspections", params={"state": "exploded"}), 422)
     _is_error(live.client.get("/v1/inspections", params={"limit": 0}), 422)

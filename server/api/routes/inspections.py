@@ -7,10 +7,10 @@ import json
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse
-from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
 
 from server.api.common import accepted, build_options, get_job, public
 from server.api.deps import DaemonDep, ReadAuth, WriteAuth
+from server.api.files import check_range
 from server.errors import ApiError
 from server.models import ErrorBody, InspectionAccepted, InspectionCreate, InspectionPublic, InspectionsPublic, State
 from server.store import IdempotencyConflict, QueueFull, Refused, StoreError
@@ -122,28 +122,6 @@ def get_artifact(job_id: str, name: str, daemon: DaemonDep, request: Request):
     response = FileResponse(path, media_type=art["media_type"], headers=headers, stat_result=stat,
                             filename=None if art["media_type"].startswith("image/") else name.rsplit("/", 1)[-1],
                             content_disposition_type="inline")
-    _check_range(request, response, stat.st_size)
+    check_range(request.headers, response, stat.st_size)
     return response
 
-
-def _check_range(request: Request, response: FileResponse, size: int) -> None:
-    """Refuse a ``Range`` header the file response would refuse, as a JSON 400 / 416.
-
-    Starlette's ``FileResponse`` answers a bad range itself, in plain text,
-    from inside the response (past the exception handlers); running its own
-    parser first, under the same ``If-Range`` rule, gives the same decisions
-    in the API's error shape. Single and multiple ranges (``multipart/byteranges``)
-    are served as usual.
-    """
-    rng = request.headers.get("range")
-    if_range = request.headers.get("if-range")
-    if rng is None or (if_range is not None and not response._should_use_range(if_range)):
-        return
-    try:
-        FileResponse._parse_range_header(rng, size)
-    except MalformedRangeHeader as exc:
-        raise ApiError(400, "bad_range", f"bad Range header {rng!r}: {exc.content}") from None
-    except RangeNotSatisfiable:
-        raise ApiError(416, "range_not_satisfiable",
-                       f"Range {rng!r} starts past the end of the file ({size} bytes)",
-                       {"Content-Range": f"bytes */{size}"}) from None
