@@ -240,5 +240,9 @@ class StationCalibrationPublic(BaseModel):
 
 
 class Ready(BaseModel):
+    """``/readyz``: the checks; when not ready (503) also the error shape's ``error`` and ``detail``."""
+
     ready: bool
     checks: dict[str, bool | str]
+    error: str | None = Field(None, description="not_ready when a check fails")
+    detail: str | None = Field(None, description="the failing checks, in plain words")

@@ -91,7 +91,7 @@ def test_station_resource_and_readiness(live):
     assert set(kinds) == {"lights", "imager"} and all(d["healthy"] for d in kinds.values())
     assert st["workers"] == 1 and st["queue_size"] == 16 and st["versions"]["relief"]
     r = live.anon.get("/readyz")
-    assert r.status_code == 200 and r.json()["ready"] is True
+    assert r.status_code == 200 and r.json()["ready"] is True and "error" not in r.json()
 
 
 def test_light_test_runs_on_the_station(live):
@@ -161,7 +161,10 @@ def test_faulted_station_is_503_with_reason(tmp_path):
         r = srv.client.post("/v1/inspections", json={"part_id": "x"})
         assert r.status_code == 503 and r.json()["error"] == "station_fault"
         assert "relief-no-such-port" in r.json()["detail"]
-        assert srv.anon.get("/readyz").status_code == 503
+        ready = srv.anon.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["error"] == "not_ready"
+        assert "devices" in ready.json()["detail"] and "relief-no-such-port" in ready.json()["detail"]
+        assert ready.json()["ready"] is False and ready.json()["checks"]["devices"] is False
         assert srv.client.post("/v1/station/lights", json={"channel": 0}).status_code == 503
         r = srv.client.post("/v1/station/calibrate", json={"kind": "flat-field"})
         assert r.status_code == 503 and r.json()["error"] == "station_fault" and "relief-no-such-port" in r.json()["detail"]

@@ -29,7 +29,11 @@ def readyz(daemon: DaemonDep):
         "station": st.fault_reason or st.state,
     }
     ok = checks["devices"] and checks["store"] and checks["workers"]
-    return JSONResponse(Ready(ready=ok, checks=checks).model_dump(), 200 if ok else 503)
+    if ok:
+        return JSONResponse(Ready(ready=True, checks=checks).model_dump(exclude_none=True), 200)
+    failing = [name for name in ("devices", "store", "workers") if not checks[name]]
+    detail = f"not ready: {', '.join(failing)} failing (station: {checks['station']})"
+    return JSONResponse(Ready(ready=False, checks=checks, error="not_ready", detail=detail).model_dump(), 503)
 
 
 @router.get("/metrics", dependencies=[ReadAuth])
