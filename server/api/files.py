@@ -18,7 +18,7 @@ from starlette.responses import FileResponse, MalformedRangeHeader, RangeNotSati
 
 from server.errors import ApiError
 
-__all__ = ["check_range", "JsonRangeStaticFiles"]
+__all__ = ["JsonRangeStaticFiles", "check_range"]
 
 
 def check_range(headers: Headers, response: FileResponse, size: int) -> None:
