@@ -38,7 +38,7 @@ def get_job(daemon, job_id: str) -> dict:
     return job
 
 
-def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
+def build_options(daemon, body, *, station_only: bool, frames: int) -> tuple[str, dict]:
     """Pipeline options from a request and a profile's ``[processing]``.
 
     Parameters
@@ -46,6 +46,8 @@ def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
     body : InspectionCreate or AnalysisParams
     station_only : bool
         The request must use the station's own profile (hardware captures).
+    frames : int
+        Frames of the stack to be solved (bounds ``min_observations``).
 
     Returns
     -------
@@ -86,7 +88,7 @@ def build_options(daemon, body, *, station_only: bool) -> tuple[str, dict]:
     }
     try:
         Options(**opts)
-        opts["params"] = check_solver_params(opts["params"])
+        opts["params"] = check_solver_params(opts["params"], frames=frames)
     except (ValueError, TypeError) as exc:
         raise ApiError(422, "invalid_request", str(exc)) from None
     return profile.name, opts

@@ -19,9 +19,9 @@ The rules come from the keyword-only parameters of
 - then the solver's own rules (``tol > 0``, ``rho > 1``, ``min_observations
   >= 3``, ...): the solver is run once with the parameters on a tiny
   synthetic stack (:func:`_dry_run`), and the ``ValueError`` it raises
-  becomes the reason. Rules that depend on the real stack
-  (``min_observations`` above the number of frames leaves every pixel
-  unsolved) are not caught here.
+  becomes the reason;
+- ``min_observations`` is at most the stack's number of frames (more would
+  leave every pixel unsolved).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ _FLOAT_MAX = 1e6
 _SEQ_MAX = 16
 
 
-def check_solver_params(params: dict[str, dict]) -> dict[str, dict]:
+def check_solver_params(params: dict[str, dict], *, frames: int) -> dict[str, dict]:
     """Check every value of ``params`` against its solver's signature.
 
     Parameters
@@ -55,6 +55,9 @@ def check_solver_params(params: dict[str, dict]) -> dict[str, dict]:
     params : dict
         ``{method: {name: value}}`` with known methods and parameter names
         (checked first by :class:`algorithms.pipeline.Options`).
+    frames : int
+        Frames of the stack the job will solve (the profile's lights, or the
+        uploaded frames).
 
     Returns
     -------
@@ -78,6 +81,10 @@ def check_solver_params(params: dict[str, dict]) -> dict[str, dict]:
                 out[method][name] = value
                 continue
             out[method][name] = _check(f"params.{method}.{name}", name, p.annotation, value)
+        need = out[method].get("min_observations")
+        if isinstance(need, int) and need > frames:
+            raise ValueError(f"params.{method}.min_observations: {need} is more than the stack's {frames} frames; "
+                             "no pixel could be solved")
         _dry_run(method, out[method])
     return out
 

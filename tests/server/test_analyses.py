@@ -169,6 +169,8 @@ def test_too_many_frames_is_413(live):
     (lambda f, d: (f, {"params": '{"methods": ["l2"], "params": {"l2": {"workers": 1e9}}}'}), "params.l2.workers"),
     (lambda f, d: (f, {"params": '{"params": {"robust": {"chunk_pixels": -1}}}'}), "params.robust.chunk_pixels"),
     (lambda f, d: (f, {"params": '{"params": {"robust": {"shadow_threshold": NaN}}}'}), "shadow_threshold"),
+    (lambda f, d: (f, {"params": '{"methods": ["l2"], "params": {"l2": {"min_observations": 13}}}'}),
+     "more than the stack's 12 frames"),
     # a profile is a shipped name, never a file on the station host
     (lambda f, d: (f, {"params": json.dumps({"profile": "/etc/passwd"})}), "no profile named '/etc/passwd'"),
     (lambda f, d: (f, {"params": json.dumps({"profile": "../profiles/ring24.toml"})}), "shipped: "),

@@ -64,6 +64,7 @@ def test_bad_bodies_are_422_with_reason(live, body, field):
     ('{"robust": {"shadow_threshold": null}}', "null is not allowed"),
     ('{"robust": {"shadow_threshold": "high"}}', "params.robust.shadow_threshold"),
     ('{"robust": {"min_observations": 2}}', "params.robust: min_observations must be >= 3"),  # the solver's rule
+    ('{"l2": {"min_observations": 25}}', "more than the stack's 24 frames"),  # ring24: 24 lights
     ('{"robust": {"no_such": 1}}', "takes no parameter"),
     ('{"l1": {"tol": 0.1}}', "not run"),
     ('{"robust": 3}', "params.robust"),

@@ -14,7 +14,7 @@ def test_good_values_pass_json_safe():
     got = check_solver_params({"robust": {"schedule": [0.2, 0.05], "shadow_threshold": 0, "workers": 1,
                                           "chunk_pixels": 4096},
                                "l2": {"saturation_threshold": None, "shadow_threshold": 0.1},
-                               "rpca": {"lam": None, "tile": 32, "rho": 1.5}})
+                               "rpca": {"lam": None, "tile": 32, "rho": 1.5}}, frames=24)
     assert got == {"robust": {"schedule": [0.2, 0.05], "shadow_threshold": 0.0, "workers": 1, "chunk_pixels": 4096},
                    "l2": {"saturation_threshold": None, "shadow_threshold": 0.1},
                    "rpca": {"lam": None, "tile": 32, "rho": 1.5}}
@@ -24,9 +24,9 @@ def test_good_values_pass_json_safe():
 def test_workers_are_bounded_by_the_host_cores():
     cores = max(1, os.cpu_count() or 1)
     assert INT_LIMITS["workers"] == cores
-    assert check_solver_params({"l2": {"workers": cores}}) == {"l2": {"workers": cores}}
+    assert check_solver_params({"l2": {"workers": cores}}, frames=24) == {"l2": {"workers": cores}}
     with pytest.raises(ValueError, match=rf"params.l2.workers: must be an integer from 1 to {cores}, got {cores + 1}"):
-        check_solver_params({"l2": {"workers": cores + 1}})
+        check_solver_params({"l2": {"workers": cores + 1}}, frames=24)
 
 
 @pytest.mark.parametrize("method,name,value", [
@@ -40,7 +40,7 @@ def test_workers_are_bounded_by_the_host_cores():
 ])
 def test_bad_values_name_the_parameter(method, name, value):
     with pytest.raises(ValueError, match=rf"^params\.{method}\.{name}"):
-        check_solver_params({method: {name: value}})
+        check_solver_params({method: {name: value}}, frames=24)
 
 
 @pytest.mark.parametrize("method,params,needle", [
@@ -51,7 +51,7 @@ def test_bad_values_name_the_parameter(method, name, value):
 ])
 def test_the_solvers_own_rules_are_found_by_a_dry_run(method, params, needle):
     with pytest.raises(ValueError, match=rf"^params\.{method}: .*{needle}"):
-        check_solver_params({method: params})
+        check_solver_params({method: params}, frames=24)
 
 
 def test_dry_run_passes_every_solver_with_its_defaults_and_large_iteration_counts():
@@ -65,4 +65,10 @@ def test_dry_run_passes_every_solver_with_its_defaults_and_large_iteration_count
                     if p.kind is inspect.Parameter.KEYWORD_ONLY and p.default is not None and n != "schedule"}
         if "max_iter" in defaults:
             defaults["max_iter"] = 10_000
-        assert check_solver_params({method: defaults})[method].keys() == defaults.keys()
+        assert check_solver_params({method: defaults}, frames=24)[method].keys() == defaults.keys()
+
+
+def test_min_observations_is_bounded_by_the_frames():
+    assert check_solver_params({"l2": {"min_observations": 12}}, frames=12) == {"l2": {"min_observations": 12}}
+    with pytest.raises(ValueError, match=r"^params\.robust\.min_observations: 13 is more than the stack's 12 frames"):
+        check_solver_params({"robust": {"min_observations": 13}}, frames=12)

@@ -83,7 +83,7 @@ async def create_analysis(request: Request, daemon: DaemonDep):
         total = sum(f.size or 0 for f in frames) + (lights.size or 0) + ((mask.size or 0) if mask else 0)
         if total > limits.max_upload_bytes:
             raise ApiError(413, "too_large", f"upload is {total} bytes; the limit is {limits.max_upload_bytes}")
-        profile_name, options = build_options(daemon, params, station_only=False)
+        profile_name, options = build_options(daemon, params, station_only=False, frames=len(frames))
         job_id = daemon.store.new_id()
         job_dir = daemon.store.job_dir(job_id)
         try:

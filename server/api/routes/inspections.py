@@ -29,7 +29,7 @@ def create_inspection(body: InspectionCreate, daemon: DaemonDep, response: Respo
     The same ``Idempotency-Key`` with the same body returns the same
     inspection (no second capture); with a different body it is a 409.
     """
-    profile_name, options = build_options(daemon, body, station_only=True)
+    profile_name, options = build_options(daemon, body, station_only=True, frames=daemon.profile.k)
     digest = hashlib.sha256(json.dumps(body.model_dump(), sort_keys=True).encode()).hexdigest()
     station = daemon.station
     try:
