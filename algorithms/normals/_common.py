@@ -75,6 +75,22 @@ def iter_blocks(stack: ImageStack, chunk: int = DEFAULT_CHUNK, *, masked: bool =
         yield make_block(stack, span, grey)
 
 
+def check_int(name: str, value, minimum: int) -> int:
+    """``value`` as an ``int`` >= ``minimum``; ``ValueError`` naming ``name`` otherwise (bools, floats, NaN refused)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_fraction(name: str, value, *, low: float = 0.0, high: float = 1.0) -> float | None:
+    """``None`` or a finite float in ``[low, high]``; ``ValueError`` naming ``name`` otherwise."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) or not low <= value <= high:
+        raise ValueError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
 def default_workers() -> int:
     """Threads for block loops: the CPUs this process may use."""
     try:
@@ -95,8 +111,7 @@ def map_blocks(fn: Callable[[object], None], items: Iterable, workers: int, *, i
     """
     from threadpoolctl import threadpool_limits
 
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    workers = check_int("workers", workers, 1)
     with threadpool_limits(1, user_api="blas"):
         if workers == 1:
             for item in items:

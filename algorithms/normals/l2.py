@@ -31,7 +31,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from algorithms.normals._common import ResultBuilder, block_spans, default_workers, map_blocks
+from algorithms.normals._common import (
+    ResultBuilder,
+    block_spans,
+    check_fraction,
+    check_int,
+    default_workers,
+    map_blocks,
+)
 from algorithms.normals._linalg import interleave3, planar_normal_equations, solve_sym3_planar
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
@@ -236,19 +243,18 @@ def solve_l2(
     >>> bool(abs(res.normals[32, 32, 2] - 1) < 1e-2)
     True
     """
-    if min_observations < 3:
-        raise ValueError(f"min_observations must be >= 3, got {min_observations}")
+    check_int("min_observations", min_observations, 3)
+    shadow_threshold = check_fraction("shadow_threshold", shadow_threshold)
+    saturation_threshold = check_fraction("saturation_threshold", saturation_threshold, low=1e-6, high=1e6)
     lights = stack.lights
     if lights is None:
         raise ValueError("the stack has no light model")
     k = stack.k
     if k < 3:
         raise ValueError(f"photometric stereo needs >= 3 images, got {k}")
-    if chunk_pixels is not None and chunk_pixels < 1:
-        raise ValueError(f"chunk_pixels must be >= 1, got {chunk_pixels}")
-    if workers is not None and workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    workers = workers or default_workers()
+    if chunk_pixels is not None:
+        check_int("chunk_pixels", chunk_pixels, 1)
+    workers = default_workers() if workers is None else check_int("workers", workers, 1)
     weighted = shadow_threshold is not None or saturation_threshold is not None or not lights.is_distant
     # a nearly-full mask is cheaper to solve whole and cut afterwards than to gather
     gather = stack.mask is not None and stack.mask.mean() < 0.6

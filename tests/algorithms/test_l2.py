@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -262,3 +263,24 @@ def test_map_blocks_bounds_pending_work_and_reraises():
         map_blocks(boom, range(100), 2)
     with pytest.raises(ValueError, match="workers"):
         map_blocks(work, range(3), 0)
+
+
+@pytest.mark.parametrize(
+    "params, needle",
+    [
+        ({"workers": float("nan")}, "workers must be an integer >= 1"),
+        ({"workers": 1.5}, "workers must be an integer >= 1"),
+        ({"workers": True}, "workers must be an integer >= 1"),
+        ({"chunk_pixels": 0}, "chunk_pixels must be an integer >= 1"),
+        ({"min_observations": float("nan")}, "min_observations must be an integer >= 3"),
+        ({"shadow_threshold": -0.1}, "shadow_threshold must be a number in [0, 1]"),
+        ({"shadow_threshold": float("nan")}, "shadow_threshold must be a number in [0, 1]"),
+        ({"saturation_threshold": 0.0}, "saturation_threshold must be a number"),
+    ],
+)
+def test_l2_refuses_bad_parameters_before_any_work(params, needle):
+    from algorithms.normals import solve
+    from algorithms.render import lambertian_sphere
+
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        solve(lambertian_sphere(16).stack, "l2", **params)

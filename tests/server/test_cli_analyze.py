@@ -123,7 +123,7 @@ def test_analyze_rejects_bad_options(carton_dir, tmp_path):
     proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), "-p", "shadow=1", check=False)
     assert proc.returncode == 2 and "METHOD.NAME=VALUE" in proc.stderr
     for args, needle in ((["-m", "l2", "-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
-                         (["-m", "l2", "-p", "l2.min_observations=2"], "min_observations must be >= 3"),
+                         (["-m", "l2", "-p", "l2.min_observations=2"], "min_observations must be an integer >= 3"),
                          (["--foil", "--foil-method", "nope"], "unknown foil method 'nope'")):
         proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), *args, check=False)
         assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

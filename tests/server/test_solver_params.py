@@ -47,7 +47,7 @@ def test_bad_values_name_the_parameter(method, name, value):
     ("l1", {"tol": 0}, "tol must be a positive number"),
     ("rpca", {"rho": 0.5}, "rho must be > 1"),
     ("robust", {"min_observations": 2}, "min_observations must be >= 3"),
-    ("l2", {"min_observations": 1}, "min_observations must be >= 3"),
+    ("l2", {"min_observations": 1}, "min_observations must be an integer >= 3"),
 ])
 def test_the_solvers_own_rules_are_found_by_a_dry_run(method, params, needle):
     with pytest.raises(ValueError, match=rf"^params\.{method}: .*{needle}"):
