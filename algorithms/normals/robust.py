@@ -72,6 +72,10 @@ PIECE = 1 << 15
 #: pixels per block (the per-pixel 3x3 work runs on whole blocks, the (k, n) work in pieces)
 ROBUST_BLOCK = 1 << 16
 
+#: largest block for near-field stacks: their (9, k, n) light planes are 9 x the block's intensities, and
+#: sweeps over smaller blocks stay in cache (ring24 1500 x 1500: 0.97 s with 16384, 1.35 s with 65536)
+NEAR_FIELD_BLOCK = 1 << 14
+
 #: stands in for shadowed observations: it fails every inlier test, and weight 0 times it is 0
 _DARK = np.float32(1e30)
 
@@ -240,7 +244,8 @@ def solve_robust(
         A fit on fewer observations keeps the pixel's previous solution (the
         start then uses all observations).
     chunk_pixels : int
-        Pixels per block.
+        Pixels per block; near-field stacks use at most
+        :data:`NEAR_FIELD_BLOCK` (``stats['params']`` hold the block used).
     workers : int, optional
         Threads over blocks (default: the CPUs available).
 
@@ -282,12 +287,13 @@ def solve_robust(
         return BlockOut(g, np.where(valid, fit.count / k, 0).astype(np.float32),
                         np.where(valid, resid, 0).astype(np.float32), np.full(i.shape[1], passes), stable & valid)
 
-    res, summary = solve_blocks(stack, kernel, chunk_pixels=chunk_pixels, workers=nw)
+    block = chunk_pixels if stack.lights.is_distant else min(chunk_pixels, NEAR_FIELD_BLOCK)
+    res, summary = solve_blocks(stack, kernel, chunk_pixels=block, workers=nw)
     res.stats.update(
         method="robust",
         params={"schedule": list(schedule), "shadow_threshold": shadow_threshold,
                 "highlight_threshold": highlight_threshold, "min_observations": min_observations,
-                "chunk_pixels": chunk_pixels, "workers": nw},
+                "chunk_pixels": block, "workers": nw},
         light_model=stack.lights.kind,
         **summary,
     )
