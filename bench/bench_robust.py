@@ -8,6 +8,11 @@ traced allocation over the stack's size (``tracemalloc`` sees the numpy
 buffers of every thread, so the worker threads' blocks are counted).
 ``robust 3-pass`` is the fast robust solver with the longer schedule
 (0.2, 0.1, 0.05).
+
+Near-field rows (``ring24 ...``): the default station's light model, a
+rendered carton under the 24-LED ring (per-pixel light vectors), 512 x 512
+and 1500 x 1500 (the larger only in the full run; ``rpca`` is left out of
+the 1500 row, its per-tile decompositions take minutes there).
 """
 
 from __future__ import annotations
@@ -44,13 +49,21 @@ def _object_stack() -> ImageStack:
     return ImageStack(st.frames, st.lights, mask)
 
 
+def _ring_stack(side: int) -> ImageStack:
+    return carton(side, rig="ring24", noise_sigma=0.003, seed=1).stack
+
+
 def run(quick: bool) -> list[dict]:
     rows = []
-    cases = [("256x256x50 (20k px)", _object_stack(), 3 if quick else 5)]
+    cases = [("256x256x50 (20k px)", _object_stack, 3 if quick else 5, METHODS)]
     side = 500 if quick else 1500
-    cases.append((f"24x{side}x{side}", _big_stack(side), 1 if quick else 3))
-    for name, st, rep in cases:
-        for label, m, params in METHODS:
+    cases.append((f"24x{side}x{side}", lambda: _big_stack(side), 1 if quick else 3, METHODS))
+    cases.append(("ring24 512x512", lambda: _ring_stack(512), 3, METHODS))
+    if not quick:
+        cases.append(("ring24 1500x1500", lambda: _ring_stack(1500), 3, [r for r in METHODS if r[1] != "rpca"]))
+    for name, make, rep, methods in cases:
+        st = make()
+        for label, m, params in methods:
             holder = {}
 
             def call(m=m, params=params):
