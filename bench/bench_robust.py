@@ -11,8 +11,7 @@ buffers of every thread, so the worker threads' blocks are counted).
 
 Near-field rows (``ring24 ...``): the default station's light model, a
 rendered carton under the 24-LED ring (per-pixel light vectors), 512 x 512
-and 1500 x 1500 (the larger only in the full run; ``rpca`` is left out of
-the 1500 row, its per-tile decompositions take minutes there).
+and 1500 x 1500 (the larger only in the full run).
 """
 
 from __future__ import annotations
@@ -55,15 +54,15 @@ def _ring_stack(side: int) -> ImageStack:
 
 def run(quick: bool) -> list[dict]:
     rows = []
-    cases = [("256x256x50 (20k px)", _object_stack, 3 if quick else 5, METHODS)]
+    cases = [("256x256x50 (20k px)", _object_stack, 3 if quick else 5)]
     side = 500 if quick else 1500
-    cases.append((f"24x{side}x{side}", lambda: _big_stack(side), 1 if quick else 3, METHODS))
-    cases.append(("ring24 512x512", lambda: _ring_stack(512), 3, METHODS))
+    cases.append((f"24x{side}x{side}", lambda: _big_stack(side), 1 if quick else 3))
+    cases.append(("ring24 512x512", lambda: _ring_stack(512), 3))
     if not quick:
-        cases.append(("ring24 1500x1500", lambda: _ring_stack(1500), 3, [r for r in METHODS if r[1] != "rpca"]))
-    for name, make, rep, methods in cases:
+        cases.append(("ring24 1500x1500", lambda: _ring_stack(1500), 3))
+    for name, make, rep in cases:
         st = make()
-        for label, m, params in methods:
+        for label, m, params in METHODS:
             holder = {}
 
             def call(m=m, params=params):
