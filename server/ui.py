@@ -47,11 +47,22 @@ def page(title: str, body: str, *, watch: str = "") -> str:
     return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch))
 
 
+def _identity(identity: dict | None) -> str:
+    """``key: value`` lines of a device identity (lists joined by commas), for operators."""
+    if not identity:
+        return ""
+    parts = []
+    for key, value in identity.items():
+        shown = ", ".join(str(v) for v in value) if isinstance(value, (list, tuple)) else value
+        parts.append(f"<span class=\"k\">{_e(key)}</span> {_e(shown)}")
+    return "<br>".join(parts)
+
+
 def station_fragment(st: dict) -> str:
     """Station panel from a ``StationPublic`` dict."""
     rows = "".join(
         f'<tr class="{"ok" if d.get("healthy") else "bad"}"><td>{_e(d.get("kind"))}</td><td>{_e(d.get("name"))}</td>'
-        f'<td>{_e(d.get("identity"))}</td><td>{"healthy" if d.get("healthy") else "FAULT"}</td>'
+        f'<td class="identity">{_identity(d.get("identity"))}</td><td>{"healthy" if d.get("healthy") else "FAULT"}</td>'
         f'<td>{_e(d.get("error"))}</td></tr>'
         for d in st["devices"]
     ) or '<tr><td colspan="5">no devices reported yet</td></tr>'

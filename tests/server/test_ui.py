@@ -1,0 +1,17 @@
+"""Server-rendered fragments of the status page (the browser test covers the live page)."""
+
+from server.ui import station_fragment
+
+
+def test_device_identity_is_shown_as_labelled_lines_not_a_python_dict():
+    st = {
+        "state": "idle", "reason": None, "profile": "ring24-simulated", "queue_depth": 0, "queue_size": 16,
+        "processing": 0, "workers": 2, "worker_pool": "local",
+        "devices": [{"kind": "lights", "name": "ctl", "healthy": True, "error": None,
+                     "identity": {"firmware": "relief-led 1.0.0", "capabilities": ["ring", "strips"], "note": "<b>"}}],
+    }
+    html = station_fragment(st)
+    assert "{'" not in html and "['" not in html
+    assert '<span class="k">firmware</span> relief-led 1.0.0' in html
+    assert '<span class="k">capabilities</span> ring, strips' in html
+    assert "&lt;b&gt;" in html  # escaped
