@@ -306,7 +306,10 @@ def load_lights_txt(path: str | Path, k: int | None = None) -> DistantLights:
 
     Two layouts are accepted: ``k`` lines of ``x y z`` (optionally a fourth
     column with the intensity), or the uw-psm layout whose first line is the
-    count. Blank lines and ``#`` comments are ignored.
+    count. Blank lines and ``#`` comments are ignored. In the 3-column form
+    the vectors' lengths are the relative intensities (normalised to the
+    brightest; all equal when the lengths are), which is how
+    :func:`save_lights_txt` and the SVD estimate write them.
 
     Raises
     ------
