@@ -200,11 +200,20 @@ class SimavrRig:
         self.sim.stop()
 
 
+def _require_simavr() -> None:
+    """Skip on a developer machine without the AVR toolchain; in CI (``CI`` set) that is a failure."""
+    if not MISSING:
+        return
+    message = f"firmware simulation unavailable: {MISSING} (Debian: gcc-avr avr-libc simavr libsimavr-dev libsimavrparts1 libelf-dev)"
+    if os.environ.get("CI"):
+        pytest.fail(message + "; .ci/run should have installed them")
+    pytest.skip(message)
+
+
 @pytest.fixture(params=["simulated", "simavr"])
 def rig(request, tmp_path):
     if request.param == "simavr":
-        if MISSING:
-            pytest.skip(f"firmware simulation unavailable: {MISSING}")
+        _require_simavr()
         r = SimavrRig(tmp_path)
     else:
         r = SimulatedRig()
@@ -214,8 +223,7 @@ def rig(request, tmp_path):
 
 @pytest.fixture
 def simavr_rig(tmp_path):
-    if MISSING:
-        pytest.skip(f"firmware simulation unavailable: {MISSING}")
+    _require_simavr()
     r = SimavrRig(tmp_path)
     yield r
     r.close()
