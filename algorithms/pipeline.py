@@ -30,7 +30,8 @@ from algorithms.lights import MAX_LIGHT_CONDITION, light_condition
 from algorithms.stack import ImageStack
 from algorithms.truth import NormalTruth, truth_report
 
-__all__ = ["Options", "Artifact", "PipelineResult", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES", "MIN_SIDE"]
+__all__ = ["Options", "Artifact", "PipelineResult", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES", "MIN_SIDE",
+           "STAGES", "Progress"]
 
 #: artifact kinds a caller can ask for in ``Options.outputs``
 ARTIFACT_KINDS = ("normal", "normal-npy", "sobel", "curvature", "albedo", "depth", "depth-npy", "relief", "gif", "foil")
@@ -40,7 +41,11 @@ MEDIA_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/
 #: smallest frame side, pixels: the derivative views and the depth solve need two samples per axis
 MIN_SIDE = 2
 
-Progress = Callable[[str, float], None]
+#: processing stages, in the order :func:`run` starts them (its ``progress`` hook is called with each)
+STAGES = ("dehighlight", "solve", "views", "depth", "foil", "verdict")
+
+#: ``progress(stage)``: called with a :data:`STAGES` name as that stage starts
+Progress = Callable[[str], None]
 
 
 @dataclass(frozen=True)
@@ -216,17 +221,24 @@ def _add_views(col: _Collector, options: Options, method: str, makers: dict[str,
                 col.add(f"{stem}-{method}.{'npy' if npy else 'png'}", make())
 
 
-def _method_views(col: _Collector, options: Options, method: str, normals: np.ndarray, valid: np.ndarray,
-                  pixel_size: float | None) -> dict:
-    """Add one method's normal views (and depth and its views, with ``options.depth``); return the depth stats."""
+def _normal_views(col: _Collector, options: Options, method: str, normals: np.ndarray, valid: np.ndarray,
+                  pixel_size: float | None) -> None:
+    """Add one method's normal-map views (normal PNG / NPY, Sobel, curvature)."""
     _add_views(col, options, method, {
         "normal": lambda: encode.png(views.normal_rgb(normals, mask=valid)),
         "normal-npy": lambda: encode.npy(normals.astype(np.float32)),
         "sobel": lambda: encode.png(views.sobel_view(normals, mask=valid)),
         "curvature": lambda: encode.png(views.curvature_view(normals, mask=valid, pixel_size_mm=pixel_size)),
     })
-    if not (options.depth and (options.wants("depth") or options.wants("depth-npy") or options.wants("relief"))):
-        return {}
+
+
+def _wants_depth(options: Options) -> bool:
+    return options.depth and (options.wants("depth") or options.wants("depth-npy") or options.wants("relief"))
+
+
+def _depth_views(col: _Collector, options: Options, method: str, normals: np.ndarray, valid: np.ndarray,
+                 pixel_size: float | None) -> dict:
+    """Integrate one method's normals to depth and add its views; return the depth stats for the report."""
     with col.timed("depth"):
         depth = integrate.depth_from_normals(normals, mask=valid, pixel_size_mm=pixel_size)
     _add_views(col, options, method, {
@@ -236,6 +248,28 @@ def _method_views(col: _Collector, options: Options, method: str, normals: np.nd
     })
     return {"depth_range": float(np.ptp(depth[valid])) if valid.any() else 0.0,
             "depth_unit": "mm" if pixel_size else "px"}
+
+
+def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, valid: np.ndarray,
+                pixel_size: float | None) -> dict:
+    """Extract the foil with the primary normals, add its mask and overlay; return ``report["foil"]``."""
+    with col.timed("foil"):
+        fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
+        mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
+        overlay = foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)
+    col.add("foil-mask.png", encode.png(fres.mask))  # bool -> 0/255
+    col.add("foil-overlay.png", encode.png(overlay))
+    return {
+        "method": options.foil_method,
+        "area_px": int(fres.area_px),
+        "area_mm2": fres.area_mm2,
+        "misalignment": mis.to_dict(),
+        "confidence": None if fres.confidence is None else round(float(fres.confidence), 3),
+        "verdict": fres.verdict,
+        "uncertain": fres.uncertain,
+        "reason": fres.reason,
+        "stats": fres.stats,
+    }
 
 
 def run(
@@ -255,7 +289,16 @@ def run(
         ``options.dehighlight`` asks for highlight removal first.
     options : Options
     progress : callable, optional
-        Called as ``progress(step, fraction_done)``.
+        Called as ``progress(stage)`` when each processing stage starts, with
+        ``stage`` one of :data:`STAGES`, in that order, each at most once;
+        stages ``options`` does not ask for are not announced (no
+        ``dehighlight`` without ``options.dehighlight``, no ``depth`` without
+        depth outputs, no ``foil`` without ``options.foil``); ``solve`` and
+        ``verdict`` always are. With several methods, ``solve`` covers every
+        method's solve, ``views`` every method's views (and the GIF).
+        ``verdict`` is the last stage: the report the verdict is computed
+        from (``server.verdict``) is assembled. The callback runs in the
+        caller's thread; an exception it raises aborts the run.
     timings : dict, optional
         Earlier stage times (e.g. ``{"load": 0.4}`` or ``{"capture": 2.1}``, s)
         recorded in the report alongside the pipeline's own.
@@ -267,8 +310,9 @@ def run(
     Returns
     -------
     PipelineResult
-        ``report["timings"]`` has ``solve`` (normal solves only, s), per-step
-        times and ``pipeline`` (the whole run, s).
+        ``report["timings"]`` has ``solve`` (normal solves only, s), per-stage
+        times (``views``, ``depth``, ``foil``, ``gif``) and ``pipeline`` (the
+        whole run, s).
 
     Raises
     ------
@@ -282,7 +326,7 @@ def run(
     t_start = time.perf_counter()
     col = _Collector()
     col.timings.update(timings or {})
-    say = progress or (lambda step, frac: None)
+    say = progress or (lambda stage: None)
     report: dict = {
         "method": options.methods[0],
         "methods": list(options.methods),
@@ -293,59 +337,44 @@ def run(
     if options.dehighlight:
         from algorithms.highlights import dehighlight_stack
 
-        say("dehighlight", 0.0)
+        say("dehighlight")
         with col.timed("dehighlight"):
             stack = dehighlight_stack(stack)
     grey = stack.as_grey()
     mask = grey.solve_mask()
     pixel_size = grey.pixel_size_mm
-    n_steps = len(options.methods) + 2
-    primary = None
-    scored: dict[str, np.ndarray] = {}
-    for mi, method in enumerate(options.methods):
-        say(f"solve {method}", mi / n_steps)
+    say("solve")
+    results = {}
+    for method in options.methods:
         res = solve(grey, method, **options.params.get(method, {}))
         col.timings["solve"] = col.timings.get("solve", 0.0) + res.stats["timings"]["solve"]
         col.timings[f"solve_{method}"] = res.stats["timings"]["solve"]
         valid = mask & (res.albedo > 0)
-        report["stats"][method] = {**res.stats, **_angles_summary(res.normals, valid),
-                                   **_method_views(col, options, method, res.normals, valid, pixel_size)}
-        if truth is not None:
-            scored[method] = res.normals
-        if primary is None:
-            primary = res
-            if options.wants("albedo"):
-                with col.timed("views"):
-                    col.add("albedo.png", encode.png(views.albedo_view(res.albedo, mask=valid)))
-    if truth is not None:
-        report["truth"] = truth_report(truth, mask, scored)
-    if options.foil and options.wants("foil"):
-        say("foil", (n_steps - 2) / n_steps)
-        with col.timed("foil"):
-            fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
-            mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
-            overlay = foil.foil_overlay(views.normal_rgb(primary.normals, mask=mask & (primary.albedo > 0)), fres.mask)
-        col.add("foil-mask.png", encode.png(fres.mask))  # bool -> 0/255
-        col.add("foil-overlay.png", encode.png(overlay))
-        report["foil"] = {
-            "method": options.foil_method,
-            "area_px": int(fres.area_px),
-            "area_mm2": fres.area_mm2,
-            "misalignment": mis.to_dict(),
-            "confidence": None if fres.confidence is None else round(float(fres.confidence), 3),
-            "verdict": fres.verdict,
-            "uncertain": fres.uncertain,
-            "reason": fres.reason,
-            "stats": fres.stats,
-        }
+        results[method] = (res, valid)
+        report["stats"][method] = {**res.stats, **_angles_summary(res.normals, valid)}
+    primary, primary_valid = results[options.methods[0]]
+    say("views")
+    for method, (res, valid) in results.items():
+        _normal_views(col, options, method, res.normals, valid, pixel_size)
+    if options.wants("albedo"):
+        with col.timed("views"):
+            col.add("albedo.png", encode.png(views.albedo_view(primary.albedo, mask=primary_valid)))
     if options.gif and options.wants("gif"):
-        say("gif", (n_steps - 1) / n_steps)
         with col.timed("gif"):
             col.add("stack.gif", views.stack_gif(stack.frames))
+    if _wants_depth(options):
+        say("depth")
+        for method, (res, valid) in results.items():
+            report["stats"][method].update(_depth_views(col, options, method, res.normals, valid, pixel_size))
+    if options.foil and options.wants("foil"):
+        say("foil")
+        report["foil"] = _foil_stage(col, stack, options, primary, primary_valid, pixel_size)
+    say("verdict")
+    if truth is not None:
+        report["truth"] = truth_report(truth, mask, {m: r.normals for m, (r, _) in results.items()})
     col.timings["pipeline"] = time.perf_counter() - t_start
     report["timings"] = col.timings
     col.add("report.json", json.dumps(report, indent=2, default=_json_default).encode())
-    say("done", 1.0)
     return PipelineResult(col.artifacts, json.loads(col.artifacts["report.json"].data))
 
 

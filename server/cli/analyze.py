@@ -74,7 +74,7 @@ def analyze(
         return
     from algorithms.encode import write_atomic
     from algorithms.errors import ReliefError
-    from algorithms.pipeline import Options, run
+    from algorithms.pipeline import STAGES, Options, run
     from algorithms.truth import find_truth, load_truth
 
     out = out or folder / "relief-out"
@@ -96,10 +96,10 @@ def analyze(
             fail(str(exc) if truth else f"{exc} (the folder's truth file; --no-auto-truth skips it)")
     load_s = time.perf_counter() - t0
     with progress_bar() as bar:
-        task = bar.add_task("analyze", total=1.0)
+        task = bar.add_task("analyze", total=len(STAGES))
         try:
             result = run(stack, options, timings={"load": load_s}, truth=gt,
-                         progress=lambda step, frac: bar.update(task, completed=frac, description=step))
+                         progress=lambda stage: bar.update(task, completed=STAGES.index(stage), description=stage))
         except (ReliefError, ValueError) as exc:  # algorithms raise ValueError for inputs they cannot use
             fail(str(exc))
     t1 = time.perf_counter()
