@@ -26,9 +26,14 @@ Sections (the ``section`` column of every row):
 
 Run: ``.venv/bin/python -m bench accuracy`` (256 px; ``--quick``: 96 px) writes
 ``bench/results/accuracy.json`` and prints a table, one progress line per row
-while it runs. ``.venv/bin/python -m bench.bench_accuracy --markdown`` turns the
-JSON into the tables of ``docs/accuracy.md``. Timings on a shared machine are
-noisy; the errors are deterministic.
+while it runs. ``.venv/bin/python -m bench.bench_accuracy --section foil`` runs
+one section (repeatable) and replaces its rows in that JSON, so the sections can
+be re-run apart. ``.venv/bin/python -m bench.bench_accuracy --markdown`` turns the
+JSON into the tables of ``docs/accuracy.md``. Every row of the normals section
+carries ``default_gap``, the default method's mean minus the best mean (deg); the
+WORST row carries the largest gap and ``default_within_bound``, the count of rows
+within :data:`DEFAULT_GAP_BOUND`. Timings on a shared machine are noisy; the
+errors are deterministic.
 """
 
 from __future__ import annotations
@@ -44,10 +49,16 @@ from pathlib import Path
 import numpy as np
 
 from algorithms.normals import available, solve
+from algorithms.pipeline import Options
 from algorithms.render.zoo import FAMILIES, render_family
 
 UW_PSM = Path("/work/shared/datasets/uw-psm")
 RESULTS = Path(__file__).parent / "results" / "accuracy.json"
+#: the pipeline's default normal method: the one the "within 0.3 deg of the best" bound is about
+DEFAULT = Options().methods[0]
+#: the bound of issue #10 on the default's gap to the best method's mean (deg)
+DEFAULT_GAP_BOUND = 0.3
+SECTIONS = ("normals", "real", "foil", "highlights")
 #: extra (family, rig) rows: the station rigs and near-field vs distant
 EXTRA_RIGS = (
     ("carton-emboss", "quad4"),
@@ -78,6 +89,8 @@ def _score(stack, truth, mask, methods) -> dict:
         row[f"{m}_p90"] = round(float(np.percentile(err, 90)), 3)
     best = min(methods, key=lambda m: row[f"{m}_mean"])
     row.update(best=best, best_mean=row[f"{best}_mean"])
+    if DEFAULT in methods:
+        row["default_gap"] = round(row[f"{DEFAULT}_mean"] - row["best_mean"], 3)
     return row
 
 
@@ -111,6 +124,10 @@ def worst_row(rows: list[dict], methods) -> dict:
         out[f"{m}_worst_family"] = f"{worst['family']}@{worst['rig']}"
     best = min(methods, key=lambda m: out[f"{m}_mean"])
     out.update(best=best, best_mean=out[f"{best}_mean"])
+    gaps = [r["default_gap"] for r in rows if "default_gap" in r]
+    if gaps:
+        out["default_gap"] = max(gaps)
+        out["default_within_bound"] = f"{sum(g <= DEFAULT_GAP_BOUND for g in gaps)}/{len(gaps)}"
     return out
 
 
@@ -158,14 +175,32 @@ def section_rows(module: str, section: str, quick: bool) -> list[dict]:
     return [{"section": section, **r} for r in rows]
 
 
-def run(quick: bool = False) -> list[dict]:
+def run(quick: bool = False, sections=SECTIONS) -> list[dict]:
+    """The rows of the chosen ``sections`` (default all, in :data:`SECTIONS` order)."""
     methods = available()
-    rows = normal_rows(96 if quick else 256, methods)
-    rows.append(worst_row(rows, methods))
-    rows += real_rows(methods)
-    rows += section_rows("bench_foil", "foil", quick)
-    rows += section_rows("bench_highlights", "highlights", quick)
+    rows: list[dict] = []
+    if "normals" in sections:
+        rows = normal_rows(96 if quick else 256, methods)
+        rows.append(worst_row(rows, methods))
+    if "real" in sections:
+        rows += real_rows(methods)
+    if "foil" in sections:
+        rows += section_rows("bench_foil", "foil", quick)
+    if "highlights" in sections:
+        rows += section_rows("bench_highlights", "highlights", quick)
     return rows
+
+
+def merge_sections(path: Path, quick: bool, sections) -> dict:
+    """Run ``sections`` and replace their rows in the results document at ``path`` (kept in section order)."""
+    doc = json.loads(path.read_text()) if path.is_file() else {"benchmark": "accuracy", "rows": []}
+    new = run(quick=quick, sections=sections)
+    kept = [r for r in doc["rows"] if r.get("section") not in sections]
+    doc["rows"] = sorted(kept + new, key=lambda r: SECTIONS.index(r.get("section", "normals")))
+    doc.setdefault("sections_run", {}).update({s: time.strftime("%Y-%m-%dT%H:%M:%S") for s in sections})
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2))
+    return doc
 
 
 def markdown(doc: dict) -> str:
@@ -181,6 +216,9 @@ def markdown(doc: dict) -> str:
     worst = next((r for r in rows if r["family"] == "WORST"), None)
     if worst:
         lines += ["", "Worst family per method: " + ", ".join(f"{m} `{worst[f'{m}_worst_family']}`" for m in methods)]
+        if "default_gap" in worst:
+            lines += ["", f"Default `{DEFAULT}`: within {DEFAULT_GAP_BOUND} deg of the best mean on "
+                          f"{worst['default_within_bound']} rows, largest gap {worst['default_gap']:.2f} deg."]
     secs = [r for r in rows if r["family"] != "WORST"]
     if secs:
         lines += ["", "| method | median s | max s |", "| --- | --- | --- |"]
@@ -203,12 +241,19 @@ def _section_table(rows: list[dict], section: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.bench_accuracy", description="Markdown tables of accuracy.json.")
-    ap.add_argument("--markdown", action="store_true", help="print the markdown tables of bench/results/accuracy.json")
+    ap = argparse.ArgumentParser(
+        prog="python -m bench.bench_accuracy",
+        description="Run sections of the accuracy matrix into accuracy.json, or print its markdown tables.")
+    ap.add_argument("--section", action="append", choices=SECTIONS,
+                    help="run this section (repeatable) and replace its rows in the results file")
+    ap.add_argument("--quick", action="store_true", help="with --section: the smoke sizes")
+    ap.add_argument("--markdown", action="store_true", help="print the markdown tables of the results file")
     ap.add_argument("--json", type=Path, default=RESULTS, help="results file (default bench/results/accuracy.json)")
     args = ap.parse_args(argv)
-    if not args.markdown:
-        ap.error("nothing to do: run the benchmark with `python -m bench accuracy`, or pass --markdown")
+    if not (args.markdown or args.section):
+        ap.error("nothing to do: pass --section NAME and/or --markdown (or run `python -m bench accuracy`)")
+    if args.section:
+        merge_sections(args.json, args.quick, tuple(dict.fromkeys(args.section)))
     if not args.json.is_file():
         ap.error(f"{args.json} does not exist: run `python -m bench accuracy` first")
     print(markdown(json.loads(args.json.read_text())))
