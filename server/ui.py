@@ -1,7 +1,8 @@
 """The status page: server-rendered HTML from ``server/templates`` (``string.Template``).
 
 Pages: ``/`` (station, devices, queue, recent inspections with thumbnails
-and verdicts) and ``/inspections/{id}`` (every view, the GIF, the report).
+and verdicts) and ``/inspections/{id}`` (:mod:`server.ui_detail`: every
+view, the frames, the report's numbers, timings, downloads).
 Each page is assembled from fragments that ``/ui/...`` also serves on their
 own; ``static/relief.js`` listens on ``/v1/events`` and swaps fresh fragments
 in, so the page stays live without a build step or a client framework.
@@ -19,8 +20,8 @@ from string import Template
 from algorithms.pipeline import Options
 from server.models import InspectionPublic
 
-__all__ = ["page", "station_fragment", "inspections_fragment", "detail_fragment", "progress_fragment",
-           "progress_text", "last_fragment", "fault_fragment"]
+__all__ = ["page", "station_fragment", "inspections_fragment", "progress_fragment",
+           "progress_text", "last_fragment", "fault_fragment", "banner"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
 
@@ -111,7 +112,7 @@ def _views(job: InspectionPublic) -> list[tuple[str, str, str]]:
     return out
 
 
-def _banner(job: InspectionPublic) -> str:
+def banner(job: InspectionPublic) -> str:
     """PASS / FAIL / FAILED in words, with the reason; the class only adds the colour."""
     if job.state == "failed":
         word, why, cls = "FAILED", job.error or "the inspection failed", "failed"
@@ -156,7 +157,7 @@ def last_fragment(job: InspectionPublic | None) -> str:
         f' src="{_e(h)}"></a><figcaption>{_e(lab)}</figcaption></figure>' for k, lab, h in views
     ) or "<p>no views</p>"
     return (f'<section class="last"><h2>Last part <a href="/inspections/{_e(job.id)}">{_e(job.part_id)}</a>'
-            f' <small>{_e(_ago(job.created_at))}</small></h2>{_banner(job)}{_foil_line(job)}'
+            f' <small>{_e(_ago(job.created_at))}</small></h2>{banner(job)}{_foil_line(job)}'
             f'<div class="switcher" hidden>{buttons}</div><div class="large-views">{figures}</div></section>')
 
 
@@ -207,31 +208,3 @@ def inspections_fragment(jobs: list[InspectionPublic]) -> str:
         for j in jobs
     ) or '<tr><td colspan="7">no inspections yet</td></tr>'
     return _template("inspections.html").substitute(rows=rows)
-
-
-def detail_fragment(job: InspectionPublic) -> str:
-    """Everything about one inspection: timings, verdict, every image view, the GIF, downloads."""
-    arts = job.artifacts
-    views = "".join(
-        f'<figure><a href="{_e(a.href)}"><img alt="{_e(a.name)}" src="{_e(a.href)}"></a>'
-        f'<figcaption>{_e(a.name)}</figcaption></figure>'
-        for a in arts if a.media_type in ("image/png", "image/gif") and not a.name.startswith("frames/")
-    ) or "<p>no views yet</p>"
-    files = "".join(
-        f'<li><a href="{_e(a.href)}">{_e(a.name)}</a> <small>{_e(a.media_type)}, {a.bytes} bytes</small></li>'
-        for a in arts
-    )
-    m = job.metrics
-    checks = "".join(
-        f'<tr class="{"skip" if c.get("skipped") else ("ok" if c.get("ok") else "bad")}"><td>{_e(c["rule"])}</td>'
-        f'<td>{_e(c["value"])}</td><td>{_e(c["limit"])}</td>'
-        f'<td>{"skipped" if c.get("skipped") else ("ok" if c.get("ok") else "FAIL")}</td></tr>'
-        for c in m.get("checks", [])
-    )
-    t = job.timings
-    return _template("detail.html").substitute(
-        id=_e(job.id), part_id=_e(job.part_id), kind=_e(job.kind), state=_e(job.state),
-        verdict=_e(job.verdict or "–"), verdict_class=_e(job.verdict or "none"), error=_e(job.error or ""),
-        created=_e(_ago(job.created_at)), queue=_secs(t.queue_s), capture=_secs(t.capture_s),
-        process=_secs(t.process_s), total=_secs(t.total_s), checks=checks, views=views, files=files,
-    )

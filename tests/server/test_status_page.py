@@ -20,7 +20,7 @@ def browser():
         b.close()
 
 
-def test_page_shows_station_thumbnail_and_goes_live(live, browser):
+def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
     first = live.client.post("/v1/inspections", json={"part_id": "page-1"}).json()["id"]
     assert live.wait(first)["state"] == "done"
     page = browser.new_page()
@@ -51,6 +51,18 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser):
         assert gif.count() == 1
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=gif.element_handle())
         assert page.locator('img[alt="foil-overlay.png"]').count() == 1
+        # the inspection's own page: report numbers, per-stage timings, the frames by light, downloads
+        assert page.locator("table.report").inner_text().count("misalignment.magnitude_mm") == 1
+        stages = page.locator("table.timings").inner_text()
+        assert "normal solve (all methods)" in stages and "foil" in stages and "capture" in stages
+        strip = page.locator("ol.frames li")
+        assert strip.count() >= 24 and strip.nth(7).inner_text() == "light 7"
+        first_frame = strip.nth(0).locator("img")
+        first_frame.scroll_into_view_if_needed()
+        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=first_frame.element_handle())
+        link = page.locator('ul.files a[download="report.json"]')
+        assert live.client.get(link.get_attribute("href")).json()["foil"]["misalignment"]
+        page.screenshot(path=str(tmp_path / "inspection-page.png"), full_page=True)
     finally:
         page.close()
 

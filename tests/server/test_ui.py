@@ -26,3 +26,81 @@ def test_progress_panel_says_the_frame_in_text_and_escapes_the_part():
     assert '<progress max="26" value="7">7/26</progress>' in html
     assert "part p6: processing" in html and "<progress>processing</progress>" in html
     assert "no part in flight" in progress_fragment([])
+
+
+def _inspection(**over):
+    from server.api.common import public
+    from server.job import Artifact, Job
+
+    arts = [Artifact("normal-l2.png", "image/png", 10, "e1"), Artifact("stack.gif", "image/gif", 20, "e2"),
+            Artifact("report.json", "application/json", 30, "e3"), Artifact("frames/00.png", "image/png", 40, "e4"),
+            Artifact("frames/07.png", "image/png", 40, "e5")]
+    fields = dict(seq=1, id="ab" * 16, kind="inspection", part_id="<p1>", profile="ring24", options={}, state="done",
+                  error=None, created_at=100.0, capture_started=101.0, capture_ended=103.0, process_started=103.0,
+                  finished_at=104.5, verdict="fail", artifacts=tuple(arts),
+                  metrics={"reasons": ["foil misaligned by 0.300 mm (tolerance 0.2 mm)"],
+                           "checks": [{"rule": "max_foil_misalignment_mm", "value": 0.3, "limit": 0.2, "ok": False,
+                                       "skipped": False}],
+                           "timings": {"load": 0.1, "solve": 0.25, "solve_l2": 0.25, "views": 0.05, "foil": 0.2,
+                                       "pipeline": 0.7}})
+    fields.update(over)
+    return public(Job(**fields))
+
+
+def test_report_numbers_are_rows_with_units_and_the_timings_stay_out():
+    from server.ui_detail import fmt_value, report_rows
+
+    report = {"inputs": {"frames": 24, "pixel_size_mm": 0.146, "colour": False, "warnings": ["odd <key>"]},
+              "stats": {"l2": {"valid_pixels": 9000, "slope_deg_mean": 3.21234, "timings": {"solve": 0.1}}},
+              "foil": {"area_mm2": 120.5, "misalignment": {"dx_mm": 0.1, "magnitude_mm": None}},
+              "timings": {"solve": 0.1}}
+    rows = report_rows(report)
+    assert ("inputs", "pixel_size_mm", "0.146 mm") in rows and ("inputs", "colour", "no") in rows
+    assert ("method l2", "slope_deg_mean", "3.212 deg") in rows and ("method l2", "valid_pixels", "9000") in rows
+    assert ("foil", "area_mm2", "120.5 mm²") in rows and ("foil", "misalignment.magnitude_mm", "–") in rows
+    assert ("inputs", "warning", "odd <key>") in rows
+    assert not any("timings" in q for _, q, _ in rows)
+    assert fmt_value("valid_fraction", 0.9512) == "95.1 %" and fmt_value("x_s", 1.23456) == "1.235 s"
+
+
+def test_inspection_page_has_checks_timings_per_stage_frames_by_light_report_and_downloads():
+    from server.ui import banner
+    from server.ui_detail import detail_fragment
+
+    job = _inspection()
+    html = detail_fragment(job, {"inputs": {"frames": 2}}, banner(job))
+    assert "Part &lt;p1&gt;" in html and "<p1>" not in html
+    assert '<strong class="word">FAIL</strong>' in html and "foil misaligned by 0.300 mm" in html
+    assert "<td>max_foil_misalignment_mm</td><td>0.3 mm</td><td>0.2 mm</td><td>FAIL</td>" in html
+    assert "<td>capture</td><td>2 s</td>" in html and "<td>normal solve (all methods)</td><td>0.25 s</td>" in html
+    assert "<td>solve l2</td>" in html and "<td>pipeline, whole</td><td>0.7 s</td>" in html
+    assert html.index('<ol class="frames">') < html.index("<span>light 0</span>") < html.index("<span>light 7</span>")
+    assert 'alt="stack.gif"' in html and 'alt="frames/00.png"' not in html  # frames in the strip, not the views
+    assert f'href="/v1/inspections/{job.id}/artifacts/report.json" download="report.json"' in html
+    assert 'download="frames-07.png"' in html
+    assert "<td>inputs</td><td>frames</td><td>2</td>" in html
+    assert "no report yet" in detail_fragment(job, None, banner(job))
+
+
+def test_frame_preview_is_a_small_8_bit_png_of_a_float_tiff_or_16_bit_frame(tmp_path):
+    import cv2
+    import numpy as np
+
+    from algorithms.encode import png
+    from algorithms.errors import MissingFileError
+    from server.ui_detail import frame_preview
+
+    ramp = np.tile(np.linspace(0, 0.5, 400, dtype=np.float32), (300, 1))
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "03.tif", ramp)
+    (tmp_path / "04.png").write_bytes(png((ramp * 65535).astype(np.uint16)))
+    for name in ("03.tif", "04.png"):
+        img = cv2.imdecode(np.frombuffer(frame_preview(tmp_path / name, 160), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img.dtype == np.uint8 and img.shape == (120, 160)  # long side 160, aspect kept
+        assert img[:, 0].max() < 30 and img[:, -1].min() == 255  # dark left, stretched to white on the right
+        assert np.all(np.diff(img[60].astype(int)) >= 0)
+    import pytest
+
+    with pytest.raises(MissingFileError):
+        frame_preview(tmp_path / "99.tif")

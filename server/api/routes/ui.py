@@ -7,10 +7,13 @@ endpoints accept.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Query
-from fastapi.responses import HTMLResponse, RedirectResponse
+import json
 
-from server import ui
+from fastapi import APIRouter, Query
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+
+from algorithms.errors import ReliefError
+from server import ui, ui_detail
 from server.api.common import get_job, public
 from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
@@ -38,10 +41,23 @@ def index(daemon: DaemonDep):
     return ui.page("Station", body)
 
 
+def _detail(daemon: Daemon, job_id: str) -> tuple[InspectionPublic, str]:
+    """The inspection and its page fragment (with the numbers of its ``report.json``, once written)."""
+    job = public(get_job(daemon, job_id))
+    report = None
+    path = daemon.store.out_dir(job_id) / "report.json"
+    if job.state == "done" and path.is_file():
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, ValueError):  # deleted or half-read meanwhile: the page says "no report yet"
+            report = None
+    return job, ui_detail.detail_fragment(job, report, ui.banner(job))
+
+
 @router.get("/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
 def detail(job_id: str, daemon: DaemonDep):
-    job = public(get_job(daemon, job_id))
-    return ui.page(f"Part {job.part_id}", f'<div id="detail">{ui.detail_fragment(job)}</div>', watch=job_id)
+    job, html = _detail(daemon, job_id)
+    return ui.page(f"Part {job.part_id}", f'<div id="detail">{html}</div>', watch=job_id)
 
 
 def _fault(daemon: Daemon) -> str:
@@ -84,7 +100,21 @@ def inspections_fragment(daemon: DaemonDep):
 
 @router.get("/ui/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
 def detail_fragment(job_id: str, daemon: DaemonDep):
-    return ui.detail_fragment(public(get_job(daemon, job_id)))
+    return _detail(daemon, job_id)[1]
+
+
+@router.get("/ui/inspections/{job_id}/frames/{index}.png", dependencies=[ReadAuth])
+def frame_preview(job_id: str, index: int, daemon: DaemonDep):
+    """A small 8-bit PNG of frame ``index`` (light ``index`` in capture order) for the page's strip."""
+    job = get_job(daemon, job_id)
+    name = next((a.name for a in job.artifacts if ui_detail.frame_index(a.name) == index), None)
+    if name is None:
+        raise ApiError(404, "not_found", f"inspection {job_id!r} has no frame {index}")
+    try:
+        data = ui_detail.frame_preview(daemon.store.job_dir(job_id) / name)
+    except ReliefError as exc:
+        raise ApiError(404, "not_found", f"frame {index} of inspection {job_id!r} cannot be read: {exc}") from exc
+    return Response(data, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
 
 @router.get("/login")
