@@ -49,6 +49,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.fft
@@ -61,13 +63,15 @@ METHODS = ("auto", "dct", "sparse")
 
 log = logging.getLogger(__name__)
 
+#: threads of the DCT transforms (scipy.fft ``workers``)
+FFT_WORKERS = os.cpu_count() or 1
 #: DCT-preconditioned CG hands over to multigrid when it predicts more steps than this
 _DCT_PCG_BUDGET = 30
 #: iteration cap of the multigrid-preconditioned stage (it normally needs < 15)
 _AMG_MAXITER = 200
 
 
-def surface_gradients(normals: np.ndarray, *, nz_min: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def surface_gradients(normals: np.ndarray, *, nz_min: float = 0.05, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
     """Slopes ``p = dz/dx`` and ``q = dz/dy`` (x right, y up) of a normal map.
 
     Parameters
@@ -79,15 +83,19 @@ def surface_gradients(normals: np.ndarray, *, nz_min: float = 0.05) -> tuple[np.
         slope at ``sqrt(1 - nz_min^2) / nz_min`` (about 20 for 0.05, i.e.
         87 deg); back-facing and zero normals become steep or flat, never
         infinite.
+    dtype : numpy float dtype
+        Precision of the slopes (``float32`` for the DCT solve: half the
+        memory traffic; default ``float64``).
 
     Returns
     -------
-    p, q : (h, w) float64 ndarray
+    p, q : (h, w) ndarray of ``dtype``
         Dimensionless slopes. ``dz/dcol = p`` and ``dz/drow = -q``.
     """
-    n = np.asarray(normals, dtype=np.float64)
-    nz = np.maximum(n[..., 2], nz_min)
-    return -n[..., 0] / nz, -n[..., 1] / nz
+    n = np.asarray(normals)
+    nz = np.maximum(n[..., 2], nz_min, dtype=dtype)
+    np.negative(nz, out=nz)
+    return np.divide(n[..., 0], nz, dtype=dtype), np.divide(n[..., 1], nz, dtype=dtype)
 
 
 def depth_from_normals(
@@ -156,9 +164,8 @@ def depth_from_normals(
         raise ValueError(f"tol must be in (0, 1), got {tol!r}")
     h, w = n.shape[:2]
     if mask is None:
-        with np.errstate(invalid="ignore"):
-            m = np.einsum("ijc,ijc->ij", n, n) > 0
-        m |= np.isnan(n).any(axis=2)  # NaN normals are an error, not background
+        with np.errstate(invalid="ignore", over="ignore"):
+            m = np.einsum("ijc,ijc->ij", n, n) != 0  # NaN normals stay in: an error, not background
     else:
         m = np.asarray(mask)
         if m.shape != (h, w):
@@ -166,29 +173,80 @@ def depth_from_normals(
         m = m.astype(bool, copy=False)
     if not m.any():
         raise ValueError("mask is empty: no pixel to integrate")
+    _check_finite(n, m)
+    scale = 1.0 if pixel_size_mm is None else float(pixel_size_mm)
+    if m.all() and min(h, w) >= 2:  # the full frame: exact DCT solve in float32, no mask bookkeeping
+        z = _dct_poisson(_full_frame_rhs(n, nz_min), overwrite=True)
+        z -= z.mean(dtype=np.float64)
+        return np.multiply(z, np.float32(0.5 * scale), out=z)  # 0.5: the right-hand side is 2 D^T g
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    mb = m[box]
+    full = bool(mb.all())
+    if method == "auto":
+        method = "sparse"  # not the full frame (that returned above): only the mask's own pairs
+    if method == "dct" or full:
+        p, q = surface_gradients(n[box], nz_min=nz_min, dtype=np.float32)
+        p[~mb] = 0.0
+        q[~mb] = 0.0
+        z = _dct_poisson(_divergence(p, -q))
+        z -= z[mb].mean(dtype=np.float64)
+    else:
+        p, q = surface_gradients(n[box], nz_min=nz_min)
+        z = _solve_masked(p, -q, mb, tol=tol)
+    out = np.full((h, w), np.nan, np.float32)
+    out[box][mb] = (z[mb] * scale).astype(np.float32)
+    return out
+
+
+def _full_frame_rhs(n: np.ndarray, nz_min: float, rows_per_strip: int = 128) -> np.ndarray:
+    """``2 D^T g`` of the whole frame (float32), straight from the normals, in threaded row strips.
+
+    With the trapezoidal pair gradients, the divergence at an inner pixel is
+    a central difference: ``(a[j+1] - a[j-1]) / 2 + (c[i-1] - c[i+1]) / 2``
+    with ``a = nx/nz`` (``= -p``) and ``c = ny/nz`` (``= -q``, the gradient
+    along rows); at the frame's edge the missing pair drops out. This gives
+    :func:`_divergence` of :func:`surface_gradients`, times 2, in a few
+    passes per strip (numpy releases the GIL, so the strips run on
+    :data:`FFT_WORKERS` threads). Needs ``h, w >= 2``.
+    """
+    h, w = n.shape[:2]
+    out = np.empty((h, w), np.float32)
+
+    def strip(r0: int) -> None:
+        r1 = min(r0 + rows_per_strip, h)
+        lo, hi = max(r0 - 1, 0), min(r1 + 1, h)
+        blk = n[lo:hi]
+        nz = np.maximum(blk[..., 2], nz_min, dtype=np.float32)
+        c = np.divide(blk[..., 1], nz, dtype=np.float32)  # rows lo .. hi-1
+        a = np.divide(blk[r0 - lo:r1 - lo, :, 0], nz[r0 - lo:r1 - lo], dtype=np.float32)
+        o = out[r0:r1]
+        np.subtract(a[:, 2:], a[:, :-2], out=o[:, 1:-1])
+        np.add(a[:, 0], a[:, 1], out=o[:, 0])
+        np.add(a[:, -2], a[:, -1], out=o[:, -1])
+        np.negative(o[:, -1], out=o[:, -1])
+        i0, i1 = max(r0, 1), min(r1, h - 1)  # rows with a neighbour on both sides
+        if i1 > i0:
+            o[i0 - r0:i1 - r0] += c[i0 - 1 - lo:i1 - 1 - lo]
+            o[i0 - r0:i1 - r0] -= c[i0 + 1 - lo:i1 + 1 - lo]
+        if r0 == 0:
+            o[0] -= c[0] + c[1]
+        if r1 == h:
+            o[-1] += c[h - 2 - lo] + c[h - 1 - lo]
+
+    with ThreadPoolExecutor(max_workers=FFT_WORKERS) as pool:
+        list(pool.map(strip, range(0, h, rows_per_strip)))
+    return out
+
+
+def _check_finite(n: np.ndarray, m: np.ndarray) -> None:
+    """Refuse NaN / infinite normals inside the mask (one cheap pass when all are finite)."""
+    if np.isfinite(n).all():
+        return
     bad = m & ~np.isfinite(n).all(axis=2)
     if bad.any():
         r, c = np.argwhere(bad)[0]
         raise ValueError(f"normals contain NaN or infinite values at {int(bad.sum())} mask pixels (first at row {r}, column {c})")
-
-    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    mb = m[box]
-    p, q = surface_gradients(n[box], nz_min=nz_min)
-    full = bool(mb.all())
-    if method == "auto":
-        method = "dct" if full and mb.shape == (h, w) else "sparse"
-    if method == "dct" or full:
-        p[~mb] = 0.0
-        q[~mb] = 0.0
-        z = _dct_poisson(_divergence(p, -q))
-        z -= z[mb].mean()
-    else:
-        z = _solve_masked(p, -q, mb, tol=tol)
-    out = np.full((h, w), np.nan, np.float32)
-    scale = 1.0 if pixel_size_mm is None else float(pixel_size_mm)
-    out[box][mb] = (z[mb] * scale).astype(np.float32)
-    return out
 
 
 def _pairs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,13 +261,16 @@ def _divergence(gcol: np.ndarray, grow: np.ndarray, mask: np.ndarray | None = No
     value is their trapezoidal mean. Only pairs inside ``mask`` count (all
     pairs when ``mask`` is None).
     """
-    gh = 0.5 * (gcol[:, :-1] + gcol[:, 1:])
-    gv = 0.5 * (grow[:-1] + grow[1:])
+    half = gcol.dtype.type(0.5)
+    gh = gcol[:, :-1] + gcol[:, 1:]
+    gh *= half
+    gv = grow[:-1] + grow[1:]
+    gv *= half
     if mask is not None:
         eh, ev = _pairs(mask)
         gh = np.where(eh, gh, 0.0)
         gv = np.where(ev, gv, 0.0)
-    b = np.zeros(gcol.shape, np.float64)
+    b = np.zeros(gcol.shape, np.result_type(gcol.dtype, np.float32))
     b[:, 1:] += gh
     b[:, :-1] -= gh
     b[1:] += gv
@@ -220,22 +281,28 @@ def _divergence(gcol: np.ndarray, grow: np.ndarray, mask: np.ndarray | None = No
 def _laplacian_eigenvalues(shape: tuple[int, int]) -> np.ndarray:
     """Eigenvalues of the Neumann grid Laplacian in the DCT-II basis; the constant mode is inf."""
     h, w = shape
-    lam = (2.0 - 2.0 * np.cos(np.pi * np.arange(h) / h))[:, None] + (2.0 - 2.0 * np.cos(np.pi * np.arange(w) / w))[None, :]
+    lh = (2.0 - 2.0 * np.cos(np.pi * np.arange(h) / h)).astype(np.float32)
+    lw = (2.0 - 2.0 * np.cos(np.pi * np.arange(w) / w)).astype(np.float32)
+    lam = np.add(lh[:, None], lw[None, :])
     lam[0, 0] = np.inf
-    return lam.astype(np.float32)
+    return lam
 
 
-def _dct_poisson(b: np.ndarray, lam: np.ndarray | None = None) -> np.ndarray:
+def _dct_poisson(b: np.ndarray, lam: np.ndarray | None = None, *, overwrite: bool = False) -> np.ndarray:
     """Zero-mean solution of ``L z = b`` with ``L`` the full-rectangle Neumann Laplacian.
 
     Computed in float32 (twice as fast as float64; relative error ~1e-7,
-    far below the discretisation error).
+    far below the discretisation error), on :data:`FFT_WORKERS` threads
+    (pocketfft splits the 1-D transforms of each axis among them). With
+    ``overwrite``, a float32 ``b`` may be destroyed (one 4-byte-per-pixel
+    buffer less).
     """
     if lam is None:
         lam = _laplacian_eigenvalues(b.shape)
-    f = scipy.fft.dctn(b.astype(np.float32, copy=False), type=2, norm="ortho")
+    f = scipy.fft.dctn(b.astype(np.float32, copy=False), type=2, norm="ortho", overwrite_x=overwrite,
+                       workers=FFT_WORKERS)
     f /= lam
-    return scipy.fft.idctn(f, type=2, norm="ortho", overwrite_x=True)
+    return scipy.fft.idctn(f, type=2, norm="ortho", overwrite_x=True, workers=FFT_WORKERS)
 
 
 def _masked_laplacian(mask: np.ndarray) -> scipy.sparse.csr_matrix:

@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Callable
@@ -40,6 +43,11 @@ MEDIA_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/
 
 #: smallest frame side, pixels: the derivative views and the depth solve need two samples per axis
 MIN_SIDE = 2
+
+#: zlib level of the view PNGs: 1 encodes about 2x faster than 3 for a few percent more bytes
+VIEW_PNG_LEVEL = 1
+#: threads that encode the views while the main thread integrates depth and extracts the foil
+ENCODE_THREADS = max(1, min(4, os.cpu_count() or 1))
 
 #: processing stages, in the order :func:`run` starts them (its ``progress`` hook is called with each)
 STAGES = ("dehighlight", "solve", "views", "depth", "foil", "verdict")
@@ -135,12 +143,53 @@ def _media_type(name: str) -> str:
 
 
 class _Collector:
-    def __init__(self):
-        self.artifacts: dict[str, Artifact] = {}
+    """Artifacts and stage timings of one run; views are encoded by a small thread pool.
+
+    ``later(name, make)`` queues ``make() -> bytes`` on the pool (OpenCV's
+    PNG encoder and numpy's array loops release the GIL, so the encodes
+    overlap the main thread's depth and foil stages); ``join()`` waits for
+    them and files their bytes under their names, in the order they were
+    queued. ``timings["views"]`` sums the seconds the pool spent (CPU-side,
+    overlapping other stages); ``timings["views_wait"]`` is how long the main
+    thread then waited for the last of them.
+    """
+
+    def __init__(self, threads: int):
+        self.artifacts: dict[str, Artifact | None] = {}
         self.timings: dict[str, float] = {}
+        self._pending: dict[str, Future] = {}
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="relief-encode")
+        self._lock = threading.Lock()
 
     def add(self, name: str, data: bytes) -> None:
         self.artifacts[name] = Artifact(name, _media_type(name), data)
+
+    def later(self, name: str, make: Callable[[], bytes]) -> None:
+        def job() -> bytes:
+            t0 = time.perf_counter()
+            try:
+                return make()
+            finally:
+                with self._lock:
+                    self.timings["views"] = self.timings.get("views", 0.0) + time.perf_counter() - t0
+
+        self.artifacts[name] = None  # keeps its place in the listing
+        self._pending[name] = self._pool.submit(job)
+
+    def join(self) -> None:
+        """Wait for every queued encode (re-raising the first failure) and stop the pool."""
+        t0 = time.perf_counter()
+        try:
+            for name, fut in self._pending.items():
+                self.add(name, fut.result())
+        finally:
+            self.close()
+        self.timings["views_wait"] = time.perf_counter() - t0
+
+    def close(self) -> None:
+        """Drop the encodes not started, wait for the running ones, stop the pool (idempotent)."""
+        self._pending.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
     @contextmanager
     def timed(self, key: str):
@@ -212,23 +261,27 @@ def check_stack(stack: ImageStack, options: Options | None = None) -> None:
         get_params(method).parse(options.params.get(method, {}), job=True).check_frames(stack.k)
 
 
+def _png(img: np.ndarray) -> bytes:
+    """A view's PNG bytes with the fast zlib level (:data:`VIEW_PNG_LEVEL`)."""
+    return encode.png(img, compression=VIEW_PNG_LEVEL)
+
+
 def _add_views(col: _Collector, options: Options, method: str, makers: dict[str, Callable[[], bytes]]) -> None:
-    """Encode the wanted views of ``makers`` (kind -> encoder) as ``<kind>-<method>.png`` (``-npy`` kinds: ``.npy``)."""
-    with col.timed("views"):
-        for kind, make in makers.items():
-            if options.wants(kind):
-                stem, npy = kind.removesuffix("-npy"), kind.endswith("-npy")
-                col.add(f"{stem}-{method}.{'npy' if npy else 'png'}", make())
+    """Queue the wanted views of ``makers`` (kind -> encoder) as ``<kind>-<method>.png`` (``-npy`` kinds: ``.npy``)."""
+    for kind, make in makers.items():
+        if options.wants(kind):
+            stem, npy = kind.removesuffix("-npy"), kind.endswith("-npy")
+            col.later(f"{stem}-{method}.{'npy' if npy else 'png'}", make)
 
 
 def _normal_views(col: _Collector, options: Options, method: str, normals: np.ndarray, valid: np.ndarray,
                   pixel_size: float | None) -> None:
     """Add one method's normal-map views (normal PNG / NPY, Sobel, curvature)."""
     _add_views(col, options, method, {
-        "normal": lambda: encode.png(views.normal_rgb(normals, mask=valid)),
-        "normal-npy": lambda: encode.npy(normals.astype(np.float32)),
-        "sobel": lambda: encode.png(views.sobel_view(normals, mask=valid)),
-        "curvature": lambda: encode.png(views.curvature_view(normals, mask=valid, pixel_size_mm=pixel_size)),
+        "normal": lambda: _png(views.normal_rgb(normals, mask=valid)),
+        "normal-npy": lambda: encode.npy(normals.astype(np.float32, copy=False)),
+        "sobel": lambda: _png(views.sobel_view(normals, mask=valid)),
+        "curvature": lambda: _png(views.curvature_view(normals, mask=valid, pixel_size_mm=pixel_size)),
     })
 
 
@@ -242,9 +295,9 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
     with col.timed("depth"):
         depth = integrate.depth_from_normals(normals, mask=valid, pixel_size_mm=pixel_size)
     _add_views(col, options, method, {
-        "depth": lambda: encode.png(views.depth_view(depth, mask=valid)),
-        "depth-npy": lambda: encode.npy(depth.astype(np.float32)),
-        "relief": lambda: encode.png(views.shaded_relief(depth, mask=valid, pixel_size_mm=pixel_size)),
+        "depth": lambda: _png(views.depth_view(depth, mask=valid)),
+        "depth-npy": lambda: encode.npy(depth.astype(np.float32, copy=False)),
+        "relief": lambda: _png(views.shaded_relief(depth, mask=valid, pixel_size_mm=pixel_size)),
     })
     return {"depth_range": float(np.ptp(depth[valid])) if valid.any() else 0.0,
             "depth_unit": "mm" if pixel_size else "px"}
@@ -256,9 +309,9 @@ def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, v
     with col.timed("foil"):
         fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
         mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
-        overlay = foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)
-    col.add("foil-mask.png", encode.png(fres.mask))  # bool -> 0/255
-    col.add("foil-overlay.png", encode.png(overlay))
+    col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
+    col.later("foil-overlay.png",
+              lambda: _png(foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)))
     return {
         "method": options.foil_method,
         "area_px": int(fres.area_px),
@@ -324,9 +377,17 @@ def run(
     if truth is not None and truth.shape != stack.shape:
         raise SizeMismatchError(f"truth normals are {truth.shape}, frames are {stack.shape}", truth.source)
     t_start = time.perf_counter()
-    col = _Collector()
+    col = _Collector(ENCODE_THREADS)
+    try:
+        return _run(stack, options, col, progress or (lambda stage: None), timings, truth, t_start)
+    finally:
+        col.close()  # on an error too: no encode thread outlives the run
+
+
+def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, timings: dict | None,
+         truth: NormalTruth | None, t_start: float) -> PipelineResult:
+    """:func:`run` once the inputs are checked: the stages in :data:`STAGES` order."""
     col.timings.update(timings or {})
-    say = progress or (lambda stage: None)
     report: dict = {
         "method": options.methods[0],
         "methods": list(options.methods),
@@ -357,11 +418,9 @@ def run(
     for method, (res, valid) in results.items():
         _normal_views(col, options, method, res.normals, valid, pixel_size)
     if options.wants("albedo"):
-        with col.timed("views"):
-            col.add("albedo.png", encode.png(views.albedo_view(primary.albedo, mask=primary_valid)))
+        col.later("albedo.png", lambda: _png(views.albedo_view(primary.albedo, mask=primary_valid)))
     if options.gif and options.wants("gif"):
-        with col.timed("gif"):
-            col.add("stack.gif", views.stack_gif(stack.frames))
+        col.later("stack.gif", lambda: views.stack_gif(stack.frames))
     if _wants_depth(options):
         say("depth")
         for method, (res, valid) in results.items():
@@ -372,6 +431,7 @@ def run(
     say("verdict")
     if truth is not None:
         report["truth"] = truth_report(truth, mask, {m: r.normals for m, (r, _) in results.items()})
+    col.join()
     col.timings["pipeline"] = time.perf_counter() - t_start
     report["timings"] = col.timings
     col.add("report.json", json.dumps(report, indent=2, default=_json_default).encode())

@@ -190,9 +190,15 @@ def read_image(path: str | Path, *, colour: bool = False) -> np.ndarray:
     CorruptImageError
         The file is empty or cannot be decoded.
     """
+    path = Path(path)
+    img, rgb = _decode(path)
+    return _to_float(img, rgb, colour, path)
+
+
+def _decode(path: Path) -> tuple[np.ndarray, bool]:
+    """The file's pixels as stored (uint8 / uint16 / float; RGB order) and whether they are colour."""
     import cv2
 
-    path = Path(path)
     if not path.is_file():
         raise MissingFileError("file not found", path)
     if path.suffix.lower() in (".tif", ".tiff"):
@@ -206,23 +212,26 @@ def read_image(path: str | Path, *, colour: bool = False) -> np.ndarray:
             img = img[..., :3]
         elif img.ndim != 2:
             raise CorruptImageError(f"unsupported TIFF layout {img.shape}", path)
-        rgb = img.ndim == 3
-    else:
-        buf = np.fromfile(str(path), dtype=np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-        if img is None:
-            raise CorruptImageError("cannot decode image (corrupt or unsupported format)", path)
-        if img.ndim == 3:
-            if img.shape[-1] == 4:
-                img = img[..., :3]
-            img = img[..., ::-1]  # BGR -> RGB
-            rgb = True
-        else:
-            rgb = False
-    if img.dtype == np.uint8:
-        out = img.astype(np.float32) * np.float32(1 / 255)
-    elif img.dtype == np.uint16:
-        out = img.astype(np.float32) * np.float32(1 / 65535)
+        return img, img.ndim == 3
+    buf = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    if img is None:
+        raise CorruptImageError("cannot decode image (corrupt or unsupported format)", path)
+    if img.ndim == 3:
+        if img.shape[-1] == 4:
+            img = img[..., :3]
+        return img[..., ::-1], True  # BGR -> RGB
+    return img, False
+
+
+#: float32 scale of each integer pixel type to [0, 1]
+_INT_SCALE = {np.dtype(np.uint8): np.float32(1 / 255), np.dtype(np.uint16): np.float32(1 / 65535)}
+
+
+def _to_float(img: np.ndarray, rgb: bool, colour: bool, path: Path) -> np.ndarray:
+    """Decoded pixels -> contiguous float32 in [0, 1] (grey or RGB as asked)."""
+    if img.dtype in _INT_SCALE:
+        out = np.multiply(img, _INT_SCALE[img.dtype], dtype=np.float32)
     elif np.issubdtype(img.dtype, np.floating):
         out = img.astype(np.float32)
         if not np.all(np.isfinite(out)):
@@ -234,6 +243,17 @@ def read_image(path: str | Path, *, colour: bool = False) -> np.ndarray:
     elif colour and not rgb:
         out = np.repeat(out[..., None], 3, axis=-1)
     return np.ascontiguousarray(out)
+
+
+def _read_into(path: Path, out: np.ndarray, *, colour: bool, first: Path) -> None:
+    """Decode ``path`` into the float32 frame ``out`` (grey 8/16-bit: one pass, no temporary float image)."""
+    img, rgb = _decode(path)
+    if img.shape[:2] != out.shape[:2]:
+        raise SizeMismatchError(f"image is {img.shape[:2]}, {first.name} is {out.shape[:2]}", path)
+    if not rgb and not colour and img.dtype in _INT_SCALE:
+        np.multiply(img, _INT_SCALE[img.dtype], out=out, dtype=np.float32)
+    else:
+        out[...] = _to_float(img, rgb, colour, path)
 
 
 def _natural_key(path: Path) -> list:
@@ -391,26 +411,35 @@ def _choose_lights(folder: Path, given, meta: dict, k: int, light_files: tuple[s
 
 
 def _read_frames(files: list[Path], *, colour: bool, scale: np.ndarray | None = None) -> np.ndarray:
-    """``(k, h, w[, 3])`` float32 frames; ``scale`` ``(k, 3)`` divides each frame's R, G, B before grey conversion."""
-    def read(i: int) -> np.ndarray:
-        if scale is None:
-            return read_image(files[i], colour=colour)
-        img = read_image(files[i], colour=True) / scale[i].astype(np.float32)
-        return img if colour else img.mean(axis=-1, dtype=np.float32)
+    """``(k, h, w[, 3])`` float32 frames; ``scale`` ``(k, 3)`` divides each frame's R, G, B before grey conversion.
 
-    first = read(0)
+    Files are decoded by a few threads (libpng / zlib in OpenCV release the
+    GIL) straight into one preallocated stack: a grey 8/16-bit frame costs
+    its decode and one conversion pass, no further copy.
+    """
+    if scale is not None:  # per-channel light intensities (DiLiGenT): the general path
+        def convert(i: int) -> np.ndarray:
+            img = read_image(files[i], colour=True) / scale[i].astype(np.float32)
+            return img if colour else img.mean(axis=-1, dtype=np.float32)
+    else:
+        def convert(i: int) -> np.ndarray:
+            return read_image(files[i], colour=colour)
+
+    first = convert(0)
     frames = np.empty((len(files),) + first.shape, np.float32)
     frames[0] = first
 
-    def _read_into(i: int) -> None:
-        img = read(i)
+    def read(i: int) -> None:
+        if scale is None:
+            _read_into(files[i], frames[i], colour=colour, first=files[0])
+            return
+        img = convert(i)
         if img.shape != first.shape:
             raise SizeMismatchError(f"image is {img.shape[:2]}, {files[0].name} is {first.shape[:2]}", files[i])
         frames[i] = img
 
-    # decoding (libpng/zlib in OpenCV) releases the GIL: two threads nearly halve the load time
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
-        for fut in [pool.submit(_read_into, i) for i in range(1, len(files))]:
+        for fut in [pool.submit(read, i) for i in range(1, len(files))]:
             fut.result()  # re-raises the first typed error, in file order
     return frames
 

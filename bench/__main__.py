@@ -1,4 +1,8 @@
-"""Run benchmarks: ``python -m bench [--quick] [NAME ...]`` (``make bench``)."""
+"""Run benchmarks: ``python -m bench [--quick] [NAME ...] [-- OPTIONS]`` (``make bench``).
+
+Everything after ``--`` goes to the one benchmark named (its own options,
+e.g. ``python -m bench resolution -- --sizes 2.25,12 --method l2``).
+"""
 
 from __future__ import annotations
 
@@ -33,8 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     ap.add_argument("names", nargs="*", help=f"benchmarks to run (default all): {', '.join(_names())}")
     ap.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats (smoke run)")
-    args = ap.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    args = ap.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
     names = args.names or _names()
+    if extra and len(names) != 1:
+        ap.error("options after -- need exactly one benchmark name")
     unknown = set(names) - set(_names())
     if unknown:
         ap.error(f"unknown benchmark(s): {', '.join(sorted(unknown))}")
@@ -44,11 +52,12 @@ def main(argv: list[str] | None = None) -> int:
         mod = importlib.import_module(f"bench.bench_{name}")
         print(f"\n== {name} ==", flush=True)
         t0 = time.perf_counter()
-        rows = mod.run(quick=args.quick)
+        rows = mod.run(quick=args.quick, argv=extra) if extra else mod.run(quick=args.quick)
         print(_table(rows), flush=True)
         doc = {
             "benchmark": name,
             "quick": args.quick,
+            "options": extra,
             "rows": rows,
             "wall_s": time.perf_counter() - t0,
             "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform()},

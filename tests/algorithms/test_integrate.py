@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy import ndimage
+from scipy.fft import dctn as scipy_dctn, idctn as scipy_idctn
 
 from algorithms import integrate
 from algorithms.integrate import depth_from_normals, surface_gradients
@@ -196,3 +197,31 @@ def test_mask_none_uses_nonzero_normals():
 def test_invalid_input(normals, kwargs, match):
     with pytest.raises(ValueError, match=match):
         depth_from_normals(normals, **kwargs)
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (3, 7), (61, 2), (97, 130)])
+def test_full_frame_right_hand_side_is_twice_the_divergence(shape):
+    """The threaded strip formula of the full-frame path equals D^T g of the pairwise energy (any frame size)."""
+    rng = np.random.default_rng(shape[0])
+    n = rng.normal(size=shape + (3,)).astype(np.float32)
+    n[..., 2] = rng.uniform(-0.2, 1.0, shape)  # some nz below nz_min: clamped the same way
+    p, q = surface_gradients(n)
+    ref = 2 * integrate._divergence(p, -q)
+    got = integrate._full_frame_rhs(n, 0.05, rows_per_strip=16)
+    assert got.dtype == np.float32
+    assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
+
+
+def test_full_frame_float32_path_matches_the_float64_solve():
+    """Full frame, float32 normals: same depth as the float64 Poisson solve, and the analytic surface."""
+    z_true = emboss(150, 190)
+    n = normals_of(z_true).astype(np.float32)
+    z = depth_from_normals(n, mask=np.ones(z_true.shape, bool), pixel_size_mm=0.05)
+    p, q = surface_gradients(n.astype(np.float64))
+    b = integrate._divergence(p, -q)
+    lam = integrate._laplacian_eigenvalues(b.shape).astype(np.float64)
+    ref = scipy_idctn(scipy_dctn(b, type=2, norm="ortho") / lam, type=2, norm="ortho") * 0.05
+    ref -= ref.mean()
+    assert z.dtype == np.float32 and abs(float(z.mean())) < 1e-6 * np.ptp(ref)
+    assert np.abs(z - ref).max() < 1e-4 * np.ptp(ref)
+    assert rel_rms(z, z_true * 0.05, np.ones(z.shape, bool)) < 0.01

@@ -54,3 +54,30 @@ def test_artifact_list_is_every_kind_for_every_method(sphere):
         assert art.nbytes > 0 and art.media_type
     assert result.report["stats"]["robust"]["depth_range"] > 0
     assert np.isfinite(result.report["stats"]["l2"]["slope_deg_mean"])
+
+
+def test_views_encoded_in_the_background_are_the_views(sphere):
+    """Fast-zlib PNGs from the encode threads decode to exactly the view arrays; no encode thread outlives run."""
+    import io
+    import threading
+
+    import cv2
+
+    from algorithms import views
+
+    result = run(sphere.stack, Options(methods=("l2",), gif=False))
+    normals = np.load(io.BytesIO(result.artifacts["normal-l2.npy"].data))
+    valid = normals.any(axis=2)
+    png = cv2.imdecode(np.frombuffer(result.artifacts["normal-l2.png"].data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(png[..., ::-1], views.normal_rgb(normals, mask=valid))
+    sobel = cv2.imdecode(np.frombuffer(result.artifacts["sobel-l2.png"].data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(sobel, views.sobel_view(normals, mask=valid))
+    assert result.report["timings"]["views"] > 0 and "views_wait" in result.report["timings"]
+    assert not [t for t in threading.enumerate() if t.name.startswith("relief-encode")]
+    def stop_at_depth(stage: str) -> None:  # views are queued by then
+        if stage == "depth":
+            raise RuntimeError("stop")
+
+    with pytest.raises(RuntimeError, match="stop"):
+        run(sphere.stack, Options(methods=("l2",)), progress=stop_at_depth)
+    assert not [t for t in threading.enumerate() if t.name.startswith("relief-encode")]
