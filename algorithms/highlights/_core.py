@@ -335,7 +335,7 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
         sigma = sigma / 2.0
     else:
         small = raw.astype(np.float32)
-    field0, conf0, _ = _field.specular_field(small, usable, sigma, p)
+    field0, conf0, _ = _field.specular_field(small, usable, sigma, p, refine=False)
     grown = cv2.erode(usable.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     vote = grown & (conf0 >= 1.0) & (field0 > max(0.03, 5.0 * sigma))
     e, conf, votes = _illuminant_fixed_point(small, vote)
@@ -399,7 +399,7 @@ def _remove_field(raw: np.ndarray, p: HighlightParams, illuminant):
         e = np.asarray(illuminant, np.float64) / np.max(illuminant)
         stats = {"illuminant_source": "given", "illuminant_confidence": 1.0, "illuminant_votes": 0}
     J = (raw / e).astype(np.float32)
-    field, conf, fstats = _field.specular_field(J, ~saturated, sigma / float(e.min()), p)
+    field, conf, fstats = _field.specular_field(J, ~saturated, sigma / e, p)
     diffuse = np.clip(J - (conf * field)[..., None], 0.0, None) * e.astype(np.float32)
     changed = conf > 0
     t1 = time.perf_counter()

@@ -58,7 +58,8 @@ def _z_of_percentile(q: float) -> float:
     return -NormalDist().inv_cdf(min(max(q, 0.01), 50.0) / 100.0)
 
 
-def specular_field(J: np.ndarray, usable: np.ndarray, sigma: float, p: HighlightParams) -> tuple[np.ndarray, np.ndarray, dict]:
+def specular_field(J: np.ndarray, usable: np.ndarray, sigma, p: HighlightParams, *,
+                   refine: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
     """Specular field ``s`` and its confidence of a normalised ``(h, w, 3)`` image.
 
     Parameters
@@ -67,13 +68,15 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma: float, p: Highlight
         Illuminant-normalised linear image.
     usable : (h, w) bool
         Pixels with information (not saturated); others get the field of their surroundings.
-    sigma : float
-        Sensor noise per channel of ``J``.
+    sigma : float or (3,) array
+        Sensor noise per channel of ``J`` (linear units; ``sigma_raw / E_c`` after normalisation).
     p : HighlightParams
-        ``n_hues`` (hue bins that tell inks apart), ``field_radius`` (of the
-        opening), ``ratio_percentile`` (a hue bin's diffuse ratio),
-        ``confidence_low`` / ``confidence_high`` (the ramp, in noise deviations),
-        ``min_saturation``, ``ratio_noise_correction``.
+        ``n_hues``, ``field_radius``, ``ratio_percentile``, ``ratio_noise_correction``,
+        ``min_saturation``, ``confidence_low`` / ``confidence_high``, ``ici_gamma``,
+        ``outlier_sd``, ``refine_rounds``.
+    refine : bool
+        False: the opening alone (biased low by about one noise deviation; the
+        illuminant vote uses it), True: the multi-scale noise-aware refinement.
 
     Returns
     -------
@@ -83,6 +86,8 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma: float, p: Highlight
         Confidence in [0, 1] (0: unchanged).
     stats : dict
     """
+    sig = np.broadcast_to(np.asarray(sigma, np.float64), (3,))
+    sref = float(sig.max())
     t = np.minimum(np.minimum(J[..., 0], J[..., 1]), J[..., 2])
     C = J - t[..., None]
     r = np.maximum(np.maximum(C[..., 0], C[..., 1]), C[..., 2])
@@ -90,19 +95,181 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma: float, p: Highlight
     hue = np.arctan2(np.sqrt(3.0) * (C[..., 1] - C[..., 2]), 2 * C[..., 0] - C[..., 1] - C[..., 2])
     hb = np.clip(((hue + np.pi) / (2 * np.pi) * p.n_hues).astype(np.int32), 0, p.n_hues - 1)
     # near-neutral pixels (paper) are left to the interpolation: their ratio amplifies any illuminant error
-    chromatic = usable & (r > 8.0 * sigma) & (r > p.min_saturation * t)
-    bright = chromatic & (r > 12.0 * sigma)  # ratio statistics from well-exposed pixels: little noise
-    a = _ink_ratios(hb, t / np.maximum(r, 1e-6), r, bright, sigma, p)
-    a_px = a[hb]
-    known = chromatic & np.isfinite(a_px)
-    s_pix = np.where(known, t - np.where(known, a_px, 0.0) * r, np.inf).astype(np.float32)
-    field = _smooth_field(s_pix, known, t, p.field_radius)
-    # noise of the per-pixel estimate (t and r each carry ~sigma; a amplifies r's), averaged by the field
-    sd_pix = sigma * np.sqrt(1.0 + 2.0 * np.where(known, a_px, 1.0) ** 2)
-    sd = cv2.GaussianBlur(sd_pix.astype(np.float32), (0, 0), 1.0) / SD_AVERAGING + 1e-6
-    conf = np.clip((field / sd - p.confidence_low) / (p.confidence_high - p.confidence_low), 0.0, 1.0)
-    stats = {"ink_ratios": int(np.isfinite(a).sum()), "chromatic_px": int(chromatic.sum())}
+    chromatic = usable & (r > 8.0 * sref) & (r > p.min_saturation * t)
+    bright = chromatic & (r > 12.0 * sref)  # ratio statistics from well-exposed pixels: little noise
+    stats = {"chromatic_px": int(chromatic.sum())}
+    if not (refine and p.refine_rounds > 0):  # the opening of the per-pixel min / range estimate
+        a, _ = _ink_ratios(hb, t / np.maximum(r, 1e-6), r, bright, sref, p)
+        a_px = a[hb]
+        known = chromatic & np.isfinite(a_px)
+        s_pix = np.where(known, t - np.where(known, a_px, 0.0) * r, np.inf).astype(np.float32)
+        field = _smooth_field(s_pix, known, t, p.field_radius)
+        # noise of the per-pixel estimate (t and r each carry ~sigma; a amplifies r's), averaged by the field
+        sd_pix = sref * np.sqrt(1.0 + 2.0 * np.where(known, a_px, 1.0) ** 2)
+        sd = cv2.GaussianBlur(sd_pix.astype(np.float32), (0, 0), 1.0) / SD_AVERAGING + 1e-6
+        stats["ink_ratios"] = int(np.isfinite(a).sum())
+    else:
+        field, sd, stats["ink_ratios"] = _refined_field(J, t, hb, chromatic, bright, sig, p)
+    conf = np.clip((field / np.maximum(sd, 1e-6) - p.confidence_low) / (p.confidence_high - p.confidence_low), 0.0, 1.0)
+    conf = np.where(np.isfinite(sd), conf, 0.0)
     return (field * (conf > 0)).astype(np.float32), conf.astype(np.float32), stats
+
+
+def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
+    """``(field, sd, n_inks)`` of the refinement (``refine_rounds > 0``): linear per-pixel estimates, ICI means."""
+    sref = float(sig.max())
+    q = _ink_directions(J, hb, bright, p.n_hues)
+    g = (J[..., 0] + J[..., 1] + J[..., 2]) / 3.0
+    m = q[hb, 0] * J[..., 0] + q[hb, 1] * J[..., 1] + q[hb, 2] * J[..., 2]  # chroma along the bin's ink
+    chromatic = chromatic & (m > 4.0 * sref)
+    bright = bright & (m > 6.0 * sref)
+    b, b_unc = _ink_ratios(hb, g / np.maximum(m, 1e-6), m, bright, sref, p)
+    known = chromatic & np.isfinite(b[hb])
+    s_pix, _ = _per_pixel(g, m, hb, q, b, sig, known)
+    start = _smooth_field(s_pix, known, t, p.field_radius)
+    field, sd = _refine(g, m, hb, q, b, sig, known, bright, start, p)
+    sd = np.sqrt(np.square(sd) + np.square(b_unc[hb] * m))  # noise and ratio uncertainty
+    field = np.clip(np.minimum(field, t + 2.0 * sref), 0.0, None)  # diffuse >= 0, up to the noise of t
+    return field, sd, int(np.isfinite(b).sum())
+
+
+def _ink_directions(J: np.ndarray, hb: np.ndarray, bright: np.ndarray, n_hues: int) -> np.ndarray:
+    """``(n_hues, 3)`` unit chroma direction of each hue bin's ink: the normalised mean of ``J - mean(J)``.
+
+    The projection ``P J = J - mean(J) (1, 1, 1)`` removes white light and is
+    linear, so its mean over a bin's pixels is unbiased under sensor noise
+    (the per-pixel ``min`` / ``max`` of noisy channels are not).
+    """
+    g = (J[..., 0] + J[..., 1] + J[..., 2]) / 3.0
+    hbb = hb[bright]
+    d = np.stack([np.bincount(hbb, weights=(J[..., c] - g)[bright], minlength=n_hues) for c in range(3)], -1)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    return (d / np.maximum(norm, 1e-12)).astype(np.float32)
+
+
+def _per_pixel(g, m, hb, q, b, sig, known):
+    """``(s, var)``: per-pixel specular estimate ``s = mean(J) - b m`` and its noise variance.
+
+    An ink is ``rho = |P rho| (q + b (1, 1, 1))`` (``q`` its unit chroma
+    direction, ``b`` its whiteness ratio); a pixel ``J = m_d rho + s (1, 1, 1)``
+    has chroma ``m = q . J`` and grey level ``g = mean(J) = b m + s``. Both are
+    linear in ``J`` (unbiased under noise), ``var = var g + b^2 var m - 2 b cov``
+    with the channel noise ``sig``.
+    """
+    sig2 = np.square(np.asarray(sig, np.float64))
+    bk = np.where(np.isfinite(b), b, 0.0)
+    var_g = sig2.sum() / 9.0
+    var_m = (q.astype(np.float64) ** 2 * sig2).sum(1)
+    cov = (q * sig2).sum(1) / 3.0
+    var = (var_g + bk * bk * var_m - 2.0 * bk * cov)[hb].astype(np.float32)
+    s = np.where(known, g - bk[hb].astype(np.float32) * m, np.inf).astype(np.float32)
+    return s, var
+
+
+def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams):
+    """``(field, sd)``: inlier means over adaptive scales, alternated with the inks' ratios.
+
+    Inliers are the known pixels within ``outlier_sd`` noise deviations of the
+    current field (a halftone or ink-paper mixture overestimates ``s`` far
+    more); their Gaussian-weighted mean at 1, 2, ... 32 px is taken, each
+    pixel at the largest scale whose interval ``mean +- ici_gamma sd`` still
+    meets those of all smaller scales (intersection of confidence intervals,
+    Katkovnik 1999): a sharp sphere highlight keeps a small scale, the broad
+    glow of a varnish a large one, and the noise of the field falls with the
+    scale. Between passes (``refine_rounds``) each ink's ratio ``b`` is
+    re-estimated as the median of ``(g - field) / m`` over its inliers (the
+    low percentile that starts it is biased by the noise and by a specular
+    glow that covers every pixel of the ink).
+    """
+    field, sd = start, None
+    s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
+    pure = known & ~_mixtures(m, known, sig, p.field_radius)
+    for k in range(p.refine_rounds):
+        inl = pure if k == 0 else pure & (np.abs(s_pix - field) < p.outlier_sd * np.sqrt(var_pix))
+        field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
+                              p.ici_gamma)
+        if k + 1 < p.refine_rounds:
+            b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
+                                                      p.n_hues, fallback=b), b)
+            s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
+    return field, sd
+
+
+def _mixtures(m: np.ndarray, known: np.ndarray, sig, radius: int) -> np.ndarray:
+    """Pixels whose chroma ``m`` falls clearly below the largest of their neighbourhood: ink mixed with paper.
+
+    A halftone or ink-edge pixel that mixes an ink with paper (or another ink)
+    has less chroma than a pure pixel of the ink beside it, and overestimates
+    ``s``; a specular highlight leaves the chroma (``m = m_d |P rho|``, smooth).
+    Tolerance: 5 % (shading over the window) plus 3 noise deviations.
+    """
+    k = 2 * max(radius, 1) + 1
+    se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    top = cv2.dilate(np.where(known, m, 0.0).astype(np.float32), se, borderType=cv2.BORDER_REPLICATE)
+    return m < 0.95 * top - 3.0 * float(np.sqrt(np.mean(np.square(sig))))
+
+
+def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray, n_hues: int, *, fallback: np.ndarray,
+                 min_count: int = 20) -> np.ndarray:
+    """Median of ``values[mask]`` per hue bin (one sort of ``(bin, value)`` keys); ``fallback`` where too few."""
+    hc = hb[mask]
+    v = np.clip(values[mask], -499.0, 499.0)
+    keys = np.sort(hc.astype(np.float64) * 1000.0 + v)
+    counts = np.bincount(hc, minlength=n_hues)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    mid = np.minimum(starts + counts // 2, max(keys.size - 1, 0))
+    out = np.asarray(fallback, np.float64).copy()
+    full = counts >= min_count
+    if keys.size:
+        out[full] = (keys[mid] - np.arange(n_hues) * 1000.0)[full]
+    return out
+
+
+#: scales (Gaussian sigma, pixels) of the refinement
+ICI_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+
+def _blur(x: np.ndarray, h: float) -> np.ndarray:
+    """Gaussian blur of sigma ``h`` px; above 4 px on a ``h // 2`` times smaller image (area down, linear up)."""
+    x = np.ascontiguousarray(x, np.float32)
+    if h <= 4.0:
+        return cv2.GaussianBlur(x, (0, 0), h, borderType=cv2.BORDER_REFLECT)
+    f = int(h // 2)
+    rows, cols = x.shape
+    small = cv2.resize(x, (max(cols // f, 1), max(rows // f, 1)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), h / f, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
+
+
+def _ici_mean(ws, wt, wv, gamma: float):
+    """Per-pixel ICI choice among the normalised Gaussian means of ``ws / wt`` (``wv``: weighted variances).
+
+    The variance of a normalised mean with kernel ``g`` is ``sum g^2 v / (sum g w)^2``,
+    and ``g_h^2 = g_{h / sqrt 2} / (4 pi h^2)`` for a unit-sum Gaussian ``g_h``.
+    Pixels without any inlier at any scale get ``sd = inf`` (not changed).
+    """
+    ws, wv = (wt * ws).astype(np.float32), (wt * wv).astype(np.float32)
+    est = np.zeros(wt.shape, np.float32)
+    sd = np.full(wt.shape, np.inf, np.float32)
+    lo, hi = np.full_like(est, -np.inf), np.full_like(est, np.inf)
+    alive = np.ones(wt.shape, bool)
+    own = wt > 0  # scale 0: the pixel's own estimate
+    est = np.where(own, ws, est)
+    sd = np.where(own, np.sqrt(wv), sd)
+    lo, hi = np.where(own, est - gamma * sd, lo), np.where(own, est + gamma * sd, hi)
+    for h in ICI_SCALES:
+        den = _blur(wt, h)
+        ok = den > 1e-3
+        dd = np.maximum(den, 1e-6)
+        e = _blur(ws, h) / dd
+        d = np.sqrt(np.maximum(_blur(wv, h / np.sqrt(2.0)), 0.0) / (4.0 * np.pi * h * h)) / dd
+        nlo = np.maximum(lo, np.where(ok, e - gamma * d, -np.inf))
+        nhi = np.minimum(hi, np.where(ok, e + gamma * d, np.inf))
+        alive &= nlo <= nhi
+        take = alive & ok
+        est, sd = np.where(take, e, est), np.where(take, d, sd)
+        lo, hi = np.where(alive, nlo, lo), np.where(alive, nhi, hi)
+    return est, sd
 
 
 def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, r: np.ndarray, bright: np.ndarray, sigma: float,
@@ -127,13 +294,15 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, r: np.ndarray, bright: np.nda
     a = np.full(n_hues, np.inf, np.float32)
     full = counts >= 20
     if not keys.size:
-        return a
+        return a, np.zeros(n_hues)
     pos = np.minimum(starts + np.floor(p.ratio_percentile / 100.0 * np.maximum(counts - 1, 0)).astype(np.int64),
                      keys.size - 1)
     med_sd = np.array([np.median(sd_ratio[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
     z = p.ratio_noise_correction * _z_of_percentile(p.ratio_percentile)
     a[full] = (keys[pos] - np.arange(n_hues) * 1000.0 + z * med_sd)[full]
-    return a
+    # the share of the noise bias not corrected: how uncertain the ratio is (the glow/paler-ink ambiguity)
+    unc = abs(1.0 - p.ratio_noise_correction) * _z_of_percentile(p.ratio_percentile) * med_sd
+    return a, unc
 
 
 def _smooth_field(s_pix: np.ndarray, known: np.ndarray, t: np.ndarray, radius: int) -> np.ndarray:

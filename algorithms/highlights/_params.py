@@ -99,6 +99,14 @@ class HighlightParams:
                                "kept, confidence 0).", lo=0)
     confidence_high: float = _p(3.0, "Field: from this many noise deviations on the field is removed in full "
                                 "(confidence 1); must exceed ``confidence_low``.", lo=0)
+    ici_gamma: float = _p(1.5, "Field refinement: half-width (noise deviations) of each scale's confidence "
+                          "interval; a pixel takes the largest scale whose interval meets those of all smaller "
+                          "ones (intersection of confidence intervals).", lo=0, lo_open=True)
+    outlier_sd: float = _p(3.0, "Field refinement: a pixel's own estimate further than this many noise deviations "
+                           "from the field is an outlier (ink-paper mixture, edge) and not averaged.", lo=0,
+                           lo_open=True)
+    refine_rounds: int = _p(0, "Field refinement: passes of inlier selection + multi-scale mean (0: the opening "
+                            "alone, as before issue #10's noisy print).", kind="int", lo=0, hi=10)
     # --- detection (Sun et al. 2017, section 2.2)
     log_threshold: float = _p(0.1, "Detection: ``|Delta|`` (intensity-logarithmic differential against the "
                               "specular-free image) above which a pixel pair is specular (the paper: Delta != 0).", lo=0)

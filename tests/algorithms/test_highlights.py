@@ -333,3 +333,23 @@ def test_exemplar_fill_option():
     res = remove_highlights(s.image, fill="exemplar")
     assert res.stats["patches"] > 0
     assert psnr(res.diffuse, s.diffuse) > psnr(s.image, s.diffuse) + 8.0
+
+
+@pytest.mark.parametrize("family, bound", [("print_warm_n020", 24.5), ("print_white_n010", 26.0),
+                                           ("smooth_cool_n010", 36.0)])
+def test_field_refinement_on_noisy_print(family, bound):
+    """``refine_rounds=3`` (opt-in, issue #10): linear per-pixel estimates + ICI means of the field (320 x 240).
+
+    Measured 25.9, 27.1 and 38.2 dB on seed 2 (the default: 22.1, 25.8, 38.0).
+    """
+    s = zoo_scene(family, (240, 320), seed=2)
+    res = remove_highlights(s.image, refine_rounds=3)
+    assert psnr(res.diffuse, s.diffuse) >= bound
+    assert psnr(res.diffuse, s.diffuse) > psnr(s.image, s.diffuse) + 5.0
+
+
+def test_field_refinement_leaves_a_diffuse_only_image_alone():
+    s = dichromatic_scene((120, 160), seed=3, specular=0.0, noise=0.01)
+    res = remove_highlights(s.image, refine_rounds=3)
+    assert psnr(res.diffuse, s.diffuse) >= psnr(s.image, s.diffuse) - 0.2
+    assert float(np.abs(res.diffuse - s.image).mean()) < 0.003
