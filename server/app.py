@@ -22,6 +22,7 @@ from server.events import EventBroker
 from server.job_runner import JobRunner
 from server.metrics import Metrics
 from server.rig_runner import RigRunner
+from server.shift import Shift
 from server.store import JobStore
 from server.workers import WorkerPool
 
@@ -48,6 +49,8 @@ class Daemon:
         The devices: state, health, light tests, calibration.
     jobs : JobRunner
         Submit, cancel and delete jobs; the station state.
+    shift : Shift
+        Pass / fail counters since the start of the shift (``server.shift``).
     """
 
     def __init__(self, settings: Settings, rig_factory: Callable | None = None):
@@ -61,6 +64,7 @@ class Daemon:
         rig_factory = rig_factory or _build_rig
         self.store = JobStore(settings.data_dir)
         self.broker = EventBroker()
+        self.shift = Shift(settings.data_dir, self.broker)
         self.metrics = Metrics(self.store.counts)
         self.pool = WorkerPool(settings.workers or st.workers, st.scheduler)
         self.metrics.workers.set(self.pool.size)
@@ -92,6 +96,7 @@ class Daemon:
         if self.opcua is not None:
             self.opcua.stop()
         self.broker.close()
+        self.shift.close()
         self.jobs.stop()
         self.rig.stop()
         self.pool.close()
@@ -149,9 +154,9 @@ def create_app(settings: Settings, *, rig_factory: Callable | None = None) -> Fa
     app.add_middleware(HeadAsGet)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(AccessLog)  # outermost: sees every request, including the guard's refusals
-    from server.api.routes import analyses, events, health, inspections, station, ui
+    from server.api.routes import analyses, events, health, inspections, shift, station, ui
 
-    for mod in (inspections, analyses, station, events):
+    for mod in (inspections, analyses, station, events, shift):
         app.include_router(mod.router, prefix="/v1")
     app.include_router(health.router)
     app.include_router(ui.router)

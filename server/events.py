@@ -41,6 +41,9 @@ Kinds (:class:`EventKind`) and their payloads on the wire:
     ``id``, ``part_id``, ``stage``, ``done``, ``total`` (:class:`ProgressEvent`:
     the part in flight; ``capture`` after every step of the light sequence,
     ``processing`` when it is handed to the workers, ``done`` when its result is in).
+``shift``
+    ``started_at`` (:class:`ShiftEvent`: the shift was reset or a failure
+    acknowledged; the status page re-reads its shift and fault panels).
 ``resync``
     ``reason`` (:class:`ResyncEvent`: the subscriber missed events).
 
@@ -69,7 +72,8 @@ from typing import Callable, ClassVar, Union
 from server.job import Job
 
 __all__ = ["EventBroker", "format_sse", "EventKind", "Event", "InspectionEvent", "InspectionDeleted",
-           "StationEvent", "DevicesEvent", "CalibrationEvent", "ProgressEvent", "ResyncEvent", "Listener"]
+           "StationEvent", "DevicesEvent", "CalibrationEvent", "ProgressEvent", "ShiftEvent", "ResyncEvent",
+           "Listener"]
 
 log = logging.getLogger("relief.events")
 
@@ -82,6 +86,7 @@ class EventKind(str, enum.Enum):
     DEVICES = "devices"
     CALIBRATION = "calibration"
     PROGRESS = "progress"
+    SHIFT = "shift"
     RESYNC = "resync"
 
 
@@ -170,6 +175,17 @@ class ProgressEvent:
 
 
 @dataclass(frozen=True)
+class ShiftEvent:
+    """The shift (``server.shift``) was reset, or failed parts were acknowledged; ``started_at`` in Unix s."""
+
+    started_at: float
+    kind: ClassVar[EventKind] = EventKind.SHIFT
+
+    def payload(self) -> dict:
+        return {"started_at": self.started_at}
+
+
+@dataclass(frozen=True)
 class ResyncEvent:
     """The subscriber lost events; it should reload its state."""
 
@@ -181,7 +197,7 @@ class ResyncEvent:
 
 
 Event = Union[InspectionEvent, InspectionDeleted, StationEvent, DevicesEvent, CalibrationEvent, ProgressEvent,
-              ResyncEvent]
+              ShiftEvent, ResyncEvent]
 Listener = Callable[[Event], None]
 
 

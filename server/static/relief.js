@@ -34,6 +34,7 @@
         if (w === "progress") swap("progress", "/ui/progress");
         if (w === "last") swap("last", "/ui/last").then(switcher);
         if (w === "inspections") swap("inspections", "/ui/inspections");
+        if (w === "shift") swap("shift", "/ui/shift");
         if (w === "detail" && watch) swap("detail", "/ui/inspections/" + encodeURIComponent(watch));
       }
     }, 150);
@@ -113,17 +114,22 @@
   // (re)open the fragments are fetched again, which covers a daemon restart.
   function connect() {
     const es = new EventSource("/v1/events");
-    es.onopen = () => { live.className = "live on"; refresh("progress"); refresh("last"); refresh("station"); refresh("inspections"); refresh("detail"); };
+    const all = () => { for (const w of ["progress", "last", "shift", "station", "inspections", "detail"]) refresh(w); };
+    es.onopen = () => { live.className = "live on"; all(); };
     es.onerror = () => { live.className = "live off"; };
     es.addEventListener("station", () => refresh("station"));
     es.addEventListener("devices", () => refresh("station"));
     es.addEventListener("progress", onProgress);
-    es.addEventListener("resync", () => { refresh("progress"); refresh("last"); refresh("station"); refresh("inspections"); refresh("detail"); });
+    es.addEventListener("resync", all);
+    es.addEventListener("shift", () => { refresh("shift"); refresh("station"); });
     es.addEventListener("inspection", (ev) => {
+      let d = {};
+      try { d = JSON.parse(ev.data); } catch (e) { /* ignore */ }
       refresh("station");
       refresh("inspections");
       refresh("last");
-      try { if (watch && JSON.parse(ev.data).id === watch) refresh("detail"); } catch (e) { /* ignore */ }
+      if (["done", "failed", "deleted"].includes(d.state)) refresh("shift");
+      if (watch && d.id === watch) refresh("detail");
     });
   }
   connect();

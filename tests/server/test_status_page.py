@@ -72,17 +72,28 @@ def test_page_goes_live_again_after_the_daemon_restarts_without_a_reload(tmp_pat
     from tests.server.conftest import LiveServer
 
     profile = str(small_profile(tmp_path, size=96))
-    page = browser.new_page()
+    page = browser.new_page(viewport={"width": 1366, "height": 768})
     try:
         with LiveServer(tmp_path / "data", profile=profile, workers=1) as first:
             port = first.port
             page.goto(first.url + "/")
             page.wait_for_selector("#live.on", timeout=30_000)
+            before = first.client.post("/v1/inspections", json={"part_id": "before-restart", "foil": True}).json()["id"]
+            assert first.wait(before)["state"] == "done"
+            page.wait_for_selector('#shift h2:has-text("1 parts")', timeout=30_000)  # counted live
+            started = first.client.get("/v1/shift").json()["started_at"]
         page.wait_for_selector("#live.off", timeout=30_000)  # the stream is gone with the daemon
         with LiveServer(tmp_path / "data", profile=profile, workers=1, port=port) as second:
             page.wait_for_selector("#live.on", timeout=30_000)  # EventSource reconnected by itself (retry:)
-            job = second.client.post("/v1/inspections", json={"part_id": "after-restart"}).json()["id"]
+            shift = second.client.get("/v1/shift").json()
+            assert shift["started_at"] == started and shift["parts"] == 1  # the restart kept the shift
+            job = second.client.post("/v1/inspections", json={"part_id": "after-restart", "foil": True}).json()["id"]
             page.wait_for_selector(f'tr[data-id="{job}"] td.state:text-is("done")', timeout=120_000)
+            page.wait_for_selector('#shift h2:has-text("2 parts")', timeout=30_000)
+            assert page.locator("#shift svg.chart").count() == 3
+            assert "limit max 0.2 mm" in page.locator('#shift [data-trend="misalignment"]').inner_text()
+            assert "limit min 90 %" in page.locator('#shift [data-trend="valid"]').inner_text()
+            page.locator("#shift").screenshot(path=str(tmp_path / "shift-after-restart.png"))
             page.screenshot(path=str(tmp_path / "after-restart.png"), full_page=True)
             assert page.evaluate("performance.getEntriesByType('navigation').length") == 1  # never reloaded
     finally:

@@ -9,16 +9,17 @@ from __future__ import annotations
 
 import json
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Form, Query
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from algorithms.errors import ReliefError
-from server import ui, ui_detail
+from server import ui, ui_detail, ui_shift
 from server.api.common import get_job, public
 from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
 from server.app import Daemon
 from server.errors import ApiError
+from server.job import Job
 from server.models import InspectionPublic
 
 router = APIRouter(include_in_schema=False)
@@ -30,12 +31,20 @@ def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return [public(j) for j in daemon.store.list(limit=_RECENT)]
 
 
+def _shift(daemon: Daemon, jobs: list[Job] | None = None) -> str:
+    """The shift panel from the newest jobs (enough for the trend charts once filtered to inspections)."""
+    jobs = daemon.store.list(limit=ui_shift.TREND_PARTS + 50) if jobs is None else jobs
+    return ui_shift.shift_fragment(daemon.shift.snapshot(), jobs)
+
+
 @router.get("/", response_class=HTMLResponse, dependencies=[ReadAuth])
 def index(daemon: DaemonDep):
-    recent = _recent(daemon)
+    jobs = daemon.store.list(limit=ui_shift.TREND_PARTS + 50)
+    recent = [public(j) for j in jobs[:_RECENT]]
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
             f'<div id="last">{ui.last_fragment(_last(recent))}</div>'
+            f'<div id="shift">{_shift(daemon, jobs)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{ui.inspections_fragment(recent)}</div>')
     return ui.page("Station", body)
@@ -86,6 +95,20 @@ def _progress(daemon: Daemon) -> str:
 @router.get("/ui/progress", response_class=HTMLResponse, dependencies=[ReadAuth])
 def progress_fragment(daemon: DaemonDep):
     return _progress(daemon)
+
+
+@router.get("/ui/shift", response_class=HTMLResponse, dependencies=[ReadAuth])
+def shift_fragment(daemon: DaemonDep):
+    return _shift(daemon)
+
+
+@router.post("/ui/shift/reset", dependencies=[ReadAuth])
+def shift_reset_form(daemon: DaemonDep, token: str = Form(min_length=1, max_length=512)):
+    """The page's reset form: the API token comes in the form (never from the cookie), then back to ``/``."""
+    if not token_ok(daemon, token):
+        raise ApiError(403, "forbidden", "the API token is not valid: the shift was not reset")
+    daemon.shift.reset()
+    return RedirectResponse("/", status_code=303)
 
 
 @router.get("/ui/station", response_class=HTMLResponse, dependencies=[ReadAuth])

@@ -1,0 +1,144 @@
+"""The shift: pass / fail counters since the start of the shift, persisted across restarts.
+
+A shift starts when the daemon first runs on a data folder and again at
+every reset (``POST /v1/shift/reset`` with the API token, or the status
+page's reset form, which asks for the token). The counters count
+**inspections** (captures at the station; uploaded analyses are not parts
+of the line) that finished after the shift started:
+
+``pass`` / ``fail``
+    ``done`` with that verdict;
+``no_verdict``
+    ``done`` but no rule could be checked;
+``error``
+    ``failed`` (the capture or the processing failed: the part was not judged).
+
+Yield is ``pass / (pass + fail + no_verdict + error)``: every part that
+left the station unjudged counts against it. The state lives in
+``<data>/shift.json``, rewritten atomically (temporary file + rename) at
+every count, so a restart (or a crash) keeps the shift; a part is counted
+once (its id is remembered until the shift is reset). The state also keeps
+``acked_seq``: failed inspections up to that store sequence number have been
+acknowledged on the status page (``server.ui_faults``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+from server.events import EventBroker, InspectionEvent, ShiftEvent
+
+__all__ = ["Shift", "COUNTS"]
+
+log = logging.getLogger("relief.shift")
+
+#: The counters, in display order.
+COUNTS = ("pass", "fail", "no_verdict", "error")
+
+#: Ids of counted parts remembered (a part finishing twice, e.g. reprocessed after a crash, counts once).
+_REMEMBER = 1000
+
+
+class Shift:
+    """Counters of the current shift, kept up to date from the broker's inspection events.
+
+    Parameters
+    ----------
+    data_dir : Path
+        Holds ``shift.json``.
+    broker : EventBroker
+        Its ``done`` / ``failed`` inspection events are counted; a reset
+        publishes a :class:`~server.events.ShiftEvent`.
+    """
+
+    def __init__(self, data_dir: str | Path, broker: EventBroker):
+        self.path = Path(data_dir) / "shift.json"
+        self.broker = broker
+        self._lock = threading.Lock()
+        self._state = self._load() or self._fresh(time.time(), acked_seq=0)
+        self._save()
+        self._stop = broker.listen(self._on_event)
+
+    @staticmethod
+    def _fresh(started_at: float, *, acked_seq: int) -> dict:
+        return {"started_at": started_at, "counts": dict.fromkeys(COUNTS, 0), "counted": [], "acked_seq": acked_seq}
+
+    def _load(self) -> dict | None:
+        try:
+            state = json.loads(self.path.read_text())
+            counts = {k: int(state["counts"].get(k, 0)) for k in COUNTS}
+            return {"started_at": float(state["started_at"]), "counts": counts,
+                    "counted": [str(i) for i in state.get("counted", [])][-_REMEMBER:],
+                    "acked_seq": int(state.get("acked_seq", 0))}
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            log.warning("%s is unreadable (%s): a new shift starts", self.path, exc)
+            return None
+
+    def _save(self) -> None:
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self._state))
+        os.replace(tmp, self.path)
+
+    def close(self) -> None:
+        """Stop counting (daemon shutdown)."""
+        self._stop()
+
+    # -- reading ---------------------------------------------------------
+    @property
+    def started_at(self) -> float:
+        return self._state["started_at"]
+
+    @property
+    def acked_seq(self) -> int:
+        return self._state["acked_seq"]
+
+    def snapshot(self) -> dict:
+        """``started_at`` (Unix s), ``counts`` (:data:`COUNTS`), ``parts``, ``yield`` (0..1 or ``None``)."""
+        with self._lock:
+            counts = dict(self._state["counts"])
+            started = self._state["started_at"]
+        parts = sum(counts.values())
+        return {"started_at": started, "counts": counts, "parts": parts,
+                "yield": counts["pass"] / parts if parts else None}
+
+    # -- writing ---------------------------------------------------------
+    def _on_event(self, event) -> None:
+        if not isinstance(event, InspectionEvent):
+            return
+        job = event.job
+        if job.kind != "inspection" or job.state not in ("done", "failed"):
+            return
+        if job.state == "failed":
+            key = "error"
+        else:
+            key = job.verdict if job.verdict in ("pass", "fail") else "no_verdict"
+        with self._lock:
+            if job.id in self._state["counted"] or (job.finished_at or time.time()) < self._state["started_at"]:
+                return
+            self._state["counts"][key] += 1
+            self._state["counted"] = (self._state["counted"] + [job.id])[-_REMEMBER:]
+            self._save()
+
+    def reset(self, now: float | None = None) -> dict:
+        """Start a new shift now: counters to zero (acknowledgements kept); returns :meth:`snapshot`."""
+        with self._lock:
+            self._state = self._fresh(time.time() if now is None else now, acked_seq=self._state["acked_seq"])
+            self._save()
+        snap = self.snapshot()
+        self.broker.publish(ShiftEvent(snap["started_at"]))
+        return snap
+
+    def acknowledge(self, seq: int) -> None:
+        """Failed inspections up to store sequence ``seq`` were seen by an operator."""
+        with self._lock:
+            if seq > self._state["acked_seq"]:
+                self._state["acked_seq"] = int(seq)
+                self._save()
+        self.broker.publish(ShiftEvent(self.started_at))
