@@ -4,18 +4,11 @@ Three extraction methods share one result type (:class:`FoilResult`):
 
 ``method="auto"`` (default)
     Data-driven, no per-texture parameter, with a ``confidence`` and a
-    ``foil_uncertain`` verdict (empty mask) when the evidence is weak. Per
-    pixel the brightest frame is predicted from the others by a Lambertian
-    fit [3]_; the unexplained share ``e`` is metal (body vs interface
-    reflection [4]_), whatever the foil's finish, colour or level against the
-    print. Otsu's threshold [5]_ with hysteresis [6]_ on the local evidence
-    gives seeds; an iterated two-class histogram classifier on (evidence,
-    albedo level, level texture), trained on a trimap of the last mask as
-    GrabCut iterates its colour models [7]_, grows the foil from them,
-    bounded to 0.6 mm beyond the seed clusters' hulls; glint lines on board
-    (creases) are dropped and holes a glinting rim encloses refilled; the
-    confidence combines containment of the strong evidence, its strength and
-    the Bhattacharyya separation [8]_ of the two classes. See ``docs/foil.md``.
+    ``foil_uncertain`` verdict (empty mask) when the evidence is weak: the
+    share of each pixel's brightest observation that no Lambertian surface
+    explains, seeds, an iterated two-class region classifier, consistency
+    checks, a full-resolution outline; see :mod:`algorithms.foil_auto` (its
+    references) and ``docs/foil.md``.
 
 ``method="seed"``
     The seed report's method (section 4.2.2), faithfully and with its numbers
@@ -64,17 +57,7 @@ References
    5.4.2 and 6.2.
 .. [2] H. G. Barrow, J. M. Tenenbaum, R. C. Bolles, H. C. Wolf, "Parametric
    correspondence and chamfer matching", IJCAI 1977.
-.. [3] R. J. Woodham, "Photometric method for determining surface orientation
-   from multiple images", Optical Engineering 19(1), 1980.
-.. [4] S. A. Shafer, "Using color to separate reflection components", Color
-   Research & Application 10(4), 1985.
-.. [5] N. Otsu, "A threshold selection method from gray-level histograms",
-   IEEE Trans. SMC 9(1), 1979.
-.. [6] J. Canny, "A computational approach to edge detection", IEEE PAMI 8(6), 1986.
-.. [7] C. Rother, V. Kolmogorov, A. Blake, "GrabCut: interactive foreground
-   extraction using iterated graph cuts", SIGGRAPH 2004.
-.. [8] A. Bhattacharyya, "On a measure of divergence between two statistical
-   populations", Bull. Calcutta Math. Soc. 35, 1943.
+.. [3] :mod:`algorithms.foil_auto` for the references of the auto method.
 """
 
 from __future__ import annotations
@@ -85,6 +68,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from algorithms.foil_auto import auto_foil
+from algorithms.foil_morph import disk as _disk
+from algorithms.foil_morph import fill_holes as _fill_holes
 from algorithms.stack import ImageStack
 
 __all__ = [
@@ -200,20 +186,6 @@ def _finish(mask: np.ndarray, stack: ImageStack, stats: dict, t0: float) -> Foil
     candidate = stats.pop("candidate", None)
     return FoilResult(mask, area, None if ps is None else area * ps * ps, [c.reshape(-1, 2) for c in cs], stats,
                       stats.get("confidence"), stats["verdict"], stats.get("reason"), candidate)
-
-
-def _fill_holes(mask: np.ndarray) -> np.ndarray:
-    """``mask`` with every region not reachable from the image border filled."""
-    h, w = mask.shape
-    pad = np.zeros((h + 2, w + 2), np.uint8)
-    pad[1:-1, 1:-1] = mask
-    flood = pad.copy()
-    cv2.floodFill(flood, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 1)
-    return (pad[1:-1, 1:-1] > 0) | (flood[1:-1, 1:-1] == 0)
-
-
-def _disk(r: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -411,379 +383,6 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
     return mask, stats
 
 
-# ----------------------------------------------------------------------------- the data-driven method
-
-
-#: smallest credible ``confidence`` of the auto method; below it the verdict is ``foil_uncertain``
-MIN_CONFIDENCE = 0.5
-#: farthest the foil reaches beyond its glints and the region they enclose (mm): the overhang of a
-#: foil misaligned by 0.3 mm past an emboss shoulder whose glints sit at its middle, plus margin
-REACH_MM = 0.6
-#: largest credible foil share of the frame (a "foil" over most of the frame is no evidence of a foil)
-MAX_AREA_FRACTION = 0.6
-
-
-def _lambert_prediction(frames: np.ndarray, lights, mx: np.ndarray, arg: np.ndarray,
-                        block: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """Lambertian prediction of each pixel's brightest frame from its other frames.
-
-    Per pixel the scaled normal ``b`` is the least-squares solution of
-    ``I_j = v_j . b`` over every frame but the brightest ``a`` (normal
-    equations ``(V^T V - v_a v_a^T) b = V^T I - v_a I_a``); the prediction is
-    ``v_a . b`` and the albedo ``|b|``. Light vectors are those of each
-    ``block x block`` cell's centre (near-field rigs vary by < 1 deg over a
-    cell); the 3 x 3 inverses are computed once per cell and excluded frame.
-
-    Returns
-    -------
-    pred, albedo : (h, w) float32
-    """
-    k, h, w = frames.shape
-    distant = lights.is_distant
-    ncol = -(-w // block)
-    rr, cc = np.meshgrid(np.minimum(np.arange(0, h, block) + block // 2, h - 1),
-                         np.minimum(np.arange(0, w, block) + block // 2, w - 1), indexing="ij")
-    if distant:
-        rr, cc = rr[:1, :1], cc[:1, :1]
-    v = np.asarray(lights.pixel_vectors(rr.ravel(), cc.ravel(), (h, w)), np.float64)  # (cells, k, 3)
-    gram = np.einsum("nki,nkj->nij", v, v)[:, None] - v[:, :, :, None] * v[:, :, None, :]
-    inv = np.linalg.pinv(gram).astype(np.float32)  # (cells, k, 3, 3): one inverse per cell and excluded frame
-    v32 = v.astype(np.float32)
-    pred = np.empty((h, w), np.float32)
-    albedo = np.empty((h, w), np.float32)
-    step_r = max(1, 65536 // w) if distant else block  # distant: row chunks of ~64k pixels
-    step_c = w if distant else block
-    for r0 in range(0, h, step_r):  # loop over cells, vectorised over their pixels
-        r1 = min(h, r0 + step_r)
-        for c0 in range(0, w, step_c):
-            c1 = min(w, c0 + step_c)
-            n = 0 if distant else (r0 // block) * ncol + c0 // block
-            a = arg[r0:r1, c0:c1].ravel().astype(np.intp)
-            va = v32[n][a]  # (p, 3)
-            rhs = (v32[n].T @ frames[:, r0:r1, c0:c1].reshape(k, -1)).T - va * mx[r0:r1, c0:c1].reshape(-1, 1)
-            b = np.einsum("pij,pj->pi", inv[n][a], rhs)
-            pred[r0:r1, c0:c1] = np.einsum("pi,pi->p", va, b).reshape(r1 - r0, c1 - c0)
-            albedo[r0:r1, c0:c1] = np.sqrt(np.einsum("pi,pi->p", b, b)).reshape(r1 - r0, c1 - c0)
-    return pred, albedo
-
-
-def _otsu(values: np.ndarray, bins: int = 256) -> tuple[float, float]:
-    """Otsu's threshold of ``values`` and its separability ``eta`` = between-class / total variance, in [0, 1]."""
-    lo, hi = float(values.min()), float(values.max())
-    if not hi > lo:
-        return hi, 0.0
-    hist, edges = np.histogram(values, bins=bins, range=(lo, hi))
-    p = hist / hist.sum()
-    c = 0.5 * (edges[1:] + edges[:-1])
-    w0, m0 = np.cumsum(p), np.cumsum(p * c)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        between = np.nan_to_num((m0[-1] * w0 - m0) ** 2 / (w0 * (1 - w0)))
-    total = float((p * (c - m0[-1]) ** 2).sum())
-    i = int(np.argmax(between))
-    return float(edges[i + 1]), float(between[i] / total) if total > 0 else 0.0
-
-
-def _box(a: np.ndarray, r: int) -> np.ndarray:
-    return cv2.blur(a, (2 * r + 1, 2 * r + 1), borderType=cv2.BORDER_REFLECT)
-
-
-def _auto_features(stack: ImageStack, r: int) -> dict:
-    """Per-pixel evidence ``e`` and the local features the classifier uses (see :func:`_auto`)."""
-    frames = _grey_frames(stack)
-    k, h, w = frames.shape
-    mx, arg, body = _frame_stats(frames, 2 if k >= 8 else 1)
-    white = np.float32(max(float(np.percentile(body, 90)), 1e-6))
-    lambert = stack.lights is not None and k >= 4
-    if lambert:
-        pred, level = _lambert_prediction(frames, stack.lights, mx, arg)
-        np.maximum(pred, 0, out=pred)
-    else:  # no light model (or too few frames for a fit without the brightest): the robust body level
-        pred, level = body, body
-    e = (mx - pred) / (mx + white)  # share of the brightest frame no Lambertian surface explains, damped on dark pixels
-    lv = np.log(np.maximum(level, 0) + np.float32(0.01) * white)
-    fe, fl = _box(e, r), _box(lv, r)
-    sl = np.sqrt(np.maximum(_box(lv * lv, r) - fl * fl, 0))
-    return {"e": e, "features": np.stack([fe, fl, sl]), "lambert": lambert, "argmax": arg}
-
-
-def _hist_llr(x: np.ndarray, fg: np.ndarray, bg: np.ndarray, bins: int = 12) -> tuple[np.ndarray, float]:
-    """Log-likelihood ratio foil : print of each pixel from joint feature histograms.
-
-    ``x`` is ``(d, h, w)``; each feature is binned over its 0.5-99.5 % range
-    on the ``fg | bg`` pixels,
-    the class histograms of the ``fg`` and ``bg`` pixels are smoothed by one
-    bin (a kernel density estimate) and compared; equal priors. Also returns
-    the Bhattacharyya coefficient of the two class densities (0 = disjoint).
-    """
-    from scipy.ndimage import gaussian_filter
-
-    idx = np.zeros(x.shape[1:], np.int64)
-    both = fg | bg
-    for f in x:
-        lo, hi = np.percentile(f[both], [0.5, 99.5])
-        idx = idx * bins + np.clip(((f - lo) * (bins / max(float(hi - lo), 1e-9))).astype(np.int64), 0, bins - 1)
-    shape = (bins,) * x.shape[0]
-    dens = []
-    for m in (fg, bg):
-        hst = gaussian_filter(np.bincount(idx[m], minlength=bins ** x.shape[0]).reshape(shape).astype(np.float64), 1.0,
-                              mode="nearest").ravel()
-        hst += 1e-3 * hst.sum() / hst.size + 1e-12
-        dens.append(hst / hst.sum())
-    bc = float(np.sqrt(dens[0] * dens[1]).sum())
-    return np.log(dens[0] / dens[1]).astype(np.float32)[idx], bc
-
-
-def _with_seeds(mask: np.ndarray, seeds: np.ndarray, min_seeds: int = 1) -> np.ndarray:
-    """Connected components (8-connected) of ``mask`` holding at least ``min_seeds`` seed pixels."""
-    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    keep = np.bincount(lab[seeds & mask], minlength=n) >= min_seeds
-    keep[0] = False
-    return keep[lab]
-
-
-def _label_max(values: np.ndarray, lab: np.ndarray, n: int, where: np.ndarray) -> np.ndarray:
-    """``(n,)`` maximum of ``values`` per label of ``lab`` over the ``where`` pixels (-inf for label 0 and empty labels)."""
-    peak = np.full(n, -np.inf)
-    np.maximum.at(peak, lab[where], values[where].astype(np.float64))
-    peak[0] = -np.inf
-    return peak
-
-
-def _strong_components(seeds: np.ndarray, fe: np.ndarray, share: float = 0.5) -> np.ndarray:
-    """The seed components whose peak evidence reaches ``share`` of the strongest one's.
-
-    Glossy board (creases, varnish) leaves a few percent of a frame
-    unexplained, metal foil tens of percent: weak evidence that is not linked
-    to strong evidence is print, whatever its area.
-    """
-    n, lab = cv2.connectedComponents(seeds.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return seeds
-    peak = _label_max(fe, lab, n, seeds)
-    return (peak >= share * peak[1:].max())[lab]
-
-
-def _coherence(arg: np.ndarray, comp: np.ndarray) -> float:
-    """Share of 4-neighbour pixel pairs of ``comp`` that are brightest in the same frame.
-
-    Smooth glossy geometry (a crease wall, an emboss rim) glints in the same
-    frame over a stretch of pixels (near 1); micro-textured or holographic
-    foil glints in frames that change from flake to flake (0.3-0.8).
-    """
-    ph, pv = comp[:, 1:] & comp[:, :-1], comp[1:] & comp[:-1]
-    same = np.count_nonzero((arg[:, 1:] == arg[:, :-1]) & ph) + np.count_nonzero((arg[1:] == arg[:-1]) & pv)
-    return same / max(int(ph.sum() + pv.sum()), 1)
-
-
-def _distinct_components(mask: np.ndarray, x: np.ndarray, arg: np.ndarray, seeds: np.ndarray, r: int,
-                         max_overlap: float = 0.5, max_coherence: float = 0.9) -> tuple[np.ndarray, int]:
-    """Drop the components of ``mask`` that are glint lines on board.
-
-    A glossy crease or varnished rule glints like foil but is board: its
-    albedo level and texture (``x[1:]``: local mean and spread of the log
-    level) are those of the print around it, and the component is its glints
-    and nothing more. A component is kept when it has a body (at least half of
-    it farther than ``2 r`` px from every seed: a mirror or satin foil glinting
-    at its rim), when its glints are incoherent (:func:`_coherence` below
-    ``max_coherence``: micro-texture), or when the Bhattacharyya coefficient
-    of its level/texture density and that of a ring around it (``3 r + 2``
-    px, other components left out) is below ``max_overlap``. The component
-    holding the frame's strongest evidence is always kept (a crease is never
-    the strongest glint next to a foil; without a foil the confidence
-    decides). Returns the mask and the number of components dropped.
-    """
-    near = cv2.dilate(seeds.astype(np.uint8), _disk(2 * r)) > 0
-    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return mask, 0
-    peak = _label_max(x[0], lab, n, mask)
-    keep = np.ones(n, bool)
-    keep[0] = False
-    grow = 3 * r + 2
-    h, w = mask.shape
-    for i in range(1, n):  # loop over components (a handful), vectorised inside each bounding box
-        x0, y0 = max(st[i, 0] - grow, 0), max(st[i, 1] - grow, 0)
-        x1, y1 = min(st[i, 0] + st[i, 2] + grow, w), min(st[i, 1] + st[i, 3] + grow, h)
-        comp = lab[y0:y1, x0:x1] == i
-        if peak[i] >= 0.9 * peak.max() or np.count_nonzero(comp & near[y0:y1, x0:x1]) <= 0.5 * np.count_nonzero(comp):
-            continue  # the strongest glints, or a body beyond its glints
-        if _coherence(arg[y0:y1, x0:x1], comp) < max_coherence:
-            continue  # glints that change frame from flake to flake: micro-texture, not smooth board
-        ring = (cv2.dilate(comp.astype(np.uint8), _disk(grow)) > 0) & ~mask[y0:y1, x0:x1]
-        if ring.any():
-            keep[i] = _hist_llr(x[1:, y0:y1, x0:x1], comp, ring)[1] < max_overlap
-    return keep[lab], int(n - 1 - (keep[1:]).sum())
-
-
-def _fill_distinct_holes(mask: np.ndarray, x: np.ndarray, r: int, max_overlap: float = 0.3,
-                         rim_overlap: float = 0.5) -> tuple[np.ndarray, int]:
-    """Fill the holes of ``mask`` that do not look like the print outside it.
-
-    A satin or mirror foil of nearly the paper's level is found by its
-    glinting rim; the classifier may give its flat inside to the print. A
-    hole is filled when the Bhattacharyya coefficient of its level/texture
-    density (``x[1:]``) and that of the print in a ``3 r + 2`` px ring outside
-    the filled mask is below ``max_overlap`` (the paper a ring or a letter
-    encloses looks like the paper outside and stays out), or below
-    ``rim_overlap`` when the hole is larger than the mask itself (a foil
-    found only by its glinting rim). Returns the mask and the number of holes
-    filled.
-    """
-    filled = _fill_holes(mask)
-    holes = filled & ~mask
-    n, lab = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
-    if n <= 1:
-        return mask, 0
-    outside = (cv2.dilate(filled.astype(np.uint8), _disk(3 * r + 2)) > 0) & ~filled
-    if not outside.any():
-        return mask, 0
-    fill = np.zeros(n, bool)
-    area = int(mask.sum())
-    for i in range(1, n):  # loop over holes (a handful)
-        hole = lab == i
-        limit = rim_overlap if np.count_nonzero(hole) > area else max_overlap
-        fill[i] = _hist_llr(x[1:], hole, outside)[1] < limit
-    return mask | fill[lab], int(fill.sum())
-
-
-def _seed_hulls(seeds: np.ndarray, reach_px: int) -> np.ndarray:
-    """The convex hulls of the seed clusters, dilated by ``reach_px`` (where a foil with these glints can be).
-
-    Seeds closer than ``5 reach_px`` belong to one cluster (the arcs a 4-light
-    rig makes glint on one outline).
-    """
-    n, lab = cv2.connectedComponents((cv2.dilate(seeds.astype(np.uint8), _disk(5 * reach_px)) > 0).astype(np.uint8),
-                                     connectivity=8)
-    hulls = np.zeros(seeds.shape, np.uint8)
-    for i in range(1, n):  # loop over clusters (a handful)
-        rows, cols = np.nonzero((lab == i) & seeds)
-        cv2.fillConvexPoly(hulls, cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32)), 1)
-    return cv2.dilate(hulls, _disk(reach_px)) > 0
-
-
-def _auto_grow(x: np.ndarray, seeds: np.ndarray, r: int, max_iter: int, reach_px: int) -> tuple[np.ndarray, dict]:
-    """Foil region from the seeds: iterated histogram classification with spatial regularisation.
-
-    The first foil sample is the seeds' neighbourhood (``2 r`` px), the print
-    sample everything else; later rounds train on the sure parts of the last
-    mask (eroded / outside the dilated mask by ``r``), so the undecided outline
-    is classified by the two models. Each round smooths the log-likelihood
-    ratio (Gaussian, 1 px), opens by 1 px and keeps the components that hold
-    seeds. The mask never reaches farther than ``reach_px`` beyond the convex
-    hulls of the seed clusters (:func:`_seed_hulls`),
-    and a round that grows it by more than half is a leak into print of the
-    foil's own appearance: the previous mask is kept.
-    """
-    mask = _fill_holes(cv2.dilate(seeds.astype(np.uint8), _disk(2 * r)) > 0)  # a glinting rim encloses its foil
-    reach = _seed_hulls(seeds, reach_px)
-    areas, bc, rounds = [int(mask.sum())], 1.0, 0
-    for it in range(max_iter):
-        if it == 0:
-            fg, bg = mask, ~mask
-        else:
-            fg = cv2.erode(mask.astype(np.uint8), _disk(r)) > 0
-            fg = fg if fg.any() else mask
-            bg = cv2.dilate(mask.astype(np.uint8), _disk(r)) == 0
-        if not fg.any() or not bg.any():
-            break
-        llr, bc = _hist_llr(x, fg, bg)
-        new = cv2.GaussianBlur(llr, (0, 0), 1.0) > 0
-        new = cv2.morphologyEx(new.astype(np.uint8), cv2.MORPH_OPEN, _disk(1)) > 0
-        new = _with_seeds(new & reach, seeds, 3)
-        rounds += 1
-        if it > 0 and new.sum() > 1.5 * mask.sum():
-            areas.append(int(new.sum()))
-            break
-        done = np.count_nonzero(new != mask) < 1e-4 * mask.size
-        mask = new
-        areas.append(int(mask.sum()))
-        if done:
-            break
-    if mask.any():  # overlap of the two classes away from the outline (the outline mixes both by construction)
-        fg = cv2.erode(mask.astype(np.uint8), _disk(r)) > 0
-        bg = cv2.dilate(mask.astype(np.uint8), _disk(2 * r)) == 0
-        if fg.any() and bg.any():
-            bc = _hist_llr(x, fg, bg)[1]
-    return mask, {"rounds": rounds, "areas_px": areas, "bhattacharyya": bc}
-
-
-def _auto(stack: ImageStack, normals=None, *, radius_px: int = 1, max_iter: int = 6,
-          min_confidence: float = MIN_CONFIDENCE) -> tuple[np.ndarray, dict]:
-    frames = _grey_frames(stack)
-    k, h, w = frames.shape
-    if k < 3:
-        raise ValueError(f"the auto method needs >= 3 frames, got {k}")
-    if not (isinstance(radius_px, (int, np.integer)) and 1 <= radius_px <= 16):
-        raise ValueError(f"radius_px must be an integer in [1, 16], got {radius_px!r}")
-    if not 0 <= min_confidence <= 1:
-        raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
-    feat = _auto_features(stack, radius_px)
-    e, x = feat["e"], feat["features"]
-    valid = np.ones((h, w), bool) if stack.mask is None else stack.mask
-    fe = x[0]
-    tau, eta = _otsu(fe[valid])
-    med = float(np.median(fe[valid]))
-    weak = med + 6.0 * 1.4826 * float(np.median(np.abs(fe[valid] - med)))  # the print's own spread (noise, gloss)
-    seeds = _with_seeds((fe > min(weak, tau)) & valid, (fe > tau) & valid)  # hysteresis: weak evidence linked to strong
-    seeds = _strong_components(seeds, fe)
-    ps = stack.pixel_size_mm
-    reach = max(2 * radius_px + 1, int(round(REACH_MM / ps)) if ps else 10)
-    mask, grow = _auto_grow(x, seeds, radius_px, max_iter, reach) if seeds.any() else (np.zeros((h, w), bool), {})
-    mask, dropped = _distinct_components(mask & valid, x, feat["argmax"], seeds, radius_px)
-    mask, filled = _fill_distinct_holes(mask, x, radius_px)
-    mask &= valid
-    grow.update(components_dropped=dropped, holes_filled=filled)
-    conf, parts = _auto_confidence(fe, tau, mask, valid, grow.get("bhattacharyya", 1.0))
-    stats = {"lambert_fit": feat["lambert"], "evidence_threshold": tau, "evidence_weak_threshold": weak,
-             "otsu_eta": eta, "seed_px": int(seeds.sum()), **grow, **parts, "confidence": conf,
-             "candidate_area_px": int(mask.sum()),
-             "params": {"radius_px": radius_px, "max_iter": max_iter, "min_confidence": min_confidence}}
-    reasons = []
-    if parts["area_fraction"] > MAX_AREA_FRACTION:
-        reasons.append(f"candidate foil covers {parts['area_fraction']:.0%} of the frame (> {MAX_AREA_FRACTION:.0%})")
-    if conf < min_confidence:
-        reasons.append(f"weak evidence: confidence {conf:.2f} < {min_confidence:.2f}")
-    if not mask.any():
-        reasons.append("no specular evidence")
-    stats["verdict"] = "foil_uncertain" if reasons else "foil"
-    if reasons:
-        stats["reason"] = "; ".join(dict.fromkeys(reasons))
-        stats["candidate"] = mask  # kept off the report (extract_foil moves it to FoilResult.candidate)
-        mask = np.zeros((h, w), bool)
-    return mask, stats
-
-
-def _auto_confidence(fe: np.ndarray, tau: float, mask: np.ndarray, valid: np.ndarray,
-                     bc: float) -> tuple[float, dict]:
-    """Confidence in [0, 1] of an auto-method mask, from three scores in [0, 1].
-
-    ``confidence = containment x strength x (1 + separation) / 2`` with
-    ``separation`` = 1 - Bhattacharyya coefficient of the foil and print
-    feature densities away from the outline (a satin foil of the paper's own
-    level is found from its glinting rim, not its appearance: half weight);
-    ``containment`` = share of the strong evidence (local evidence ``fe``
-    above Otsu's threshold ``tau`` and half the frame's peak: board gloss
-    stays below) inside the mask (dilated by 2 px); ``strength`` = the mask's peak local evidence (``e`` averaged
-    over the classifier window) over 0.2 (a
-    Lambertian surface explains all but noise of every frame, so ``e`` stays
-    near 0 on print; a metal glint leaves most of its frame unexplained).
-    """
-    area = int(mask.sum())
-    n_valid = int(valid.sum())
-    if area == 0 or area == n_valid:
-        return 0.0, {"separation": 0.0, "containment": 0.0, "strength": 0.0,
-                     "area_fraction": area / max(n_valid, 1)}
-    strong = valid & (fe >= max(tau, 0.5 * float(fe[valid].max())))
-    parts = {
-        "separation": max(0.0, 1.0 - bc),
-        "containment": float((strong & cv2.dilate(mask.astype(np.uint8), _disk(2)).astype(bool)).sum() / max(strong.sum(), 1)),
-        "strength": float(np.clip(fe[mask].max() / 0.2, 0, 1)),
-    }
-    conf = parts["containment"] * parts["strength"] * 0.5 * (1.0 + parts["separation"])
-    parts["area_fraction"] = area / n_valid
-    return conf, {k: round(v, 4) for k, v in parts.items()}
-
-
 def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **params) -> FoilResult:
     """Extract the hot-stamped foil of a photometric stack.
 
@@ -814,7 +413,7 @@ def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **par
     t0 = time.perf_counter()
     if method not in FOIL_METHODS:
         raise ValueError(f"unknown foil method {method!r}; expected one of {', '.join(FOIL_METHODS)}")
-    fn = {"auto": _auto, "seed": _seed, "stack": _stack}[method]
+    fn = {"auto": auto_foil, "seed": _seed, "stack": _stack}[method]
     try:
         mask, stats = fn(stack, **params) if method == "seed" else fn(stack, normals, **params)
     except TypeError as exc:

@@ -23,7 +23,11 @@ Run: ``.venv/bin/python -m bench foil`` (``--quick``: 1000 x 1000, fewer shapes)
 
 from __future__ import annotations
 
+import json
+import multiprocessing
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -36,8 +40,9 @@ from algorithms.render.zoo import render_family
 from bench._util import measure
 
 
-def _cell(foil: str, rig: str, print_name: str, contrast: str, metal: str, size: int) -> dict:
-    """One cell of the accuracy matrix (see the module docstring)."""
+def _cell(spec: tuple) -> dict:
+    """One cell of the accuracy matrix (see the module docstring); ``spec`` = (foil, rig, print, contrast, metal, size)."""
+    foil, rig, print_name, contrast, metal, size = spec
     sc = render_family(f"foil-{foil}", size, rig=rig, seed=1, print=print_name, contrast=contrast, metal=metal)
     truth = sc.foil_mask
     t0 = time.perf_counter()
@@ -51,40 +56,86 @@ def _cell(foil: str, rig: str, print_name: str, contrast: str, metal: str, size:
         mis = foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm)
         if mis.dx_mm is not None:
             err = round(float(np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1])), 3)
+    candidate = auto.mask if auto.candidate is None else auto.candidate
     return {"family": f"foil-{foil}", "rig": rig, "print": print_name, "contrast": contrast, "metal": metal,
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
+            "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
 
+#: IoU bound of the auto method per rig (issue #10): ring24 0.85, the 4-light rigs 0.7
+IOU_BOUND = {"ring24": 0.85, "quad4": 0.7, "scanner4": 0.7}
+
+
 def _worst(rows: list[dict], rig: str) -> dict:
+    """The ``WORST`` row of a rig, with the counts of cells meeting each bound of issue #10."""
     own = [r for r in rows if r["rig"] == rig]
     errs = [r["mis_err_mm"] for r in own if r["mis_err_mm"] is not None and r["iou"] >= 0.85]
     return {"family": "WORST", "rig": rig, "iou": min(r["iou"] for r in own),
             "iou_stack": min(r["iou_stack"] for r in own), "iou_seed": min(r["iou_seed"] for r in own),
-            "area_ratio": max(r["area_ratio"] for r in own), "mis_err_mm": max(errs) if errs else None,
-            "confidence": min(r["confidence"] for r in own), "uncertain": sum(r["verdict"] != "foil" for r in own),
-            "seconds": max(r["seconds"] for r in own)}
+            "area_ratio": max(r["area_ratio"] for r in own),
+            "candidate_area_ratio": max(r["candidate_area_ratio"] for r in own),
+            "mis_err_mm": max(errs) if errs else None,
+            "confidence": min((r["confidence"] for r in own if r["confidence"] is not None), default=None),
+            "uncertain": sum(r["verdict"] != "foil" for r in own), "seconds": max(r["seconds"] for r in own),
+            "cells": len(own), "cells_iou_ok": sum(r["iou"] >= IOU_BOUND[rig] for r in own),
+            "cells_iou_085": sum(r["iou"] >= 0.85 for r in own),
+            "cells_mis_ok": sum(r["mis_err_mm"] is not None and r["mis_err_mm"] <= 0.05 for r in own if r["iou"] >= 0.85),
+            "cells_area_ok": sum(r["candidate_area_ratio"] <= 2.0 for r in own),
+            "worst_cell": min(own, key=lambda r: r["iou"])["family"] + " " + " ".join(
+                min(own, key=lambda r: r["iou"])[c] for c in ("print", "contrast", "metal"))}
 
 
-def accuracy_rows(quick: bool = False) -> list[dict]:
-    """The foil x print x contrast x rig matrix (module docstring); ``quick``: 128 px, two prints."""
+def _specs(quick: bool) -> list[tuple]:
+    """Every foil type x print x contrast on each rig (silver), plus gold and colour on ring24 text."""
     size = 128 if quick else 256
     prints = ("text", "halftone") if quick else PRINTS
-    rows = []
-    for rig in ("ring24", "quad4", "scanner4"):
-        for foil in FOIL_TYPES:
-            for print_name in prints:
-                for contrast in CONTRASTS:
-                    rows.append(_cell(foil, rig, print_name, contrast, "silver", size))
-                    r = rows[-1]
-                    print(f"foil: {r['family']} {rig} {print_name} {contrast}: IoU {r['iou']} (stack {r['iou_stack']}, "
-                          f"seed {r['iou_seed']}), mis err {r['mis_err_mm']}, conf {r['confidence']}", flush=True)
-        if rig == "ring24":
-            rows += [_cell(foil, rig, "text", contrast, metal, size) for foil in FOIL_TYPES for contrast in CONTRASTS
-                     for metal in ("gold", "colour")]
-    return rows + [_worst(rows, rig) for rig in ("ring24", "quad4", "scanner4")]
+    specs = [(foil, rig, p, c, "silver", size) for rig in RIGS for foil in FOIL_TYPES for p in prints for c in CONTRASTS]
+    specs += [(foil, "ring24", "text", c, metal, size) for foil in FOIL_TYPES for c in CONTRASTS for metal in ("gold", "colour")]
+    return specs
+
+
+RIGS = ("ring24", "quad4", "scanner4")
+RESULTS = Path(__file__).parent / "results"
+
+
+def accuracy_rows(quick: bool = False, jobs: int | None = None, out: Path | None = None) -> list[dict]:
+    """The foil x print x contrast x rig matrix (module docstring); ``quick``: 128 px, two prints.
+
+    Cells run in ``jobs`` processes (default: the CPU count, at most 4), each
+    printed as it finishes (``[i/n] ...``, elapsed seconds); the rows so far
+    are rewritten to ``out`` (default ``bench/results/foil_accuracy.json``)
+    after every cell, so a run cut short keeps what it measured.
+    """
+    specs = _specs(quick)
+    jobs = jobs or min(4, os.cpu_count() or 1)
+    out = out or RESULTS / ("foil_accuracy_quick.json" if quick else "foil_accuracy.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0, rows = time.perf_counter(), [None] * len(specs)
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        for n, (i, r) in enumerate(pool.imap_unordered(_indexed_cell, list(enumerate(specs))), 1):
+            rows[i] = r
+            print(f"foil [{n}/{len(specs)}] {time.perf_counter() - t0:.0f}s {r['rig']} {r['family']} {r['print']} "
+                  f"{r['contrast']} {r['metal']}: IoU {r['iou']} (stack {r['iou_stack']}, seed {r['iou_seed']}), "
+                  f"area {r['area_ratio']}, mis err {r['mis_err_mm']}, conf {r['confidence']} {r['verdict']}", flush=True)
+            _write(out, [x for x in rows if x is not None], quick, time.perf_counter() - t0, done=False)
+    rows += [_worst(rows, rig) for rig in RIGS]
+    _write(out, rows, quick, time.perf_counter() - t0, done=True)
+    return rows
+
+
+def _indexed_cell(item: tuple[int, tuple]) -> tuple[int, dict]:
+    return item[0], _cell(item[1])
+
+
+def _write(path: Path, rows: list[dict], quick: bool, wall_s: float, done: bool) -> None:
+    doc = {"benchmark": "foil_accuracy", "quick": quick, "complete": done, "wall_s": round(wall_s, 1),
+           "load_average": os.getloadavg(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "rows": rows}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, default=lambda v: v.item() if isinstance(v, np.generic) else str(v)))
+    tmp.replace(path)
 
 
 def run(quick: bool = False) -> list[dict]:
