@@ -18,6 +18,7 @@ from pathlib import Path
 from string import Template
 
 from algorithms.pipeline import Options
+from server import ui_overlay
 from server.models import InspectionPublic
 
 __all__ = ["page", "station_fragment", "inspections_fragment", "progress_fragment",
@@ -98,7 +99,7 @@ def progress_fragment(in_flight: list[dict]) -> str:
 
 #: The large views of the last part, in switcher order: (artifact name prefix, button label).
 _VIEWS = (("foil-overlay", "foil overlay"), ("sobel-", "Sobel"), ("normal-", "normal map"),
-          ("curvature-", "curvature"), ("albedo", "albedo"), ("depth-", "depth"))
+          ("curvature-", "curvature"), ("albedo", "albedo"), ("depth-", "depth"), ("stack", "stack GIF"))
 
 
 def _views(job: InspectionPublic) -> list[tuple[str, str, str]]:
@@ -106,7 +107,7 @@ def _views(job: InspectionPublic) -> list[tuple[str, str, str]]:
     out = []
     for prefix, label in _VIEWS:
         for a in job.artifacts:
-            if a.name.startswith(prefix) and a.name.endswith(".png"):
+            if a.name.startswith(prefix) and a.name.endswith((".png", ".gif")) and "/" not in a.name:
                 method = a.name[len(prefix):-4] if prefix.endswith("-") else ""
                 out.append((a.name[:-4], f"{label} ({method})" if method else label, a.href))
     return out
@@ -140,11 +141,18 @@ def _foil_line(job: InspectionPublic) -> str:
     return f'<p class="foil">foil misalignment <strong>{value:.3f} mm</strong>{_e(lim)}{dxdy}</p>'
 
 
-def last_fragment(job: InspectionPublic | None) -> str:
+_LAZY = ' loading="lazy"'  # views after the first: hidden ones are not fetched until shown
+
+
+def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) -> str:
     """The last finished part, large: verdict banner, foil misalignment vs limit, a view switcher.
 
-    Without JavaScript every view is shown one under the other; ``relief.js``
-    un-hides the switcher's buttons and shows one view at a time.
+    ``geometry`` (:func:`server.ui_overlay.geometry`: frame size, pixel
+    size, foil centroid) adds an SVG layer over each view: the scale bar,
+    and on the foil overlay the misalignment arrow with its value and the
+    limit. Without JavaScript every view is shown one under the other (each
+    a link to the full image); ``relief.js`` un-hides the switcher's buttons,
+    shows one view at a time and zooms a view where it is clicked.
     """
     if job is None:
         return '<section class="last"><h2>Last part</h2><p>no finished inspection yet</p></section>'
@@ -152,13 +160,19 @@ def last_fragment(job: InspectionPublic | None) -> str:
     buttons = "".join(
         f'<button type="button" data-view="{_e(k)}" aria-pressed="{"true" if i == 0 else "false"}">{_e(lab)}</button>'
         for i, (k, lab, _) in enumerate(views))
+    m = job.metrics
+    limit = next((c.get("limit") for c in m.get("checks", []) if c.get("rule") == "max_foil_misalignment_mm"), None)
     figures = "".join(
-        f'<figure data-view="{_e(k)}"><a href="{_e(h)}"><img alt="{_e(lab)} of part {_e(job.part_id)}"'
-        f' src="{_e(h)}"></a><figcaption>{_e(lab)}</figcaption></figure>' for k, lab, h in views
+        f'<figure data-view="{_e(k)}"><div class="frame"><div class="canvas"><a href="{_e(h)}">'
+        f'<img alt="{_e(lab)} of part {_e(job.part_id)}"{_LAZY if i else ""} src="{_e(h)}"></a>'
+        + (ui_overlay.overlay_svg(geometry, m, limit, arrow=k == "foil-overlay") if geometry else "")
+        + f'</div></div><figcaption>{_e(lab)}</figcaption></figure>' for i, (k, lab, h) in enumerate(views)
     ) or "<p>no views</p>"
     return (f'<section class="last"><h2>Last part <a href="/inspections/{_e(job.id)}">{_e(job.part_id)}</a>'
             f' <small>{_e(_ago(job.created_at))}</small></h2>{banner(job)}{_foil_line(job)}'
-            f'<div class="switcher" hidden>{buttons}</div><div class="large-views">{figures}</div></section>')
+            f'<div class="switcher" hidden>{buttons}</div>'
+            f'<p class="zoom-hint" hidden>click a view to zoom in (3x) where you click; click again to zoom out</p>'
+            f'<div class="large-views">{figures}</div></section>')
 
 
 #: What an operator does about a faulted device, by device kind.

@@ -98,9 +98,25 @@
     const keys = Array.from(buttons, (b) => b.dataset.view);
     const shown = keys.includes(view) ? view : keys[0];
     box.querySelector(".switcher").hidden = false;
+    const hint = box.querySelector(".zoom-hint");
+    if (hint) hint.hidden = false;
     for (const b of buttons) b.setAttribute("aria-pressed", b.dataset.view === shown ? "true" : "false");
     for (const f of box.querySelectorAll(".large-views figure")) f.hidden = f.dataset.view !== shown;
   }
+  // Click-to-zoom on a large view: 3x, centred where it was clicked; a second click zooms out.
+  document.addEventListener("click", (ev) => {
+    const canvas = ev.target.closest && ev.target.closest("#last .large-views .canvas");
+    if (!canvas) return;
+    ev.preventDefault();  // the link to the full image is for pages without JavaScript
+    const frame = canvas.parentElement;
+    const r = canvas.getBoundingClientRect();
+    const fx = (ev.clientX - r.left) / r.width, fy = (ev.clientY - r.top) / r.height;
+    const zoomed = frame.classList.toggle("zoomed");
+    if (zoomed) {
+      frame.scrollLeft = fx * canvas.offsetWidth - frame.clientWidth / 2;
+      frame.scrollTop = fy * canvas.offsetHeight - frame.clientHeight / 2;
+    }
+  });
   document.addEventListener("click", (ev) => {
     const b = ev.target.closest && ev.target.closest("#last .switcher button");
     if (!b) return;

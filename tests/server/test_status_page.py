@@ -159,7 +159,24 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert last.locator("figure:visible").count() == 1
         overlay = last.locator('figure[data-view="foil-overlay"] img')
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=overlay.element_handle())
+        # the misalignment arrow with its value and the limit, and the scale bar, drawn over the overlay
+        svg = last.locator('figure[data-view="foil-overlay"] svg.overlay')
+        arrow = svg.locator("g.arrow text").all_text_contents()
+        assert arrow[0] == f'{m["foil_misalignment_mm"]:.3f} mm' and arrow[1].startswith(f"limit {limit:g} mm: ")
+        assert svg.locator("g.scalebar text").text_content().endswith(" mm")
+        img_box, svg_box = overlay.bounding_box(), svg.bounding_box()
+        assert abs(img_box["width"] - svg_box["width"]) < 1 and abs(img_box["height"] - svg_box["height"]) < 1
         page.screenshot(path=str(tmp_path / "last-part-overlay.png"), full_page=True)
+        # click-to-zoom: 3x where clicked, the layer zooms with the image; a second click zooms out
+        width = img_box["width"]
+        overlay.click()
+        frame = last.locator('figure[data-view="foil-overlay"] .frame')
+        assert "zoomed" in frame.get_attribute("class") and page.url.endswith("/")  # no navigation
+        assert abs(overlay.evaluate("i => i.getBoundingClientRect().width") - 3 * width) < 2
+        assert abs(svg.evaluate("s => s.getBoundingClientRect().width") - 3 * width) < 2
+        page.screenshot(path=str(tmp_path / "last-part-zoomed.png"))
+        overlay.click(position={"x": 5, "y": 5})
+        assert "zoomed" not in frame.get_attribute("class")
         sobel = next(t for t in labels if t.startswith("Sobel"))
         switcher.locator(f'button:text-is("{sobel}")').click()
         assert last.locator("figure:visible").count() == 1
@@ -168,6 +185,10 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=shown.element_handle())
         assert switcher.locator(f'button:text-is("{sobel}")').get_attribute("aria-pressed") == "true"
         page.screenshot(path=str(tmp_path / "last-part-sobel.png"), full_page=True)
+        switcher.locator('button:text-is("stack GIF")').click()
+        gif = last.locator('figure[data-view="stack"] img')
+        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=gif.element_handle())
+        assert gif.get_attribute("src").endswith("/stack.gif")
     finally:
         page.close()
     # without JavaScript: the same banner and every view, one under the other

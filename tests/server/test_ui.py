@@ -104,3 +104,39 @@ def test_frame_preview_is_a_small_8_bit_png_of_a_float_tiff_or_16_bit_frame(tmp_
 
     with pytest.raises(MissingFileError):
         frame_preview(tmp_path / "99.tif")
+
+
+def test_overlay_scale_bar_is_round_and_the_arrow_points_from_emboss_to_foil_with_y_flipped():
+    import re
+
+    from server.ui_overlay import overlay_svg, scale_bar_mm
+
+    assert scale_bar_mm(128, 0.146) == 2.0 and scale_bar_mm(2448, 0.01) == 2.0 and scale_bar_mm(100, 1.0) == 20.0
+    geo = {"width": 128, "height": 128, "pixel_size_mm": 0.1, "centroid": (64.0, 64.0)}
+    m = {"foil_dx_mm": 0.2, "foil_dy_mm": 0.1, "foil_misalignment_mm": 0.2236}  # foil right and up of the emboss
+    svg = overlay_svg(geo, m, 0.2, arrow=True)
+    assert svg.startswith('<svg class="overlay" viewBox="0 0 128 128"')
+    assert '<rect x="5.1" y="118.8" width="20.0"' in svg and ">2 mm</text>" in svg  # 0.2 * 12.8 mm -> 2 mm = 20 px
+    x0, y0, x1, y1 = map(float, re.search(r'<line x1="([\d.]+)" y1="([\d.]+)" x2="([\d.]+)" y2="([\d.]+)"', svg).groups())
+    assert (x1, y1) == (64.0, 64.0) and x0 < x1 and y0 > y1  # drawn towards +x and up (image y down)
+    k = (x1 - x0) / 2.0
+    assert k == round(k) and (y0 - y1) == 1.0 * k and f">limit 0.2 mm: OVER, arrow x{int(k)}</text>" in svg
+    assert ">0.224 mm</text>" in svg and 'class="arrow over"' in svg
+    assert "arrow" not in overlay_svg(geo, m, 0.2, arrow=False) and "scalebar" in overlay_svg(geo, m, 0.2, arrow=False)
+    assert overlay_svg({**geo, "pixel_size_mm": None}, m, 0.2, arrow=True) == ""  # nothing to scale by
+
+
+def test_last_part_views_carry_the_overlay_and_the_stack_gif_is_a_view():
+    from server.job import Artifact
+    from server.ui import last_fragment
+
+    job = _inspection(artifacts=(Artifact("foil-overlay.png", "image/png", 1, "a"),
+                                 Artifact("stack.gif", "image/gif", 1, "b"), Artifact("frames/00.png", "image/png", 1, "c")),
+                      metrics={"foil_misalignment_mm": 0.1, "foil_dx_mm": 0.1, "foil_dy_mm": 0.0, "reasons": [],
+                               "checks": [{"rule": "max_foil_misalignment_mm", "value": 0.1, "limit": 0.2}]})
+    html = last_fragment(job, {"width": 64, "height": 64, "pixel_size_mm": 0.1, "centroid": (30.0, 30.0)})
+    assert '<button type="button" data-view="stack" aria-pressed="false">stack GIF</button>' in html
+    assert 'data-view="frames' not in html
+    overlay, gif = html.split('<figure data-view="stack">')
+    assert 'class="arrow"' in overlay and ">0.100 mm</text>" in overlay and ">limit 0.2 mm: within" in overlay
+    assert 'loading="lazy"' in gif and 'loading="lazy"' not in overlay  # hidden views load when shown

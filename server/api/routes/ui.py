@@ -13,7 +13,7 @@ from fastapi import APIRouter, Form, Query
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from algorithms.errors import ReliefError
-from server import ui, ui_detail, ui_shift
+from server import ui, ui_detail, ui_overlay, ui_shift
 from server.api.common import get_job, public
 from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
@@ -43,24 +43,28 @@ def index(daemon: DaemonDep):
     recent = [public(j) for j in jobs[:_RECENT]]
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
-            f'<div id="last">{ui.last_fragment(_last(recent))}</div>'
+            f'<div id="last">{_last_html(daemon, _last(recent))}</div>'
             f'<div id="shift">{_shift(daemon, jobs)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{ui.inspections_fragment(recent)}</div>')
     return ui.page("Station", body)
 
 
+def _report(daemon: Daemon, job: InspectionPublic) -> dict | None:
+    """The ``report.json`` of a finished inspection, or ``None`` (not done, or gone meanwhile)."""
+    path = daemon.store.out_dir(job.id) / "report.json"
+    if job.state != "done":
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):  # deleted or half-read meanwhile: the page says "no report yet"
+        return None
+
+
 def _detail(daemon: Daemon, job_id: str) -> tuple[InspectionPublic, str]:
     """The inspection and its page fragment (with the numbers of its ``report.json``, once written)."""
     job = public(get_job(daemon, job_id))
-    report = None
-    path = daemon.store.out_dir(job_id) / "report.json"
-    if job.state == "done" and path.is_file():
-        try:
-            report = json.loads(path.read_text())
-        except (OSError, ValueError):  # deleted or half-read meanwhile: the page says "no report yet"
-            report = None
-    return job, ui_detail.detail_fragment(job, report, ui.banner(job))
+    return job, ui_detail.detail_fragment(job, _report(daemon, job), ui.banner(job))
 
 
 @router.get("/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
@@ -83,9 +87,15 @@ def _last(recent: list[InspectionPublic]) -> InspectionPublic | None:
     return next((j for j in recent if j.state in ("done", "failed")), None)
 
 
+def _last_html(daemon: Daemon, job: InspectionPublic | None) -> str:
+    """The last part's panel, with the scale bar and the misalignment arrow over its views."""
+    geo = None if job is None else ui_overlay.geometry(daemon.store.out_dir(job.id), _report(daemon, job))
+    return ui.last_fragment(job, geo)
+
+
 @router.get("/ui/last", response_class=HTMLResponse, dependencies=[ReadAuth])
 def last_fragment(daemon: DaemonDep):
-    return ui.last_fragment(_last(_recent(daemon)))
+    return _last_html(daemon, _last(_recent(daemon)))
 
 
 def _progress(daemon: Daemon) -> str:
