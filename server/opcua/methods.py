@@ -71,9 +71,24 @@ def guarded(fn):
     return call
 
 
-def _id(arg) -> str:
-    """The ``Id`` of an id structure argument (``MeasIdDataType`` ...), or ``""``."""
+def _id(arg, name: str = "argument", *, required: bool = False) -> str:
+    """The ``Id`` of an id structure argument (``MeasIdDataType`` ...), or ``""``.
+
+    An ExtensionObject the server could not decode (a type it does not know), and for a
+    ``required`` argument a null ExtensionObject, raise ``BadInvalidArgument`` naming ``name``:
+    a client that did not load the server's data types sends a null ExtensionObject for
+    ``RecipeId``, and running the default processing instead of the recipe it named would be a
+    silent wrong answer.
+    """
+    from asyncua import ua
+
     value = getattr(arg, "Value", arg)
+    if isinstance(value, ua.ExtensionObject):
+        if value.TypeId.is_null() and value.Body is None and not required:
+            return ""
+        raise bad("BadInvalidArgument",
+                  f"{name} arrived as an ExtensionObject the server cannot read (TypeId {value.TypeId.to_string()}); "
+                  f"the client must encode it as its OPC 40100 structure (load the server's data types first)")
     return "" if value is None else str(getattr(value, "Id", value) or "")
 
 
@@ -154,7 +169,8 @@ class PlcMethods:
             srv.model.check_start()
         except InvalidState as exc:
             raise bad("BadInvalidState", str(exc)) from None
-        meas_id, part_id, recipe_id, product_id = _id(meas), _id(part), _id(recipe), _id(product)
+        meas_id, part_id = _id(meas, "MeasId"), _id(part, "PartId", required=True)
+        recipe_id, product_id = _id(recipe, "RecipeId", required=True), _id(product, "ProductId")
         job, created = self._submit(meas_id, part_id, recipe_id)
         plc = PlcJob(meas_id, recipe_id, product_id)
         if job.active:

@@ -282,15 +282,36 @@ class OpcUaServer:
 async def _complete_id_types(server, ns: int) -> None:
     """Give the id types whose nodeset ``Definition`` is empty the fields of their base,
     ``BinaryIdBaseDataType`` (``Id``, ``Version``, ``Hash``), as OPC UA requires of a subtype's
-    StructureDefinition; without it no client could put an ``Id`` into a ``RecipeId``."""
+    StructureDefinition; without it no client could put an ``Id`` into a ``RecipeId``.
+
+    The definition names the type's own ``Default Binary`` encoding node: with a null
+    ``DefaultEncodingId`` a client that loads the definitions (``load_data_type_definitions``)
+    encodes a ``RecipeIdExternalDataType`` as a null ExtensionObject, and the recipe is lost on the
+    wire. The XML import binds ``ua.<TypeName>`` to the base's class for these empty types; that
+    alias is dropped here so that ``server.load_data_type_definitions()`` registers each type's own
+    class with its own encoding (the server then decodes what such a client sends)."""
     from asyncua import ua
 
     base = await server.get_node(ua.NodeId(3019, ns)).read_data_type_definition()
+    base_cls = ua.extension_objects_by_datatype.get(ua.NodeId(3019, ns))
     for num in ID_SUBTYPES:
         node = server.get_node(ua.NodeId(num, ns))
         own = await node.read_data_type_definition()
         if own is None or not own.Fields:
-            d = ua.StructureDefinition(DefaultEncodingId=own.DefaultEncodingId if own else ua.NodeId(),
+            d = ua.StructureDefinition(DefaultEncodingId=await _binary_encoding(node),
                                        BaseDataType=ua.NodeId(3019, ns), StructureType=base.StructureType,
                                        Fields=base.Fields)
             await node.write_attribute(ua.AttributeIds.DataTypeDefinition, ua.DataValue(ua.Variant(d)))
+        name = (await node.read_browse_name()).Name
+        if base_cls is not None and getattr(ua, name, None) is base_cls:
+            delattr(ua, name)
+
+
+async def _binary_encoding(node):
+    """The ``Default Binary`` encoding node of a DataType node (``HasEncoding``), or a null NodeId."""
+    from asyncua import ua
+
+    for ref in await node.get_references(ua.ObjectIds.HasEncoding):
+        if ref.BrowseName.Name == "Default Binary":
+            return ref.NodeId
+    return ua.NodeId()

@@ -315,3 +315,74 @@ def test_a_job_in_flight_survives_a_daemon_restart(tmp_path):
 
         run(srv, second)
         assert srv.client.get(f"/v1/inspections/{ids[0]}").json()["state"] == "done"
+
+
+# A PLC in its own process builds its structures from the server's DataTypeDefinitions (nothing shared
+# with the in-process server): what reaches the station is what the wire carried.
+_FOREIGN_PLC = r"""
+import asyncio, json, sys
+from asyncua import Client, ua
+
+async def main(endpoint):
+    out = {}
+    async with Client(endpoint, timeout=30) as c:
+        await c.load_data_type_definitions()
+        ns = await c.get_namespace_index("http://opcfoundation.org/UA/MachineVision")
+        vs = await c.nodes.objects.get_child(f"{ns}:VisionSystem")
+        sm = await vs.get_child(f"{ns}:VisionStateMachine")
+        auto = await sm.get_child(f"{ns}:AutomaticModeStateMachine")
+        rm = await vs.get_child(f"{ns}:ResultManagement")
+        await sm.call_method(f"{ns}:SelectModeAutomatic")
+        for recipe in ("no-such-recipe", "fast"):
+            try:
+                job = await auto.call_method(f"{ns}:StartSingleJob", ua.MeasIdDataType(Id="wire-" + recipe),
+                                             ua.PartIdDataType(Id="wire-part"), ua.RecipeIdExternalDataType(Id=recipe),
+                                             ua.ProductIdDataType(Id="carton"),
+                                             ua.Variant([], ua.VariantType.ExtensionObject))
+            except ua.UaStatusCodeError as exc:
+                out[recipe] = ua.status_codes.get_name_and_doc(exc.code)[0]
+                continue
+            _, res, _ = await rm.call_method(f"{ns}:GetResultById", ua.ResultIdDataType(Id=job[0].Id),
+                                             ua.Variant(60_000, ua.VariantType.Int32))
+            out[recipe] = {"job": job[0].Id, "state": res.ResultState, "recipe": res.ExternalRecipeId.Id,
+                           "internal": res.InternalRecipeId.Id}
+    print(json.dumps(out))
+
+asyncio.run(main(sys.argv[1]))
+"""
+
+
+def test_a_plc_in_its_own_process_gets_its_recipe(station):
+    """The RecipeId a separate client encodes reaches the station: ``fast`` runs L2 without foil, an
+    unknown one is ``BadNotFound`` (the nodeset's empty id types once went out as null ExtensionObjects,
+    and the station silently ran its default processing)."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _FOREIGN_PLC, station.endpoint], capture_output=True, text=True,
+                          timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["no-such-recipe"] == "BadNotFound"
+    fast = out["fast"]
+    assert fast["state"] == 1 and fast["recipe"] == "fast" and fast["internal"] == "fast"
+    rest = station.client.get(f"/v1/inspections/{fast['job']}").json()
+    assert rest["options"]["methods"] == ["l2"] and rest["options"]["foil"] is False
+
+
+def test_a_null_recipe_id_is_refused(station):
+    """A null ExtensionObject as RecipeId (a client that did not load the data types) is refused, not
+    run with the default processing."""
+
+    async def test(plc: Plc):
+        await plc.automatic()
+        with pytest.raises(ua.UaStatusCodeError) as refused:
+            await plc.call(plc.auto, "StartSingleJob", ua.MeasIdDataType(Id="null-recipe"),
+                           ua.PartIdDataType(Id="null-recipe"), ua.Variant(ua.ExtensionObject(),
+                                                                           ua.VariantType.ExtensionObject),
+                           ua.ProductIdDataType(Id="carton"), ua.Variant([], ua.VariantType.ExtensionObject))
+        assert refused.value.code == ua.StatusCodes.BadInvalidArgument
+        assert station.client.get("/v1/inspections", params={"part_id": "null-recipe"}).json()["count"] == 0
+
+    run(station, test)
