@@ -174,7 +174,7 @@ def run(quick: bool) -> list[dict]:
         port, opc_port = free_port(), free_port()
         prof = small_profile(tmp, "bench-opcua", base="ring24-opcua-simulated", size=128, workers=1)
         prof.write_text(prof.read_text().replace("127.0.0.1:4840/", f"127.0.0.1:{opc_port}/"))
-        proc = start(prof, tmp / "data", port, TOKEN)
+        proc = start(prof, tmp / "data", port, TOKEN, timeout=300)  # asyncua's Server.init is slow under load
         try:
             drive_rest(port, 1)  # warm-up: worker start, first capture
             plc = asyncio.run(drive_plc(f"opc.tcp://127.0.0.1:{opc_port}/relief", n))

@@ -54,10 +54,12 @@ class Daemon:
     """
 
     def __init__(self, settings: Settings, rig_factory: Callable | None = None):
+        from server.api.common import check_recipes
         from server.profiles import load_profile
 
         self.settings = settings
         self.profile = load_profile(settings.profile)
+        check_recipes(self)  # a recipe no request could use stops the start, naming recipes.NAME
         st = self.profile.station
         self.queue_size = settings.queue_size or st.queue_size
         self.retention = settings.retention or st.retention

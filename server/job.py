@@ -68,7 +68,8 @@ class Job:
     profile : str or None
         Station profile whose processing and verdict apply.
     options : dict
-        Keyword arguments of :class:`algorithms.pipeline.Options`.
+        Keyword arguments of :class:`algorithms.pipeline.Options`, plus ``recipe`` (the profile's
+        ``[recipes.NAME]`` the job runs with, or ``None``): see :attr:`pipeline_options`.
     state : {"queued", "capturing", "processing", "done", "failed", "cancelled"}
     error : str or None
         Why the job failed or was cancelled.
@@ -109,6 +110,16 @@ class Job:
     def active(self) -> bool:
         """Queued, capturing or processing."""
         return self.state in ACTIVE_STATES
+
+    @property
+    def recipe(self) -> str | None:
+        """The recipe the job runs with (``None``: the profile's ``[processing]`` and ``[verdict]``)."""
+        return self.options.get("recipe")
+
+    @property
+    def pipeline_options(self) -> dict:
+        """:attr:`options` without the station's own keys: keyword arguments of ``algorithms.pipeline.Options``."""
+        return {k: v for k, v in self.options.items() if k != "recipe"}
 
     def artifact(self, name: str) -> Artifact | None:
         """The artifact called ``name``, or ``None``."""

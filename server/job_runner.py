@@ -205,7 +205,7 @@ class JobRunner:
         if upd is None:
             return
         try:
-            fut = self.pool.submit(self.store.job_dir(job.id), job.options)
+            fut = self.pool.submit(self.store.job_dir(job.id), job.pipeline_options)
         except Exception as exc:  # pool cannot accept work at all
             self._finish_failed(job.id, f"worker pool unavailable: {exc}")
             return
@@ -213,7 +213,7 @@ class JobRunner:
             self._inflight[job.id] = fut
         self._announce(upd)
         self._publish_progress(upd, "processing", 0, 1)
-        fut.add_done_callback(lambda f, j=job.id: self._processed(j, f))
+        fut.add_done_callback(lambda f, j=job.id, r=job.recipe: self._processed(j, f, r))
 
     # -- capture thread --------------------------------------------------
     def _run(self) -> None:
@@ -290,7 +290,7 @@ class JobRunner:
             time.sleep(0.01)
 
     # -- pool callbacks (worker-pool thread) -----------------------------
-    def _processed(self, job_id: str, fut: Future) -> None:
+    def _processed(self, job_id: str, fut: Future, recipe: str | None = None) -> None:
         with self._inflight_lock:
             self._inflight.pop(job_id, None)
         if fut.cancelled():
@@ -309,10 +309,16 @@ class JobRunner:
             self._finish_failed(job_id, f"processing failed: {exc}")
             return
         res = fut.result()
-        verdict, metrics = evaluate(res["report"], self.profile.verdict)
+        try:
+            limits = self.profile.verdict_for(recipe)  # [recipes.NAME.verdict] over [verdict]
+        except KeyError as exc:  # a job recovered after its recipe left the profile
+            self._finish_failed(job_id, f"cannot judge the part: {exc.args[0]}")
+            return
+        verdict, metrics = evaluate(res["report"], limits, recipe=recipe)
         metrics["timings"] = res["report"].get("timings", {})
-        if "calibration" in res["report"]:
-            metrics["calibration"] = res["report"]["calibration"]
+        for key in ("calibration", "simulated_part"):  # versions applied; a simulated line's injected defect
+            if key in res["report"]:
+                metrics[key] = res["report"][key]
         job = self.store.transition(job_id, ("processing",), "done", finished_at=time.time(), verdict=verdict,
                                     metrics=metrics, artifacts=res["artifacts"], error=None)
         if job is not None:

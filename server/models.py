@@ -51,6 +51,10 @@ class InspectionCreate(_Processing):
     """``POST /v1/inspections``: capture and process one part."""
 
     part_id: str = PartId
+    recipe: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
+                               description="a recipe of the station profile ([recipes.NAME]: processing and verdict "
+                                           "limits; methods/foil/params given here override its processing); "
+                                           "unknown -> 422 unknown_recipe")
 
 
 class AnalysisParams(_Processing):

@@ -11,6 +11,10 @@ Rules (``server.profiles.VerdictConfig``):
     weak (``report["foil"]["verdict"] == "foil_uncertain"``), the foil rules
     cannot be checked and the verdict is ``fail`` with the detector's reason
     (never ``pass`` on a foil nobody found).
+``foil_coverage = [min, max]``
+    ``report["foil"]["area_px"]`` over the part's (mask) pixels must lie within
+    (inclusive): scale-free, so one limit serves every frame size of a layout;
+    a partly stamped foil falls below it.
 ``min_valid_fraction``
     valid (solved, non-zero-albedo) pixels of the primary method over the
     mask pixels must reach it.
@@ -34,7 +38,11 @@ def _get(d: dict | None, *keys):
     return d
 
 
-def evaluate(report: dict, rules) -> tuple[str | None, dict]:
+def _ratio(part, whole) -> float | None:
+    return part / whole if whole and part is not None else None
+
+
+def evaluate(report: dict, rules, recipe: str | None = None) -> tuple[str | None, dict]:
     """Apply ``rules`` to ``report``.
 
     Parameters
@@ -42,24 +50,31 @@ def evaluate(report: dict, rules) -> tuple[str | None, dict]:
     report : dict
         ``algorithms.pipeline.run(...).report``.
     rules : VerdictConfig or None
-        The profile's ``[verdict]`` table; ``None`` checks nothing.
+        The limits in force: the profile's ``[verdict]``, or a recipe's
+        (``StationProfile.verdict_for``); ``None`` checks nothing.
+    recipe : str, optional
+        The recipe the part was processed with, recorded as ``metrics["recipe"]``
+        (``None``: the profile's own ``[processing]`` and ``[verdict]``).
 
     Returns
     -------
     verdict : {"pass", "fail"} or None
     metrics : dict
-        The measured values (``foil_misalignment_mm``, ``foil_area_mm2``,
-        ``valid_fraction``, ...), ``checks`` (one entry per rule: ``rule``,
+        ``recipe`` and ``limits`` (the rules applied, as a dict), the measured values
+        (``foil_misalignment_mm``, ``foil_area_mm2``, ``valid_fraction``, ...), ``checks`` (one entry per rule: ``rule``,
         ``value``, ``limit``, ``ok``) and ``reasons`` (plain-words failures).
     """
     method = report.get("method")
     mask_px = _get(report, "inputs", "mask_pixels")
     valid_px = _get(report, "stats", method, "valid_pixels")
     metrics: dict = {
+        "recipe": recipe,
+        "limits": None if rules is None else rules.model_dump(),
         "method": method,
-        "valid_fraction": (valid_px / mask_px) if mask_px and valid_px is not None else None,
+        "valid_fraction": _ratio(valid_px, mask_px),
         "foil_area_mm2": _get(report, "foil", "area_mm2"),
         "foil_area_px": _get(report, "foil", "area_px"),
+        "foil_coverage": _ratio(_get(report, "foil", "area_px"), mask_px),
         "foil_misalignment_mm": _get(report, "foil", "misalignment", "magnitude_mm"),
         "foil_dx_mm": _get(report, "foil", "misalignment", "dx_mm"),
         "foil_dy_mm": _get(report, "foil", "misalignment", "dy_mm"),
@@ -82,6 +97,9 @@ def evaluate(report: dict, rules) -> tuple[str | None, dict]:
         area = rules.foil_area_mm2
         check("foil_area_mm2", metrics["foil_area_mm2"], list(area) if area is not None else None,
               lambda v, lim: lim[0] <= v <= lim[1], "foil area {value:.1f} mm2 outside {limit} mm2")
+        cover = rules.foil_coverage
+        check("foil_coverage", metrics["foil_coverage"], list(cover) if cover is not None else None,
+              lambda v, lim: lim[0] <= v <= lim[1], "foil covers {value:.1%} of the part, outside {limit}")
         check("min_valid_fraction", metrics["valid_fraction"], rules.min_valid_fraction,
               lambda v, lim: v >= lim, "only {value:.1%} of the part solved (minimum {limit:.0%})")
     metrics["foil_confidence"] = _get(report, "foil", "confidence")

@@ -80,6 +80,16 @@ def foil_layout(shape, pixel_size_mm: float, foil_shape: str, foil_offset_mm=(0.
     return shape_sdf(foil_shape, x, y, extent), shape_sdf(foil_shape, x - dx, y - dy, extent)
 
 
+def _keep(foil_keep, shape) -> np.ndarray | None:
+    """``foil_keep`` as float32, checked: an ``(h, w)`` array in [0, 1] (or ``None``)."""
+    if foil_keep is None:
+        return None
+    keep = np.asarray(foil_keep, dtype=np.float32)
+    if keep.shape != tuple(shape) or not np.all((keep >= 0) & (keep <= 1)):
+        raise ValueError(f"foil_keep must be a {tuple(shape)} array in [0, 1], got shape {keep.shape}")
+    return keep
+
+
 def foil_coverage(sdf_foil: np.ndarray, pixel_size_mm: float) -> np.ndarray:
     """``(h, w)`` float32 fraction of each pixel the foil covers (anti-aliased over one pixel)."""
     return np.clip(0.5 - sdf_foil / np.float32(pixel_size_mm), 0, 1).astype(np.float32)
@@ -110,6 +120,7 @@ def carton_surface(
     seed: int = 0,
     print_name: str = "text",
     deboss: bool = False,
+    foil_keep: np.ndarray | None = None,
 ) -> Surface:
     """A carton sheet (see the module docstring for the layout).
 
@@ -136,6 +147,10 @@ def carton_surface(
         ``"text"``, the layout above); the colour print also sets ``albedo_rgb``.
     deboss : bool
         Press the shape into the sheet (depth ``-emboss_height_mm``) instead of raising it.
+    foil_keep : (h, w) float array in [0, 1], optional
+        Share of the foil kept at each pixel (a missing or partly stamped foil:
+        :mod:`algorithms.render.defects`); 0 leaves the print and paper. The
+        embossing stays whole; ``foil_mask`` is where more than half is kept.
 
     Raises
     ------
@@ -157,6 +172,7 @@ def carton_surface(
         raise ValueError(f"emboss_height_mm must be in [0, 2] mm, got {emboss_height_mm}")
     if not (np.isfinite(emboss_edge_mm) and emboss_edge_mm > 0):
         raise ValueError(f"emboss_edge_mm must be > 0, got {emboss_edge_mm}")
+    foil_keep = _keep(foil_keep, shape)
     h, w = shape
     ps = float(pixel_size_mm)
     W, H = w * ps, h * ps
@@ -173,8 +189,11 @@ def carton_surface(
         emboss_mask = sdf < 0
         relief = np.float32(-emboss_height_mm if deboss else emboss_height_mm)
         depth += relief * _smootherstep(0.5 - sdf / np.float32(emboss_edge_mm))
-        foil_mask = sdf_foil < 0
         cover = foil_coverage(sdf_foil, ps)
+        foil_mask = sdf_foil < 0
+        if foil_keep is not None:
+            cover *= foil_keep
+            foil_mask &= foil_keep > 0.5
         albedo += cover * np.float32(FOIL_ALBEDO - albedo)
         if albedo_rgb is not None:
             albedo_rgb += cover[..., None] * (np.float32(FOIL_ALBEDO) - albedo_rgb)

@@ -12,7 +12,9 @@ from server.models import ArtifactPublic, InspectionAccepted, InspectionPublic, 
 if TYPE_CHECKING:
     from server.app import Daemon
 
-__all__ = ["links", "public", "summary", "accepted", "build_options", "get_job"]
+__all__ = ["links", "public", "summary", "accepted", "build_options", "check_recipes", "get_job"]
+
+
 
 
 def links(job_id: str) -> Links:
@@ -55,11 +57,14 @@ def get_job(daemon: "Daemon", job_id: str) -> Job:
 
 
 def build_options(daemon: "Daemon", body, *, station_only: bool, frames: int) -> tuple[str, dict]:
-    """Pipeline options from a request and a profile's ``[processing]``.
+    """Pipeline options from a request, its recipe and a profile's ``[processing]``.
 
     Parameters
     ----------
     body : InspectionCreate or AnalysisParams
+        Its ``recipe`` (inspections) names one of the profile's ``[recipes.NAME]``: the recipe's
+        ``methods``, ``foil`` and ``params`` replace ``[processing]``'s, and the body's own
+        ``methods``, ``foil`` and ``params`` replace the recipe's.
     station_only : bool
         The request must use the station's own profile (hardware captures).
     frames : int
@@ -69,12 +74,15 @@ def build_options(daemon: "Daemon", body, *, station_only: bool, frames: int) ->
     -------
     profile_name, options : str, dict
         ``options`` are validated keyword arguments of ``algorithms.pipeline.Options``
-        (solver parameter values by :func:`server.api.solver_params.check_solver_params`).
+        (solver parameter values by :func:`server.api.solver_params.check_solver_params`), plus
+        ``recipe`` (the recipe's name, or ``None``) for the job runner's verdict
+        (``Job.pipeline_options`` leaves it out for the pipeline).
 
     Raises
     ------
     ApiError
-        422 for an unknown or foreign profile or invalid options.
+        422 for an unknown or foreign profile or invalid options; 422 ``unknown_recipe`` naming a recipe
+        the profile does not list (and the ones it does).
     """
     from algorithms.pipeline import Options
 
@@ -92,19 +100,50 @@ def build_options(daemon: "Daemon", body, *, station_only: bool, frames: int) ->
             profile = load_profile(body.profile)
         except ProfileError as exc:
             raise ApiError(422, "invalid_request", f"profile: {exc.reason}") from None
+    name = getattr(body, "recipe", None) or None
+    try:
+        recipe = profile.recipe(name)
+    except KeyError as exc:
+        raise ApiError(422, "unknown_recipe", f"recipe: {exc.args[0]}") from None
     proc = profile.processing
     opts = {
-        "methods": list(body.methods or proc.methods),
-        "foil": proc.foil if body.foil is None else body.foil,
+        "methods": list(_first(proc.methods, body.methods, recipe and recipe.methods)),
+        "foil": _first(proc.foil, body.foil, recipe and recipe.foil),
         "foil_method": proc.foil_method,
         "depth": proc.depth if getattr(body, "depth", None) is None else body.depth,
         "gif": getattr(body, "gif", True),
         "outputs": body.outputs,
-        "params": body.params or {},
+        "params": body.params or (recipe.params if recipe is not None else None) or {},
     }
     try:
         opts["params"] = check_solver_params(opts["params"], frames=frames)  # first: reasons name params.<m>.<name>
         Options(**opts)
     except (ValueError, TypeError) as exc:
         raise ApiError(422, "invalid_request", str(exc)) from None
+    opts["recipe"] = name
     return profile.name, opts
+
+
+def _first(default, *values):
+    """The first of ``values`` that is not ``None``, else ``default``."""
+    return next((v for v in values if v is not None), default)
+
+
+def check_recipes(daemon: "Daemon") -> None:
+    """Check every ``[recipes.NAME]`` of the daemon's profile as a request naming it would be checked
+    (solver names and parameter contracts), at start-up.
+
+    Raises
+    ------
+    server.profiles.ProfileError
+        A recipe a request could not use, naming ``recipes.NAME`` and why.
+    """
+    from server.models import InspectionCreate
+    from server.profiles import ProfileError
+
+    for name in daemon.profile.recipes:
+        try:
+            build_options(daemon, InspectionCreate(part_id="check", recipe=name), station_only=True,
+                          frames=daemon.profile.k)
+        except ApiError as exc:
+            raise ProfileError(f"recipes.{name}: {exc.detail}", daemon.profile.source) from None

@@ -112,28 +112,12 @@ class PlcMethods:
         self._next = itertools.count(1)
 
     # -- recipes ---------------------------------------------------------
-    def body(self, recipe_id: str, part_id: str):
-        """The ``POST /v1/inspections`` body of a job; unknown recipes raise ``KeyError``."""
+    @staticmethod
+    def body(recipe_id: str, part_id: str):
+        """The ``POST /v1/inspections`` body of a job: the part and the recipe (``[recipes.NAME]``)."""
         from server.models import InspectionCreate
 
-        recipes = self.srv.config.recipes
-        if recipe_id and recipe_id not in recipes:
-            raise KeyError(recipe_id)
-        r = recipes.get(recipe_id)
-        return InspectionCreate(part_id=part_id, methods=r.methods if r else None, foil=r.foil if r else None,
-                                params=r.params if r else None)
-
-    def check_recipes(self) -> None:
-        """Validate every recipe like a request (solver names and parameters); raises ``ValueError``."""
-        from server.api.common import build_options
-        from server.errors import ApiError
-
-        for name in self.srv.config.recipes:
-            try:
-                build_options(self.srv.daemon, self.body(name, "check"), station_only=True,
-                              frames=self.srv.daemon.profile.geometry.k)
-            except ApiError as exc:
-                raise ValueError(f"opcua.recipes.{name}: {exc.detail}") from None
+        return InspectionCreate(part_id=part_id, recipe=recipe_id or None)
 
     # -- VisionStateMachine ----------------------------------------------
     async def _transition(self, fn) -> list:
@@ -194,9 +178,11 @@ class PlcMethods:
         try:
             body = self.body(recipe_id, part_id)
             profile_name, options = build_options(daemon, body, station_only=True, frames=daemon.profile.geometry.k)
-        except KeyError:
-            raise bad("BadNotFound", f"no recipe {recipe_id!r}; this station has {sorted(self.srv.config.recipes)}")
-        except (ValidationError, ApiError) as exc:
+        except ApiError as exc:
+            if exc.code == "unknown_recipe":
+                raise bad("BadNotFound", exc.detail) from None
+            raise bad("BadInvalidArgument", f"PartId {part_id!r} / recipe {recipe_id!r}: {exc}") from None
+        except ValidationError as exc:
             raise bad("BadInvalidArgument", f"PartId {part_id!r} / recipe {recipe_id!r}: {exc}") from None
         digest = hashlib.sha256(json.dumps(body.model_dump(), sort_keys=True).encode()).hexdigest()
         try:

@@ -152,7 +152,6 @@ class OpcUaServer:
         from asyncua import Server, ua
 
         cfg, profile = self.config, self.daemon.profile
-        self.methods.check_recipes()
         server = Server()
         await server.init()
         server.set_endpoint(cfg.endpoint)

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from algorithms.lights import DistantLights, LightModel, NearFieldLights, ring_positions
 
@@ -29,8 +29,10 @@ __all__ = [
     "VerdictConfig",
     "StationConfig",
     "OpcUaConfig",
-    "OpcUaRecipe",
+    "Recipe",
+    "VerdictLimits",
     "SimulationConfig",
+    "DefectsConfig",
 ]
 
 PosFloat = Annotated[float, Field(gt=0)]
@@ -233,6 +235,18 @@ class SequenceSpec(_Table):
     retries: int = Field(1, ge=0, le=10, description="extra attempts of a failed step")
 
 
+def _known_methods(v: list[str]) -> list[str]:
+    """``v`` if every name is a normal solver (``algorithms.normals.available()``) listed once."""
+    from algorithms.normals import available
+
+    unknown = [m for m in v if m not in available()]
+    if unknown:
+        raise ValueError(f"unknown normal method(s) {unknown}; available: {available()}")
+    if len(set(v)) != len(v):
+        raise ValueError(f"methods listed twice: {v}")
+    return v
+
+
 class ProcessingConfig(_Table):
     """``[processing]``: what the workers compute (read by the daemon / pipeline)."""
 
@@ -244,14 +258,10 @@ class ProcessingConfig(_Table):
     @field_validator("methods")
     @classmethod
     def _known(cls, v):
-        from algorithms.normals import available
+        return _known_methods(v)
 
-        unknown = [m for m in v if m not in available()]
-        if unknown:
-            raise ValueError(f"unknown normal method(s) {unknown}; available: {available()}")
-        if len(set(v)) != len(v):
-            raise ValueError(f"methods listed twice: {v}")
-        return v
+
+Fraction = Annotated[float, Field(ge=0, le=1)]
 
 
 class VerdictConfig(_Table):
@@ -259,13 +269,16 @@ class VerdictConfig(_Table):
 
     max_foil_misalignment_mm: NonNegFloat = 0.2
     foil_area_mm2: Annotated[list[NonNegFloat], Field(min_length=2, max_length=2)] | None = None
+    foil_coverage: Annotated[list[Fraction], Field(min_length=2, max_length=2)] | None = Field(
+        None, description="[min, max] share of the part's pixels the foil covers (scale-free; catches a "
+                          "partly stamped foil)")
     min_valid_fraction: float = Field(0.9, ge=0, le=1)
 
-    @field_validator("foil_area_mm2")
+    @field_validator("foil_area_mm2", "foil_coverage")
     @classmethod
-    def _ordered(cls, v):
+    def _ordered(cls, v, info):
         if v is not None and v[0] > v[1]:
-            raise ValueError(f"foil_area_mm2 = [min, max] needs min <= max, got {v}")
+            raise ValueError(f"{info.field_name} = [min, max] needs min <= max, got {v}")
         return v
 
 
@@ -276,6 +289,41 @@ class StationConfig(_Table):
     queue_size: int = Field(16, ge=1, le=10000)
     retention: int = Field(500, ge=1, description="finished jobs kept on disk")
     scheduler: str | None = Field(None, description="Dask scheduler address; local process pool when absent")
+
+
+Range = Annotated[list[NonNegFloat], Field(min_length=2, max_length=2)]
+
+
+class DefectsConfig(_Table):
+    """``[simulation.defects]``: a seeded mix of bad parts on a simulated line
+    (:mod:`algorithms.render.defects`); shares are probabilities per part, the rest are good parts."""
+
+    seed: int = Field(0, description="seed of the sequence of parts")
+    foil_shift: Fraction = Field(0.0, description="share with the foil shifted by shift_mm")
+    foil_missing: Fraction = Field(0.0, description="share with the embossing but no foil")
+    foil_partial: Fraction = Field(0.0, description="share with partial_fraction of the foil cut off")
+    dent: Fraction = Field(0.0, description="share with a dent in the embossing")
+    skew: Fraction = Field(0.0, description="share placed rotated by skew_deg (still a good part)")
+    shift_mm: Range = Field(default_factory=lambda: [0.5, 1.0], description="[min, max] foil shift, mm")
+    partial_fraction: Range = Field(default_factory=lambda: [0.3, 0.6],
+                                    description="[min, max] share of the foil area missing, (0, 1]")
+    dent_depth_mm: Range = Field(default_factory=lambda: [0.1, 0.2], description="[min, max] dent depth, mm")
+    dent_radius_mm: Range = Field(default_factory=lambda: [1.0, 2.5], description="[min, max] dent radius, mm")
+    skew_deg: Range = Field(default_factory=lambda: [2.0, 6.0], description="[min, max] rotation, degrees")
+
+    @model_validator(mode="after")
+    def _valid_mix(self):
+        self.mix()  # the renderer's own checks (shares sum, ranges), as one error
+        return self
+
+    def mix(self):
+        """The :class:`algorithms.render.defects.DefectMix` of this table."""
+        from algorithms.render.defects import DEFECT_KINDS, DefectMix
+
+        return DefectMix(shares={k: getattr(self, k) for k in DEFECT_KINDS if getattr(self, k) > 0}, seed=self.seed,
+                         shift_mm=tuple(self.shift_mm), partial_fraction=tuple(self.partial_fraction),
+                         dent_depth_mm=tuple(self.dent_depth_mm), dent_radius_mm=tuple(self.dent_radius_mm),
+                         skew_deg=tuple(self.skew_deg))
 
 
 class SimulationConfig(_Table):
@@ -295,19 +343,45 @@ class SimulationConfig(_Table):
     directions: list[Vec3] | None = Field(
         None, description="true directions of the simulated distant lights when they differ from [geometry] "
                           "(what chrome-sphere calibration measures)")
+    defects: DefectsConfig | None = Field(None, description="a seeded mix of bad parts (none: every part good)")
 
 
-class OpcUaRecipe(_Table):
-    """``[opcua.recipes.NAME]``: a processing recipe a PLC names as ``RecipeId`` in ``StartSingleJob``.
+class VerdictLimits(_Table):
+    """``[recipes.NAME.verdict]``: a recipe's own pass/fail limits; an unset key takes the profile's ``[verdict]``.
 
-    Unset keys take the profile's ``[processing]`` value.
+    Keys and units as :class:`VerdictConfig`: ``max_foil_misalignment_mm`` (mm),
+    ``foil_area_mm2`` (``[min, max]``, mm2), ``foil_coverage`` (``[min, max]``, share of the
+    part's pixels), ``min_valid_fraction`` (0..1).
+    """
+
+    max_foil_misalignment_mm: NonNegFloat | None = None
+    foil_area_mm2: Annotated[list[NonNegFloat], Field(min_length=2, max_length=2)] | None = None
+    foil_coverage: Annotated[list[Fraction], Field(min_length=2, max_length=2)] | None = None
+    min_valid_fraction: float | None = Field(None, ge=0, le=1)
+
+
+class Recipe(_Table):
+    """``[recipes.NAME]``: a processing recipe, named by ``RecipeId`` in OPC UA's ``StartSingleJob`` and by
+    ``recipe`` in ``POST /v1/inspections``.
+
+    Unset processing keys take the profile's ``[processing]``; unset verdict keys its ``[verdict]``.
     """
 
     methods: list[str] | None = Field(None, min_length=1, max_length=8, description="normal solvers")
     foil: bool | None = Field(None, description="extract the foil and measure its misalignment")
     params: dict[str, dict[str, float | int | list[float] | None]] | None = Field(
         None, description="solver parameters per method, as the REST body's params")
+    verdict: VerdictLimits = Field(default_factory=VerdictLimits, description="pass/fail limits of this recipe")
     description: str = ""
+
+    @field_validator("methods")
+    @classmethod
+    def _known(cls, v):
+        return v if v is None else _known_methods(v)
+
+
+#: recipe names: what a PLC may send as ``RecipeId`` (also the REST ``recipe`` field)
+RecipeName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
 
 
 class OpcUaConfig(_Table):
@@ -319,18 +393,13 @@ class OpcUaConfig(_Table):
                                                      "(loopback test stations only)")
     trust_all_clients: bool = Field(False, description="accept any client certificate on Basic256Sha256 "
                                                        "(default: only those in <data>/opcua/pki/trusted)")
-    recipes: dict[Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")], OpcUaRecipe] = Field(
-        default_factory=dict, description="recipes by RecipeId; an empty RecipeId runs [processing] as is")
+    recipes: dict | None = Field(None, description="moved: recipes are the profile's top-level [recipes.NAME]")
 
     @field_validator("recipes")
     @classmethod
-    def _known_methods(cls, v):
-        from algorithms.normals import available
-
-        for name, r in v.items():
-            unknown = [m for m in (r.methods or []) if m not in available()]
-            if unknown:
-                raise ValueError(f"recipe {name!r}: unknown normal method(s) {unknown}; available: {available()}")
+    def _moved(cls, v):
+        if v is not None:
+            raise ValueError("recipes moved out of [opcua]: write [recipes.NAME] (used by REST and OPC UA alike)")
         return v
 
 
@@ -348,6 +417,8 @@ class StationProfile(_Table):
     station: StationConfig = Field(default_factory=StationConfig)
     simulation: SimulationConfig | None = None
     opcua: OpcUaConfig | None = None
+    recipes: dict[RecipeName, Recipe] = Field(
+        default_factory=dict, description="processing recipes by name (RecipeId, REST recipe); none: [processing]")
 
     _source: Path | None = PrivateAttr(None)
     _text: str | None = PrivateAttr(None)
@@ -370,7 +441,46 @@ class StationProfile(_Table):
                 raise ValueError("simulation.directions needs geometry.model = 'distant'")
             if len(sim.directions) != k:
                 raise ValueError(f"simulation.directions has {len(sim.directions)} entries for {k} lights")
+        for name in self.recipes:
+            try:
+                self.verdict_for(name)
+            except ValidationError as exc:
+                why = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg'].removeprefix('Value error, ')}"
+                                if e["loc"] else e["msg"].removeprefix("Value error, ") for e in exc.errors())
+                raise ValueError(f"recipes.{name}.verdict (merged with [verdict]): {why}") from None
         return self
+
+    def recipe(self, name: str | None) -> "Recipe | None":
+        """The recipe called ``name``; ``None`` for no name (``""`` or ``None``: the profile's own processing).
+
+        Raises
+        ------
+        KeyError
+            No recipe of that name; the message lists the profile's recipes.
+        """
+        if not name:
+            return None
+        try:
+            return self.recipes[name]
+        except KeyError:
+            raise KeyError(f"no recipe {name!r}; profile {self.name!r} has "
+                           f"{', '.join(sorted(self.recipes)) or 'none'}") from None
+
+    def verdict_for(self, name: str | None) -> VerdictConfig:
+        """The verdict limits of recipe ``name``: its ``[recipes.NAME.verdict]`` over ``[verdict]``
+        (validated together, so a recipe's ``foil_area_mm2`` is checked like the profile's).
+
+        Raises
+        ------
+        KeyError
+            Unknown recipe.
+        pydantic.ValidationError
+            The merged limits are invalid.
+        """
+        r = self.recipe(name)
+        if r is None:
+            return self.verdict
+        return VerdictConfig(**{**self.verdict.model_dump(), **r.verdict.model_dump(exclude_none=True)})
 
     def true_light_model(self) -> LightModel:
         """The lights a simulated imager really sees: ``[geometry]`` with ``[simulation]``'s

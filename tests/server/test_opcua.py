@@ -369,6 +369,7 @@ def test_a_plc_in_its_own_process_gets_its_recipe(station):
     assert fast["state"] == 1 and fast["recipe"] == "fast" and fast["internal"] == "fast"
     rest = station.client.get(f"/v1/inspections/{fast['job']}").json()
     assert rest["options"]["methods"] == ["l2"] and rest["options"]["foil"] is False
+    assert rest["options"]["recipe"] == rest["metrics"]["recipe"] == "fast"
 
 
 def test_a_null_recipe_id_is_refused(station):

@@ -37,7 +37,24 @@ def test_missing_measurements_are_skipped_not_failed():
     v, m = evaluate(_report(), VerdictConfig(max_foil_misalignment_mm=0.2))
     assert v == "pass"  # valid fraction checked, foil rules skipped
     skipped = {c["rule"] for c in m["checks"] if c["skipped"]}
-    assert skipped == {"max_foil_misalignment_mm", "foil_area_mm2"}
+    assert skipped == {"max_foil_misalignment_mm", "foil_area_mm2", "foil_coverage"}
     v, m = evaluate({"method": "l2", "inputs": {}, "stats": {}}, VerdictConfig())
     assert v is None and m["reasons"] == []
     assert evaluate(_report(), None)[0] is None
+
+
+def test_foil_coverage_is_the_foils_share_of_the_part():
+    rules = VerdictConfig(max_foil_misalignment_mm=0.2, foil_coverage=[0.08, 0.12])
+    v, m = evaluate(_report(mis=0.05, area=10.0), rules)  # 100 foil pixels of 1000
+    assert v == "pass" and m["foil_coverage"] == 0.1
+    r = _report(mis=0.05, area=10.0)
+    r["foil"]["area_px"] = 60  # a partly stamped foil
+    v, m = evaluate(r, rules)
+    assert v == "fail" and m["reasons"] == ["foil covers 6.0% of the part, outside [0.08, 0.12]"]
+
+
+def test_the_recipe_and_its_limits_are_recorded():
+    rules = VerdictConfig(max_foil_misalignment_mm=0.3)
+    v, m = evaluate(_report(mis=0.25), rules, recipe="loose")
+    assert v == "pass" and m["recipe"] == "loose" and m["limits"]["max_foil_misalignment_mm"] == 0.3
+    assert evaluate(_report(mis=0.25), VerdictConfig())[0] == "fail"
