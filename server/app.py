@@ -89,7 +89,7 @@ class Daemon:
         if self.opcua is not None:  # before the rig: a client sees Preoperational while the devices open
             self.opcua.start()
         self.rig.start()
-        self.jobs.start(self.recovered["reprocess"])
+        self.jobs.start(self.recovered["reprocess"], self.recovered["archive"])
 
     def _state_changed(self) -> None:
         self.jobs.publish_state()

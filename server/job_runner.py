@@ -3,9 +3,16 @@
 Lifecycle of an inspection here::
 
     queued --(capture thread: RigRunner.capture)--> capturing
-           --(frames saved atomically)-----------> processing  (submitted to the pool;
+           --(raw frames saved atomically)-------> processing  (submitted to the pool;
                                                                 the thread moves on)
            --(pool callback: verdict)------------> done | failed
+           --(Archiver thread)-------------------> frames/ archived, raw/ removed
+
+The capture reaches the workers as raw float32 (``raw/frames.npy``,
+:mod:`server.archive`: no image encoding before the verdict, no decoding in
+the worker); its lossless archive ``frames/NN.tif`` is written after the
+verdict by :attr:`JobRunner.archiver`, and a request for a frame before
+that waits for it (:meth:`JobRunner.archived`).
 
 An analysis (an uploaded stack, :meth:`JobRunner.submit_analysis`) enters
 at ``processing``; a job runner built without a rig runs analyses only.
@@ -37,8 +44,8 @@ import shutil
 import threading
 import time
 from concurrent.futures import Future
-from pathlib import Path
 
+from server.archive import Archiver, write_raw
 from server.events import EventBroker, InspectionDeleted, InspectionEvent, ProgressEvent, StationEvent
 from server.job import Job
 from server.metrics import Metrics
@@ -84,6 +91,7 @@ class JobRunner:
         self._progress: dict[str, ProgressEvent] = {}
         self._wake, self._stop = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="relief-jobs", daemon=True)
+        self.archiver = Archiver(store)
 
     # -- state -----------------------------------------------------------
     @property
@@ -125,8 +133,11 @@ class JobRunner:
                 self.broker.publish(StationEvent(state, self.rig.fault_reason if self.rig is not None else None))
 
     # -- public ----------------------------------------------------------
-    def start(self, reprocess: list[str] = ()) -> None:
-        """Resubmit recovered ``processing`` jobs, then start capturing (if there is a rig)."""
+    def start(self, reprocess: list[str] = (), archive: list[str] = ()) -> None:
+        """Archive recovered finished jobs' raw frames, resubmit recovered ``processing`` jobs,
+        then start capturing (if there is a rig)."""
+        for job_id in archive:
+            self.archiver.submit(job_id)
         for job_id in reprocess:
             job = self.store.get(job_id)
             if job is not None:
@@ -142,6 +153,14 @@ class JobRunner:
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
+        self.archiver.stop(timeout)
+
+    def archived(self, job_id: str, timeout: float = 60.0) -> bool:
+        """Wait until ``job_id``'s frames are archived (queued first if the pool callback has not yet);
+        ``True`` at once when it has no raw frames."""
+        if self.store.raw_dir(job_id).is_dir():
+            self.archiver.submit(job_id)
+        return self.archiver.wait(job_id, timeout)
 
     def submit_inspection(self, *, part_id: str, options: dict, profile: str | None, **create) -> tuple[Job, bool]:
         """Queue a capture of ``part_id``; returns ``(job, created)``.
@@ -187,6 +206,8 @@ class JobRunner:
             if fut is not None:
                 fut.cancel()
         if job is not None:
+            if self.store.raw_dir(job_id).is_dir():  # cancelled while processing: keep the capture
+                self.archiver.submit(job_id)
             self._announce(job)
             self._publish_progress(job, "cancelled", 1, 1)
         return job
@@ -247,8 +268,10 @@ class JobRunner:
         self._capturing = (job.id, cancel)
         try:
             stack = self.rig.capture(CaptureRequest(cancel, on_start, progress)).result()
-            if stack is not None and not cancel.is_set():
-                self._save_frames(job, stack)
+            captured = stack is not None
+            if captured and not cancel.is_set():
+                self._save_raw(job, stack)
+            del stack  # the daemon keeps no copy of the stack: the workers map raw/frames.npy
         except StationBusy:  # the rig never ran it (faulted or stopping): the job stays queued
             return
         except Exception as exc:  # a failed capture (or frames that cannot be stored) fails this part
@@ -257,7 +280,7 @@ class JobRunner:
             return
         finally:
             self._capturing = self._capture_t0 = None
-        if stack is None or cancel.is_set():
+        if not captured or cancel.is_set():
             return
         t1 = time.time()
         cycle = t1 - started[0]
@@ -269,18 +292,14 @@ class JobRunner:
         if not self.pipelined:
             self._wait_processed(job.id)
 
-    def _save_frames(self, job: Job, stack) -> None:
-        """Write ``frames/`` atomically (``frames.tmp`` + fsync + rename) and losslessly
-        (16-bit PNG when exact, else float32 TIFF: :func:`algorithms.stack.save_stack`)."""
-        from algorithms.stack import save_stack
-
-        tmp = self.store.job_dir(job.id) / "frames.tmp"
+    def _save_raw(self, job: Job, stack) -> None:
+        """Write ``raw/`` atomically (``raw.tmp`` + rename): the raw float32 hand-off to the
+        workers (:func:`server.archive.write_raw`; archived losslessly after the verdict)."""
+        tmp = self.store.job_dir(job.id) / "raw.tmp"
         try:
             shutil.rmtree(tmp, ignore_errors=True)
-            save_stack(stack, tmp, extra_meta={"part_id": job.part_id, "inspection": job.id}, lossless=True)
-            _fsync_dir(tmp)
-            os.replace(tmp, self.store.frames_dir(job.id))
-            _fsync_dir(self.store.job_dir(job.id))
+            write_raw(stack, tmp, extra_meta={"part_id": job.part_id, "inspection": job.id})
+            os.replace(tmp, self.store.raw_dir(job.id))
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -333,6 +352,8 @@ class JobRunner:
         self.metrics.observe_job(job)
         self._announce(job)
         self._publish_progress(job, job.state, 1, 1)
+        if self.store.raw_dir(job.id).is_dir():
+            self.archiver.submit(job.id)
         for gone in self.store.enforce_retention(self.retention):
             self.broker.publish(InspectionDeleted(gone))
 
@@ -348,11 +369,3 @@ class JobRunner:
     def _announce(self, job: Job) -> None:
         self.broker.publish(InspectionEvent(job))
         self.publish_state()
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

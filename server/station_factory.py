@@ -39,15 +39,17 @@ def build_imager(profile: StationProfile, lights: LightController, geometry: Lig
     roi = None if cfg.roi is None else tuple(cfg.roi)
     if cfg.kind == "simulated":
         from algorithms.render import carton_surface
-        from drivers.cameras.simulated import SimulatedCamera
+        from drivers.cameras.simulated import SimulatedCamera, render_shape
 
         sim = profile.simulation
         w, h = cfg.size
-        surface = carton_surface((h, w), pixel_size_mm=profile.geometry.pixel_size_mm, foil_shape=sim.foil_shape,
-                                 foil_offset_mm=tuple(sim.foil_offset_mm), seed=sim.seed)
+        rh, rw = render_shape((h, w))  # big sensors: a smaller render (same field of view), up-sampled
+        surface = carton_surface((rh, rw), pixel_size_mm=profile.geometry.pixel_size_mm * w / rw,
+                                 foil_shape=sim.foil_shape, foil_offset_mm=tuple(sim.foil_offset_mm), seed=sim.seed)
         return SimulatedCamera(surface, geometry or profile.true_light_model(), profile.channels, lights.state,
                                exposure_ms=cfg.exposure, gain=cfg.gain, bits=cfg.bits, noise_sigma=sim.noise_sigma,
-                               full_well=sim.full_well, black_level=sim.black_level, roi=roi, seed=sim.seed)
+                               full_well=sim.full_well, black_level=sim.black_level, roi=roi, seed=sim.seed,
+                               sensor_shape=(h, w))
     if cfg.kind == "replay":
         from drivers.cameras.replay import ReplayCamera
 

@@ -3,9 +3,14 @@
 Every inspection (hardware capture) and analysis (upload) is one row in
 ``<data>/jobs.sqlite`` and one folder ``<data>/jobs/<id>/`` holding
 
+``raw/``
+    a station capture as the workers take it: raw float32 ``frames.npy``
+    (:mod:`server.archive`; written to ``raw.tmp/`` and renamed), until it
+    is archived into ``frames/`` after the verdict;
 ``frames/``
-    the image stack in :func:`algorithms.stack.load_stack` layout (written
-    to ``frames.tmp/`` and renamed, so it is complete or absent);
+    the image stack in :func:`algorithms.stack.load_stack` layout (an
+    upload as staged, or a capture's archive; written to ``frames.tmp/`` and
+    renamed, so it is complete or absent);
 ``out/``
     the pipeline's artifacts (written to ``out.tmp/`` and renamed).
 
@@ -163,6 +168,9 @@ class JobStore:
 
     def frames_dir(self, job_id: str) -> Path:
         return self.job_dir(job_id) / "frames"
+
+    def raw_dir(self, job_id: str) -> Path:
+        return self.job_dir(job_id) / "raw"
 
     def out_dir(self, job_id: str) -> Path:
         return self.job_dir(job_id) / "out"
@@ -349,14 +357,19 @@ class JobStore:
 
         - ``capturing`` -> ``failed`` with error ``interrupted`` (the capture
           cannot be resumed; the part must be presented again);
-        - ``processing`` with complete frames on disk -> kept ``processing``
-          and returned under ``"reprocess"`` for resubmission; without
-          frames -> ``failed`` (``interrupted: frames missing``);
+        - ``processing`` with complete frames on disk (a readable raw
+          hand-off ``raw/``, or ``frames/``) -> kept ``processing`` and
+          returned under ``"reprocess"`` for resubmission; without frames ->
+          ``failed`` (``interrupted: frames missing``);
+        - finished jobs that still have ``raw/`` (the daemon stopped between
+          the verdict and the archive) are returned under ``"archive"``;
         - ``queued`` stays queued; half-written ``*.tmp`` folders and job
           folders with no row are removed.
 
-        Returns ``{"failed": [...], "reprocess": [...]}``.
+        Returns ``{"failed": [...], "reprocess": [...], "archive": [...]}``.
         """
+        from server.archive import raw_readable
+
         failed, reprocess = [], []
         now = time.time()
         for job in self.list(state="capturing", limit=1_000_000):
@@ -364,17 +377,21 @@ class JobStore:
                 failed.append(job.id)
         for job in self.list(state="processing", limit=1_000_000):
             shutil.rmtree(self.job_dir(job.id) / "out.tmp", ignore_errors=True)
-            if self.frames_dir(job.id).is_dir():
+            if self.frames_dir(job.id).is_dir() or raw_readable(self.raw_dir(job.id)):
                 reprocess.append(job.id)
             elif self.transition(job.id, ("processing",), "failed",
                                  error="interrupted: frames missing", finished_at=now):
                 failed.append(job.id)
         with self._lock:
             known = {r[0] for r in self._db.execute("SELECT id FROM jobs").fetchall()}
+            final = {r[0] for r in self._db.execute(
+                f"SELECT id FROM jobs WHERE state IN ({','.join('?' * len(FINAL_STATES))})", FINAL_STATES)}
+        archive = sorted(i for i in final if self.raw_dir(i).is_dir())
         for d in self.jobs_dir.iterdir():
             if d.is_dir() and d.name not in known:
                 shutil.rmtree(d, ignore_errors=True)
             elif d.is_dir():
                 for tmp in d.glob("*.tmp"):
                     shutil.rmtree(tmp, ignore_errors=True)
-        return {"failed": failed, "reprocess": sorted(reprocess, key=lambda i: self.get(i).seq)}
+        return {"failed": failed, "reprocess": sorted(reprocess, key=lambda i: self.get(i).seq),
+                "archive": sorted(archive, key=lambda i: self.get(i).seq)}

@@ -1,11 +1,13 @@
 """The worker pool: runs :func:`algorithms.pipeline.run` on stacks stored on disk.
 
-Jobs travel as a folder path, not as arrays: the worker loads
-``<job>/frames/`` with :func:`algorithms.stack.load_stack`, runs the
-pipeline, writes every artifact into ``<job>/out.tmp/`` and renames it to
-``<job>/out/`` (so the output folder is complete or absent), and returns a
-small summary (report + artifact list). Nothing big crosses the process
-boundary.
+Jobs travel as a folder path, not as arrays: the worker maps a station
+capture's raw hand-off ``<job>/raw/frames.npy`` (:func:`server.archive.read_raw`:
+no image decoding, no copy) or, for an upload, loads ``<job>/frames/`` with
+:func:`algorithms.stack.load_stack`, runs the pipeline, writes every artifact
+into ``<job>/out.tmp/`` and renames it to ``<job>/out/`` (so the output folder
+is complete or absent), and returns a small summary (report + artifact list,
+with the frames the capture's archive will hold: :func:`server.archive.archive_listing`).
+Nothing big crosses the process boundary.
 
 The pool is a local :class:`concurrent.futures.ProcessPoolExecutor` (spawned
 processes: the daemon has threads, so no ``fork``). Workers never outlive the
@@ -34,6 +36,8 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+
+from server.archive import RAW_FRAMES, archive_listing, read_raw
 
 __all__ = ["process_job", "WorkerPool", "BrokenProcessPool", "JobFolderBusy", "PARENT_POLL_S", "WRITER_WAIT_S"]
 
@@ -109,9 +113,11 @@ def process_job(job_dir: str, options: dict, *, writer_wait_s: float = WRITER_WA
     dict
         ``report`` (the pipeline report, plus ``calibration``: the station
         calibration versions applied to the capture, when the stack's
-        ``meta.json`` names them), ``artifacts`` (list of ``name``,
-        ``media_type``, ``bytes``, ``etag``) and ``process_s`` (seconds spent
-        in this function).
+        ``meta.json`` names them; ``frames_from``: ``"raw"`` when the stack was
+        mapped from ``raw/``, ``"files"`` when decoded from ``frames/``;
+        ``timings.write``: seconds writing the artifacts), ``artifacts``
+        (list of ``name``, ``media_type``, ``bytes``, ``etag``) and
+        ``process_s`` (seconds spent in this function).
 
     Raises
     ------
@@ -131,13 +137,26 @@ def _process(job: Path, options: dict) -> dict:
     from algorithms.stack import load_stack
 
     t0 = time.perf_counter()
-    stack = load_stack(job / "frames")
+    raw = job / "raw"
+    mapped = (raw / RAW_FRAMES).is_file()
+    stack = read_raw(raw) if mapped else load_stack(job / "frames")
     t_load = time.perf_counter() - t0
     result = run(stack, Options(**options), timings={"load": t_load})
+    result.report["frames_from"] = "raw" if mapped else "files"
     if "calibration" in stack.meta:  # the station's calibration of this capture (server.calibration)
         result.report["calibration"] = stack.meta["calibration"]
-        if "report.json" in result.artifacts:
-            result.artifacts["report.json"].data = json.dumps(result.report, indent=2).encode()
+    t_write = time.perf_counter()
+    frames = archive_listing(job.name, stack.k, stack.shape) if mapped else _frame_listing(job / "frames")
+    del stack
+    listing = _write_out(job, result)
+    result.report.setdefault("timings", {})["write"] = time.perf_counter() - t_write
+    return {"report": result.report, "artifacts": listing + frames, "process_s": time.perf_counter() - t0}
+
+
+def _write_out(job: Path, result) -> list[dict]:
+    """Write the artifacts into ``out.tmp/``, rename it to ``out/``; returns their listing."""
+    if "report.json" in result.artifacts:  # the worker added to the pipeline's report
+        result.artifacts["report.json"].data = json.dumps(result.report, indent=2).encode()
     tmp, out = job / "out.tmp", job / "out"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
@@ -148,8 +167,7 @@ def _process(job: Path, options: dict) -> dict:
                         "etag": hashlib.sha256(art.data).hexdigest()[:32]})
     shutil.rmtree(out, ignore_errors=True)
     os.replace(tmp, out)
-    return {"report": result.report, "artifacts": listing + _frame_listing(job / "frames"),
-            "process_s": time.perf_counter() - t0}
+    return listing
 
 
 _FRAME_TYPES = {".png": "image/png", ".tif": "image/tiff"}

@@ -9,8 +9,19 @@ rig's intention, ``LightController.state()``), sums the per-light renders of
 
 clipped to [0, 1] (saturation) and quantised to ``bits``. A radiance of 1 (a
 white Lambertian surface facing a unit light) reaches full scale at 10 ms and
-gain 1. Per-light renders are computed once and cached, so a 24-light
-capture costs 24 renders the first time and only sums afterwards.
+gain 1. Per-light renders are computed once, when the camera is opened, and
+cached, so a capture costs only sums, the sensor model and the noise.
+
+Industrial sensor sizes (2448 x 2048 and up): the scene is rendered at
+``surface.shape`` and up-sampled bilinearly to ``sensor_shape`` when they
+differ (:func:`render_shape` picks a render of at most
+:data:`MAX_RENDER_PIXELS`: the renderer costs seconds per light and megapixel,
+a camera does not); the sensor model and the noise are computed at the full
+sensor size. Noise samples are windows of one standard-normal bank of
+``h w + NOISE_SHIFTS`` values drawn once from ``seed``, at a random offset per
+frame: per pixel the values across frames are independent draws (unless two
+offsets coincide) and the statistics are those of fresh draws, at a fraction
+of the cost of a Gaussian generator over 5 MP per frame.
 
 Fault injection (for rig tests): :meth:`SimulatedCamera.inject` makes the
 next grabs time out or report the camera unplugged.
@@ -24,6 +35,7 @@ would for a calibration capture.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable, Mapping, Sequence
 
@@ -34,14 +46,36 @@ from algorithms.render import Surface
 from drivers.cameras.base import CameraSettings, Cue, Frame, ImagerInfo, crop_roi
 from drivers.errors import DeviceDisconnected, DeviceTimeout, DriverError
 
-__all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS", "TARGETS"]
+__all__ = ["SimulatedCamera", "REFERENCE_EXPOSURE_MS", "TARGETS", "MAX_RENDER_PIXELS", "render_shape"]
 
 REFERENCE_EXPOSURE_MS = 10.0
+#: largest scene render (pixels); bigger sensors get an up-sampled render (1024 x 1024 and below: exact)
+MAX_RENDER_PIXELS = 1024 * 1024
+#: distinct noise windows of the noise bank
+NOISE_SHIFTS = 1 << 16
 
 #: what the simulated camera can be shown: the part, a chrome sphere, a flat white card
 TARGETS = ("part", "chrome", "flat")
 
 LevelSource = Callable[[], Mapping[int, float] | Sequence[float]]
+
+
+def render_shape(sensor_shape: tuple[int, int], max_pixels: int = MAX_RENDER_PIXELS) -> tuple[int, int]:
+    """``(h, w)`` to render a scene at for a ``(h, w)`` sensor: the sensor's own up to
+    ``max_pixels``, else the same aspect ratio scaled down to at most ``max_pixels``.
+
+    Examples
+    --------
+    >>> render_shape((512, 512))
+    (512, 512)
+    >>> render_shape((2048, 2448))
+    (936, 1119)
+    """
+    h, w = (int(v) for v in sensor_shape)
+    if h * w <= max_pixels:
+        return h, w
+    scale = (max_pixels / (h * w)) ** 0.5
+    return max(2, int(h * scale)), max(2, int(w * scale))
 
 
 class SimulatedCamera(CameraSettings):
@@ -72,6 +106,11 @@ class SimulatedCamera(CameraSettings):
         Crop of the rendered field.
     seed : int
         Noise seed.
+    sensor_shape : (h, w), optional
+        Sensor pixels when the scene is rendered at a lower resolution
+        (``surface.shape``, with a pixel size scaled by the same factor so the
+        field of view in mm is the sensor's): renders and ground truth are
+        up-sampled to it. Default: ``surface.shape``.
     """
 
     kind = "simulated"
@@ -79,7 +118,8 @@ class SimulatedCamera(CameraSettings):
     def __init__(self, surface: Surface, lights: LightModel, channels: Sequence[int], levels: LevelSource, *,
                  exposure_ms: float = REFERENCE_EXPOSURE_MS, gain: float = 1.0, bits: int = 12,
                  noise_sigma: float = 0.002, full_well: float = 20000.0, black_level: float = 0.01,
-                 roi: tuple[int, int, int, int] | None = None, seed: int = 0):
+                 roi: tuple[int, int, int, int] | None = None, seed: int = 0,
+                 sensor_shape: tuple[int, int] | None = None):
         if len(channels) != lights.k:
             raise ValueError(f"{len(channels)} channels for {lights.k} lights")
         if not 8 <= int(bits) <= 16:
@@ -99,7 +139,12 @@ class SimulatedCamera(CameraSettings):
         self.full_well = float(full_well)
         self.black_level = float(black_level)
         self._roi = None if roi is None else tuple(int(v) for v in roi)
+        self.sensor_shape = tuple(int(v) for v in (sensor_shape or surface.shape))
+        self._render_lights = lights  # up-sampled: near-field lights at the render's pixel size (same mm)
+        if self.sensor_shape != surface.shape and not lights.is_distant:
+            self._render_lights = dataclasses.replace(lights, pixel_size_mm=surface.pixel_size_mm)
         self._rng = np.random.default_rng(seed)
+        self._noise: np.ndarray | None = None
         self._cache: dict[int, np.ndarray] = {}
         self._part_cache = self._cache
         self._faults: list[str] = []
@@ -144,13 +189,16 @@ class SimulatedCamera(CameraSettings):
 
     # -- Imager -----------------------------------------------------------------
     def open(self) -> None:
+        """Open, rendering every light not rendered yet (so no capture waits for the renderer)."""
+        for j in range(self.lights.k):
+            self._light(j)
         self._open = True
 
     def close(self) -> None:
         self._open = False
 
     def info(self) -> ImagerInfo:
-        h, w = self.surface.shape
+        h, w = self.sensor_shape
         shape = (h, w) if self._roi is None else (self._roi[3], self._roi[2])
         return ImagerInfo(self.kind, "simulated camera", {"scene": self.surface.meta.get("scene", "surface"),
                                                           "sensor": [w, h]}, shape, self.bits)
@@ -161,7 +209,7 @@ class SimulatedCamera(CameraSettings):
     def _light(self, j: int) -> np.ndarray:
         img = self._cache.get(j)
         if img is None:
-            img = self.surface.render(self.lights, index=j)[0]
+            img = self.surface.render(self._render_lights, index=j)[0]
             self._cache[j] = img
             self.renders += 1
         return img
@@ -173,12 +221,31 @@ class SimulatedCamera(CameraSettings):
         return np.array([lv[c] if c < len(lv) else 0 for c in self.channels], np.float64)
 
     def radiance(self) -> np.ndarray:
-        """``(h, w)`` float32 noise-free radiance under the current light levels."""
+        """``(h, w)`` float32 noise-free radiance at the sensor size under the current light levels."""
         weights = self._current_levels()
         out = np.zeros(self.surface.shape, np.float32)
         for j in np.flatnonzero(weights > 0):
             out += np.float32(weights[j]) * self._light(int(j))
-        return out
+        return self._to_sensor(out)
+
+    def _to_sensor(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """``img`` at render resolution -> sensor resolution (bilinear, or nearest for masks)."""
+        if img.shape[:2] == self.sensor_shape:
+            return img
+        import cv2
+
+        h, w = self.sensor_shape
+        src = img.astype(np.uint8) if nearest else img
+        out = cv2.resize(src, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+        return out.astype(bool) if nearest else out
+
+    def _unit_noise(self) -> np.ndarray:
+        """``(h, w)`` standard-normal samples: a window of the noise bank at a random offset."""
+        h, w = self.sensor_shape
+        if self._noise is None:
+            self._noise = self._rng.standard_normal(h * w + NOISE_SHIFTS, dtype=np.float32)
+        start = int(self._rng.integers(NOISE_SHIFTS))
+        return self._noise[start:start + h * w].reshape(h, w)
 
     def grab(self, timeout: float) -> Frame:
         if not self._open:
@@ -188,15 +255,23 @@ class SimulatedCamera(CameraSettings):
             if fault == "timeout":
                 raise DeviceTimeout(f"no frame within {timeout:g} s (injected)", device="simulated")
             raise DeviceDisconnected("camera unplugged (injected)", device="simulated")
-        signal = self.radiance()
+        signal = self.radiance()  # a fresh array: the sensor model runs in place on it
         signal *= np.float32(self._gain * self._exposure / REFERENCE_EXPOSURE_MS)
         signal += np.float32(self.black_level)
-        noise_var = np.float32(self.noise_sigma ** 2)
-        if self.full_well > 0:
-            noise_var = noise_var + np.clip(signal, 0, None) * np.float32(self._gain / self.full_well)
-        signal += np.sqrt(noise_var) * self._rng.standard_normal(signal.shape, dtype=np.float32)
+        if self.full_well > 0:  # sigma^2 = read^2 + signal gain / full_well, in place
+            sigma = np.maximum(signal, 0)
+            sigma *= np.float32(self._gain / self.full_well)
+            sigma += np.float32(self.noise_sigma ** 2)
+            np.sqrt(sigma, out=sigma)
+            sigma *= self._unit_noise()
+            signal += sigma
+        elif self.noise_sigma > 0:
+            signal += np.float32(self.noise_sigma) * self._unit_noise()
         levels = np.float32(2 ** self.bits - 1)
-        data = np.round(np.clip(signal, 0.0, 1.0) * levels) / levels
+        data = np.clip(signal, 0.0, 1.0, out=signal)
+        data *= levels
+        np.rint(data, out=data)
+        data /= levels
         try:
             data = crop_roi(data, self._roi)
         except ValueError as exc:
@@ -209,9 +284,17 @@ class SimulatedCamera(CameraSettings):
         """The part's truth, cropped like the frames: ``normals``, ``albedo``, ``depth_mm``,
         ``foil_mask``, ``emboss_mask`` (arrays or None) and ``foil_offset_mm``."""
         s = self.surface
-        crop = (lambda a: None if a is None else np.ascontiguousarray(crop_roi(a, self._roi)))
+        up = s.shape != self.sensor_shape
+
+        def crop(a, nearest=False):
+            return None if a is None else np.ascontiguousarray(crop_roi(self._to_sensor(a, nearest), self._roi))
+
+        normals = crop(s.normals)
+        if up:  # bilinear normals are shorter than 1 between samples
+            normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        scale = s.shape[1] / self.sensor_shape[1]
         return {
-            "normals": crop(s.normals), "albedo": crop(s.albedo), "depth_mm": crop(s.depth_mm),
-            "foil_mask": crop(s.foil_mask), "emboss_mask": crop(s.emboss_mask),
-            "foil_offset_mm": tuple(s.foil_offset_mm), "pixel_size_mm": s.pixel_size_mm,
+            "normals": normals, "albedo": crop(s.albedo), "depth_mm": crop(s.depth_mm),
+            "foil_mask": crop(s.foil_mask, True), "emboss_mask": crop(s.emboss_mask, True),
+            "foil_offset_mm": tuple(s.foil_offset_mm), "pixel_size_mm": s.pixel_size_mm * scale,
         }

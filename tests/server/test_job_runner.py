@@ -64,7 +64,8 @@ def test_an_inspection_goes_queued_capturing_processing_done_with_events(tmp_pat
         job = st.inspect("p1")
         done = st.wait(job.id)
         assert done.state == "done" and done.verdict in ("pass", "fail") and done.attempts == 1
-        assert done.artifact("report.json") is not None and (st.store.frames_dir(job.id) / "meta.json").is_file()
+        assert done.artifact("report.json") is not None and done.artifact("frames/00.tif") is not None
+        assert st.jobs.archived(job.id, 60) and (st.store.frames_dir(job.id) / "meta.json").is_file()  # after the verdict
         assert st.rec.states(job.id) == ["queued", "capturing", "processing", "done"]
         assert done.capture_started <= done.capture_ended <= done.finished_at
         stations = st.rec.station()

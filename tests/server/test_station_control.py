@@ -86,6 +86,7 @@ def test_chrome_calibration_finds_the_true_lights_and_inspections_use_them(scann
     assert job["metrics"]["calibration"]["chrome"]["version"] == 1
     report = scanner.client.get(f"{job['links']['self']}/artifacts/report.json").json()
     assert report["calibration"] == {"chrome": {"version": 1, "created_at": cal["created_at"]}, "flat-field": None}
+    assert scanner.daemon.jobs.archived(job["id"])  # the capture's archive is written after the verdict
     used = load_lights_txt(scanner.daemon.store.frames_dir(job["id"]) / "lights.txt")
     assert angular_errors_deg(used.directions, found).max() < 1e-3
 
@@ -138,6 +139,7 @@ def test_flat_field_measures_led_gains_and_corrects_the_next_inspection(ring):
     assert job["state"] == "done", job["error"]
     report = ring.client.get(f"{job['links']['self']}/artifacts/report.json").json()
     assert report["calibration"]["flat-field"]["version"] == 1 and report["calibration"]["chrome"] is None
+    assert ring.daemon.jobs.archived(job["id"])  # the capture's archive is written after the verdict
     meta = json.loads((ring.daemon.store.frames_dir(job["id"]) / "meta.json").read_text())
     assert meta["flat_field"]["grid"] == [16, 16]
 

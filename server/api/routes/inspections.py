@@ -106,6 +106,8 @@ def get_artifact(job_id: str, name: str, daemon: DaemonDep, request: Request):
         raise ApiError(404, "not_found", f"inspection {job_id} has no artifact {name!r}{why}")
     base = daemon.store.frames_dir(job_id).parent if name.startswith("frames/") else daemon.store.out_dir(job_id)
     path = base / name
+    if name.startswith("frames/") and not path.is_file():  # a capture's archive is written after the verdict
+        daemon.jobs.archived(job_id)
     if not path.is_file():
         raise ApiError(404, "not_found", f"artifact {name!r} is gone from disk")
     etag = f'"{art.etag}"'
