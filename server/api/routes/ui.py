@@ -143,6 +143,7 @@ def frame_preview(job_id: str, index: int, daemon: DaemonDep):
     name = next((a.name for a in job.artifacts if ui_detail.frame_index(a.name) == index), None)
     if name is None:
         raise ApiError(404, "not_found", f"inspection {job_id!r} has no frame {index}")
+    daemon.jobs.archived(job_id)  # a capture's frames are archived after the verdict (server.archive)
     try:
         data = ui_detail.frame_preview(daemon.store.job_dir(job_id) / name)
     except ReliefError as exc:
