@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
@@ -46,11 +45,11 @@ MIN_SIDE = 2
 
 #: zlib level of the view PNGs: 1 encodes about 2x faster than 3 for a few percent more bytes
 VIEW_PNG_LEVEL = 1
-#: threads that encode the views while the main thread integrates depth and extracts the foil
+#: threads that compute and encode the views once the verdict's inputs are ready
 ENCODE_THREADS = max(1, min(4, os.cpu_count() or 1))
 
 #: processing stages, in the order :func:`run` starts them (its ``progress`` hook is called with each)
-STAGES = ("dehighlight", "solve", "views", "depth", "foil", "verdict")
+STAGES = ("dehighlight", "solve", "depth", "foil", "verdict", "views")
 
 #: ``progress(stage)``: called with a :data:`STAGES` name as that stage starts
 Progress = Callable[[str], None]
@@ -117,17 +116,46 @@ class Options:
         return self.outputs is None or kind in self.outputs
 
 
-@dataclass
 class Artifact:
-    """One encoded output file."""
+    """One output file: ``name``, ``media_type`` and its bytes, ``data``.
 
-    name: str
-    media_type: str
-    data: bytes
+    The views are encoded after :func:`run` has returned (by its background
+    threads): their ``data`` is then still a pending encode, and reading it
+    waits for that encode (and re-raises its error). ``ready`` tells without
+    waiting. Assigning ``data`` replaces the bytes; pickling waits for them.
+    """
+
+    __slots__ = ("name", "media_type", "_data")
+
+    def __init__(self, name: str, media_type: str, data: "bytes | Future[bytes]"):
+        self.name = name
+        self.media_type = media_type
+        self._data = data
+
+    @property
+    def data(self) -> bytes:
+        if isinstance(self._data, Future):
+            self._data = self._data.result()
+        return self._data
+
+    @data.setter
+    def data(self, value: bytes) -> None:
+        self._data = value
+
+    @property
+    def ready(self) -> bool:
+        """True once the bytes exist (reading ``data`` will not wait)."""
+        return not isinstance(self._data, Future) or self._data.done()
 
     @property
     def nbytes(self) -> int:
         return len(self.data)
+
+    def __reduce__(self):
+        return Artifact, (self.name, self.media_type, self.data)
+
+    def __repr__(self) -> str:
+        return f"Artifact({self.name!r}, {self.media_type!r}, {'ready' if self.ready else 'encoding'})"
 
 
 @dataclass
@@ -143,53 +171,37 @@ def _media_type(name: str) -> str:
 
 
 class _Collector:
-    """Artifacts and stage timings of one run; views are encoded by a small thread pool.
+    """Artifacts and stage timings of one run.
 
-    ``later(name, make)`` queues ``make() -> bytes`` on the pool (OpenCV's
-    PNG encoder and numpy's array loops release the GIL, so the encodes
-    overlap the main thread's depth and foil stages); ``join()`` waits for
-    them and files their bytes under their names, in the order they were
-    queued. ``timings["views"]`` sums the seconds the pool spent (CPU-side,
-    overlapping other stages); ``timings["views_wait"]`` is how long the main
-    thread then waited for the last of them.
+    ``later(name, make)`` queues a view, ``make() -> bytes``; nothing runs
+    until ``start()``, which :func:`run` calls once the verdict's inputs and
+    the report exist: a small thread pool (:data:`ENCODE_THREADS`) then
+    computes and encodes the queued views, in queue order, while the caller
+    already has the report (OpenCV's PNG encoder and numpy's array loops
+    release the GIL). The pool's threads exit when the queue is empty.
     """
 
-    def __init__(self, threads: int):
+    def __init__(self):
         self.artifacts: dict[str, Artifact | None] = {}
         self.timings: dict[str, float] = {}
-        self._pending: dict[str, Future] = {}
-        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="relief-encode")
-        self._lock = threading.Lock()
+        self._queued: list[tuple[str, Callable[[], bytes]]] = []
 
     def add(self, name: str, data: bytes) -> None:
         self.artifacts[name] = Artifact(name, _media_type(name), data)
 
     def later(self, name: str, make: Callable[[], bytes]) -> None:
-        def job() -> bytes:
-            t0 = time.perf_counter()
-            try:
-                return make()
-            finally:
-                with self._lock:
-                    self.timings["views"] = self.timings.get("views", 0.0) + time.perf_counter() - t0
-
         self.artifacts[name] = None  # keeps its place in the listing
-        self._pending[name] = self._pool.submit(job)
+        self._queued.append((name, make))
 
-    def join(self) -> None:
-        """Wait for every queued encode (re-raising the first failure) and stop the pool."""
-        t0 = time.perf_counter()
-        try:
-            for name, fut in self._pending.items():
-                self.add(name, fut.result())
-        finally:
-            self.close()
-        self.timings["views_wait"] = time.perf_counter() - t0
-
-    def close(self) -> None:
-        """Drop the encodes not started, wait for the running ones, stop the pool (idempotent)."""
-        self._pending.clear()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def start(self) -> None:
+        """Hand the queued views to the encode threads (their ``Artifact.data`` waits for them)."""
+        if not self._queued:
+            return
+        pool = ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="relief-encode")
+        for name, make in self._queued:
+            self.artifacts[name] = Artifact(name, _media_type(name), pool.submit(make))
+        self._queued.clear()
+        pool.shutdown(wait=False)  # the threads finish the queue, then exit
 
     @contextmanager
     def timed(self, key: str):
@@ -333,25 +345,38 @@ def run(
     timings: dict[str, float] | None = None,
     truth: NormalTruth | None = None,
 ) -> PipelineResult:
-    """Solve normals with every method and encode every view.
+    """Solve normals with every method, measure what the verdict needs, then encode every view.
+
+    The stages run in :data:`STAGES` order: the normal solves, depth, the
+    foil and the report (the verdict's inputs: ``server.verdict.evaluate``
+    reads it) come first; the views (normal maps, Sobel, curvature, albedo,
+    depth images, foil mask and overlay, GIF) are queued meanwhile and are
+    computed and PNG-encoded (zlib level :data:`VIEW_PNG_LEVEL`) by
+    :data:`ENCODE_THREADS` background threads once ``run`` returns. The
+    artifact list is complete at return; a view's ``Artifact.data`` waits for
+    its encode when read (``relief analyze`` and the daemon's workers read
+    them all to write the files).
 
     Parameters
     ----------
     stack : ImageStack
         Frames with a light model. Colour stacks are solved on grey unless
-        ``options.dehighlight`` asks for highlight removal first.
+        ``options.dehighlight`` asks for highlight removal first. Not to be
+        modified while the views are being encoded (the GIF reads it).
     options : Options
     progress : callable, optional
         Called as ``progress(stage)`` when each processing stage starts, with
         ``stage`` one of :data:`STAGES`, in that order, each at most once;
         stages ``options`` does not ask for are not announced (no
         ``dehighlight`` without ``options.dehighlight``, no ``depth`` without
-        depth outputs, no ``foil`` without ``options.foil``); ``solve`` and
-        ``verdict`` always are. With several methods, ``solve`` covers every
-        method's solve, ``views`` every method's views (and the GIF).
-        ``verdict`` is the last stage: the report the verdict is computed
-        from (``server.verdict``) is assembled. The callback runs in the
-        caller's thread; an exception it raises aborts the run.
+        depth outputs, no ``foil`` without ``options.foil``, no ``views``
+        when no view is wanted); ``solve`` and ``verdict`` always are. With
+        several methods, ``solve`` covers every method's solve, ``depth``
+        every method's depth. ``verdict``: the report the verdict is computed
+        from is assembled; ``views``: the last call, just before ``run``
+        returns, as the encode threads start. The callback runs in the
+        caller's thread; an exception it raises aborts the run (no view is
+        encoded then).
     timings : dict, optional
         Earlier stage times (e.g. ``{"load": 0.4}`` or ``{"capture": 2.1}``, s)
         recorded in the report alongside the pipeline's own.
@@ -363,9 +388,10 @@ def run(
     Returns
     -------
     PipelineResult
-        ``report["timings"]`` has ``solve`` (normal solves only, s), per-stage
-        times (``views``, ``depth``, ``foil``, ``gif``) and ``pipeline`` (the
-        whole run, s).
+        ``report["timings"]`` has ``solve`` (normal solves only, s), the
+        ``depth`` and ``foil`` stage times and ``pipeline`` (the run up to the
+        verdict's inputs, s); the views' encode time comes after and is not in
+        the report (``bench resolution`` measures it).
 
     Raises
     ------
@@ -376,12 +402,7 @@ def run(
     check_stack(stack, options)
     if truth is not None and truth.shape != stack.shape:
         raise SizeMismatchError(f"truth normals are {truth.shape}, frames are {stack.shape}", truth.source)
-    t_start = time.perf_counter()
-    col = _Collector(ENCODE_THREADS)
-    try:
-        return _run(stack, options, col, progress or (lambda stage: None), timings, truth, t_start)
-    finally:
-        col.close()  # on an error too: no encode thread outlives the run
+    return _run(stack, options, _Collector(), progress or (lambda stage: None), timings, truth, time.perf_counter())
 
 
 def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, timings: dict | None,
@@ -414,7 +435,6 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         results[method] = (res, valid)
         report["stats"][method] = {**res.stats, **_angles_summary(res.normals, valid)}
     primary, primary_valid = results[options.methods[0]]
-    say("views")
     for method, (res, valid) in results.items():
         _normal_views(col, options, method, res.normals, valid, pixel_size)
     if options.wants("albedo"):
@@ -431,11 +451,14 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
     say("verdict")
     if truth is not None:
         report["truth"] = truth_report(truth, mask, {m: r.normals for m, (r, _) in results.items()})
-    col.join()
     col.timings["pipeline"] = time.perf_counter() - t_start
     report["timings"] = col.timings
     col.add("report.json", json.dumps(report, indent=2, default=_json_default).encode())
-    return PipelineResult(col.artifacts, json.loads(col.artifacts["report.json"].data))
+    result = PipelineResult(col.artifacts, json.loads(col.artifacts["report.json"].data))
+    if any(a is None for a in col.artifacts.values()):
+        say("views")
+    col.start()
+    return result
 
 
 def _json_default(o):

@@ -119,7 +119,8 @@ class ImageStack:
         if f.shape[0] < 1 or f.shape[1] < 1 or f.shape[2] < 1:
             raise StackError(f"frames must be non-empty, got shape {f.shape}")
         self.frames = f.astype(np.float32, copy=False)
-        if not np.all(np.isfinite(self.frames)):
+        # no (k, h, w) temporary: min and max propagate NaN, and are finite iff every value is
+        if not (np.isfinite(self.frames.min()) and np.isfinite(self.frames.max())):
             raise StackError("frames contain NaN or infinite values")
         if self.lights is not None and self.lights.k != self.k:
             raise CountMismatchError(f"{self.lights.k} lights for {self.k} frames")

@@ -12,21 +12,23 @@ and no two large stacks are ever held at once):
    count), nothing kept: the floor for ``relief analyze``'s load;
 3. ``load``: :func:`algorithms.stack.load_stack` of the folder (decode +
    conversion to the float32 stack);
-4. ``solve``, ``views``, ``depth``, ``foil``, ``verdict``: the stages of
+4. ``solve``, ``depth``, ``foil``, ``verdict``: the stages of
    :func:`algorithms.pipeline.run` (default method ``auto``, foil ``auto``,
    depth and GIF on), timed from its ``progress`` hook (a stage's time runs to
    the start of the next); ``verdict`` includes
    :func:`server.verdict.evaluate` on the report;
-5. ``write``: every artifact written to a folder (``write_atomic``, as
+5. ``views``: from ``run``'s return until every artifact's bytes exist (the
+   views are computed and encoded by the pipeline's background threads);
+6. ``write``: every artifact written to a folder (``write_atomic``, as
    ``relief analyze`` does).
 
-``to_verdict_s`` is solve ... verdict (from memory to verdict: the issue's 2 s
-target at 12 MP); ``analyze_s`` = load + pipeline + write (what ``relief
+``to_verdict_s`` is solve ... verdict (from memory to verdict, depth and
+foil included: the issue's 2 s target at 12 MP); ``analyze_s`` = load + pipeline + write (what ``relief
 analyze`` spends) and ``analyze_x_decode`` its ratio to ``decode`` (target
 <= 2). ``peak_x_stack`` is the peak resident memory while loading and running
 the pipeline, over the float32 stack's size, counted from the process's
-resident memory before the stack existed (so the stack itself counts 1x;
-target <= 2.5). Peak is ``VmHWM`` of ``/proc/self/status`` after resetting it
+resident memory before the stack existed, with the libraries already
+imported (so the stack itself counts 1x; target <= 2.5). Peak is ``VmHWM`` of ``/proc/self/status`` after resetting it
 through ``/proc/self/clear_refs``. The ``exponent`` row is
 ``log(t12 / t2.25) / log(px12 / px2.25)`` per stage (or between the smallest
 and largest size run, if 2.25 or 12 MP is not among them; target <= 1.1).
@@ -64,7 +66,7 @@ import numpy as np
 SIZES = {0.25: (512, 512), 1.0: (1152, 864), 2.25: (1500, 1500), 5.0: (2448, 2048), 9.0: (3000, 3000),
          12.0: (4096, 3000)}
 #: stage columns of a row, in order
-STAGE_COLS = ("decode", "load", "solve", "views", "depth", "foil", "verdict", "write")
+STAGE_COLS = ("decode", "load", "solve", "depth", "foil", "verdict", "views", "write")
 TILE = 512
 
 
@@ -155,10 +157,16 @@ def _pipeline(folder: Path, method: str, foil_method: str, out: Path) -> dict:
     verdict, _ = evaluate(result.report, None)
     end = ("end", time.perf_counter(), time.process_time())
     del stack
-    gc.collect()
+    marks = [m for m in marks if m[0] != "views"]  # announced as run returns: the encodes follow
     for (stage, t, c), (_, t_next, c_next) in zip(marks, marks[1:] + [end]):
         row[stage], row[f"{stage}_cpu"] = t_next - t, c_next - c
     row["to_verdict_s"] = end[1] - marks[0][1]
+    _say(f"  verdict inputs ready after {row['to_verdict_s']:.2f} s; views ...")
+    for art in result.artifacts.values():
+        art.data  # noqa: B018 - waits for the background encode
+    views_end = (time.perf_counter(), time.process_time())
+    row["views"], row["views_cpu"] = views_end[0] - end[1], views_end[1] - end[2]
+    gc.collect()
     t1, c1 = time.perf_counter(), time.process_time()
     for art in result.artifacts.values():
         write_atomic(out / art.name, art.data)
@@ -171,6 +179,11 @@ def _pipeline(folder: Path, method: str, foil_method: str, out: Path) -> dict:
 def child(mp: float, method: str, foil_method: str, tile: Path, work: Path) -> dict:
     """One size, in this (fresh) process; returns the row."""
     w, h = SIZES[mp]
+    import cv2  # noqa: F401  - libraries in before the baseline: their code is not the stack's overhead
+
+    import algorithms.pipeline  # noqa: F401
+    import server.verdict  # noqa: F401
+
     rss0 = _status_kb("VmRSS")
     t0 = time.perf_counter()
     data = work / f"stack-{mp:g}"

@@ -22,24 +22,27 @@ def _stages(stack, options):
 
 def test_progress_announces_each_stage_once_in_order(sphere):
     seen, result = _stages(sphere.stack, Options(methods=("l2", "robust"), foil=True, foil_method="stack"))
-    assert seen == ["solve", "views", "depth", "foil", "verdict"]
+    assert seen == ["solve", "depth", "foil", "verdict", "views"]
     assert [s for s in STAGES if s in seen] == seen  # the documented order
-    assert {"solve", "views", "depth", "foil", "pipeline"} <= set(result.report["timings"])
+    assert {"solve", "depth", "foil", "pipeline"} <= set(result.report["timings"])
 
 
 def test_progress_skips_stages_not_asked_for(sphere):
     seen, _ = _stages(sphere.stack, Options(methods=("l2",), depth=False, gif=False))
-    assert seen == ["solve", "views", "verdict"]
-    seen, _ = _stages(sphere.stack, Options(methods=("l2",), outputs=("normal",)))
-    assert seen == ["solve", "views", "verdict"]  # depth=True but no depth output wanted
+    assert seen == ["solve", "verdict", "views"]
+    seen, result = _stages(sphere.stack, Options(methods=("l2",), outputs=("normal",)))
+    assert seen == ["solve", "verdict", "views"]  # depth=True but no depth output wanted
+    assert set(result.artifacts) == {"normal-l2.png", "report.json"}
+    seen, result = _stages(sphere.stack, Options(methods=("l2",), outputs=()))
+    assert seen == ["solve", "verdict"] and set(result.artifacts) == {"report.json"}
 
 
 def test_progress_error_aborts_the_run(sphere):
     def boom(stage: str) -> None:
-        if stage == "views":
-            raise RuntimeError("stop at views")
+        if stage == "depth":
+            raise RuntimeError("stop at depth")
 
-    with pytest.raises(RuntimeError, match="stop at views"):
+    with pytest.raises(RuntimeError, match="stop at depth"):
         run(sphere.stack, Options(methods=("l2",)), progress=boom)
 
 
@@ -57,27 +60,37 @@ def test_artifact_list_is_every_kind_for_every_method(sphere):
 
 
 def test_views_encoded_in_the_background_are_the_views(sphere):
-    """Fast-zlib PNGs from the encode threads decode to exactly the view arrays; no encode thread outlives run."""
+    """Views are encoded after run returns (fast zlib); their bytes decode to the view arrays; threads exit."""
     import io
+    import pickle
     import threading
 
     import cv2
 
     from algorithms import views
 
+    def encoders() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t.name.startswith("relief-encode")]
+
     result = run(sphere.stack, Options(methods=("l2",), gif=False))
+    assert result.artifacts["report.json"].ready
     normals = np.load(io.BytesIO(result.artifacts["normal-l2.npy"].data))
     valid = normals.any(axis=2)
     png = cv2.imdecode(np.frombuffer(result.artifacts["normal-l2.png"].data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(png[..., ::-1], views.normal_rgb(normals, mask=valid))
     sobel = cv2.imdecode(np.frombuffer(result.artifacts["sobel-l2.png"].data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(sobel, views.sobel_view(normals, mask=valid))
-    assert result.report["timings"]["views"] > 0 and "views_wait" in result.report["timings"]
-    assert not [t for t in threading.enumerate() if t.name.startswith("relief-encode")]
-    def stop_at_depth(stage: str) -> None:  # views are queued by then
+    copy = pickle.loads(pickle.dumps(result))  # waits for every encode
+    assert all(a.ready for a in result.artifacts.values())
+    assert {n: a.data for n, a in copy.artifacts.items()} == {n: a.data for n, a in result.artifacts.items()}
+    for t in encoders():
+        t.join(timeout=10)
+    assert not encoders()
+
+    def stop_at_depth(stage: str) -> None:  # views are queued by then, never started
         if stage == "depth":
             raise RuntimeError("stop")
 
     with pytest.raises(RuntimeError, match="stop"):
         run(sphere.stack, Options(methods=("l2",)), progress=stop_at_depth)
-    assert not [t for t in threading.enumerate() if t.name.startswith("relief-encode")]
+    assert not encoders()
