@@ -31,7 +31,8 @@ RELIEF = Path(sys.executable).with_name("relief")
 
 def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring24-simulated", size: int = 96,
                   queue_size: int = 16, workers: int = 1, lights_port: str | None = None, foil: bool = False,
-                  scheduler: str | None = None, simulation: dict | None = None) -> Path:
+                  scheduler: str | None = None, simulation: dict | None = None,
+                  defects: dict | None = None) -> Path:
     """Write a variant of the shipped simulated profile ``base``; returns its path.
 
     Parameters
@@ -50,8 +51,13 @@ def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring2
     simulation : dict, optional
         Extra ``[simulation]`` keys (numbers or lists of numbers), e.g.
         ``{"light_gains": [...]}``.
+    defects : dict, optional
+        The ``[simulation.defects]`` table (a seeded bad-part mix, e.g.
+        ``{"seed": 3, "foil_shift": 0.3}``); without it the base's mix is
+        removed, so every part is the good one.
     """
     text = (Path(profile_dir()) / f"{base}.toml").read_text()
+    text = re.sub(r"(?ms)^\[simulation\.defects\][^\n]*\n.*?(?=^\[|\Z)", "", text)
     text = text.replace(f'name = "{base}"', f'name = "{name}"')
     text = re.sub(r"(?m)^size = \[\d+, \d+\]", f"size = [{size}, {size}]", text)
     text = re.sub(r"(?m)^queue_size = \d+", f"queue_size = {queue_size}", text)
@@ -65,6 +71,9 @@ def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring2
         if not text.rstrip().split("\n[")[-1].startswith("simulation]"):
             raise ValueError(f"{base}: [simulation] must be the last table to add keys to it")
         text = text.rstrip() + "\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in simulation.items())
+    if defects:
+        text = text.rstrip() + "\n\n[simulation.defects]\n" + "".join(f"{k} = {json.dumps(v)}\n"
+                                                                     for k, v in defects.items())
     path = folder / f"{name}.toml"
     path.write_text(text)
     return path

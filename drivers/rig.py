@@ -430,7 +430,9 @@ class Rig:
             can show one (``show_target``, the simulated camera), for this
             capture only; the part is shown again afterwards. Real imagers
             see whatever the operator placed under them. Recorded in
-            ``meta["target"]``.
+            ``meta["target"]``. Without a target, an imager with
+            ``next_part`` (a simulated line of parts) is shown its next part
+            first, and that part's ground truth is ``meta["simulated_part"]``.
 
         Raises
         ------
@@ -438,7 +440,9 @@ class Rig:
             Any failure, naming the step; the lights are off afterwards.
         """
         show = getattr(self.imager, "show_target", None) if target is not None else None
+        next_part = getattr(self.imager, "next_part", None) if target is None else None
         with self._lock:
+            truth = next_part() if next_part is not None else None  # a simulated line: the next part
             if show is not None:
                 show(target)
             try:
@@ -448,6 +452,8 @@ class Rig:
                     show("part")
         if target is not None:
             stack.meta["target"] = target
+        if truth is not None:
+            stack.meta["simulated_part"] = truth
         return stack
 
     def _capture(self, cancel: threading.Event | None, progress: Callable[[int, int], None] | None) -> ImageStack:

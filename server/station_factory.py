@@ -44,12 +44,21 @@ def build_imager(profile: StationProfile, lights: LightController, geometry: Lig
         sim = profile.simulation
         w, h = cfg.size
         rh, rw = render_shape((h, w))  # big sensors: a smaller render (same field of view), up-sampled
-        surface = carton_surface((rh, rw), pixel_size_mm=profile.geometry.pixel_size_mm * w / rw,
-                                 foil_shape=sim.foil_shape, foil_offset_mm=tuple(sim.foil_offset_mm), seed=sim.seed)
+        ps = profile.geometry.pixel_size_mm * w / rw
+        parts = None
+        if sim.defects is not None:  # a seeded mix of bad parts (algorithms/render/defects.py)
+            from algorithms.render.defects import PartLine
+
+            parts = PartLine((rh, rw), sim.defects.mix(), pixel_size_mm=ps, foil_shape=sim.foil_shape,
+                             foil_offset_mm=tuple(sim.foil_offset_mm), print_seed=sim.seed)
+            surface = parts.good
+        else:
+            surface = carton_surface((rh, rw), pixel_size_mm=ps, foil_shape=sim.foil_shape,
+                                     foil_offset_mm=tuple(sim.foil_offset_mm), seed=sim.seed)
         return SimulatedCamera(surface, geometry or profile.true_light_model(), profile.channels, lights.state,
                                exposure_ms=cfg.exposure, gain=cfg.gain, bits=cfg.bits, noise_sigma=sim.noise_sigma,
                                full_well=sim.full_well, black_level=sim.black_level, roi=roi, seed=sim.seed,
-                               sensor_shape=(h, w))
+                               sensor_shape=(h, w), parts=parts)
     if cfg.kind == "replay":
         from drivers.cameras.replay import ReplayCamera
 

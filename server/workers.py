@@ -111,7 +111,8 @@ def process_job(job_dir: str, options: dict, *, writer_wait_s: float = WRITER_WA
     Returns
     -------
     dict
-        ``report`` (the pipeline report, plus ``calibration``: the station
+        ``report`` (the pipeline report, plus ``simulated_part`` (a simulated line's part truth, when the
+        stack's ``meta.json`` has it) and ``calibration``: the station
         calibration versions applied to the capture, when the stack's
         ``meta.json`` names them; ``frames_from``: ``"raw"`` when the stack was
         mapped from ``raw/``, ``"files"`` when decoded from ``frames/``;
@@ -143,8 +144,8 @@ def _process(job: Path, options: dict) -> dict:
     t_load = time.perf_counter() - t0
     result = run(stack, Options(**options), timings={"load": t_load})
     result.report["frames_from"] = "raw" if mapped else "files"
-    if "calibration" in stack.meta:  # the station's calibration of this capture (server.calibration)
-        result.report["calibration"] = stack.meta["calibration"]
+    # the station's calibration of this capture (server.calibration); a simulated line's part truth
+    result.report.update({key: stack.meta[key] for key in ("calibration", "simulated_part") if key in stack.meta})
     t_write = time.perf_counter()
     frames = archive_listing(job.name, stack.k, stack.shape) if mapped else _frame_listing(job / "frames")
     del stack

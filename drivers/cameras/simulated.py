@@ -26,6 +26,14 @@ of the cost of a Gaussian generator over 5 MP per frame.
 Fault injection (for rig tests): :meth:`SimulatedCamera.inject` makes the
 next grabs time out or report the camera unplugged.
 
+A line of parts: given ``parts`` (e.g. an
+:class:`algorithms.render.defects.PartLine`, a seeded mix of good and
+defective cartons), :meth:`SimulatedCamera.next_part` puts the next part
+under the camera and returns its ground truth; the rig calls it before each
+part's capture. Renders of the good part (the same surface object each
+time) stay cached; a defective part is rendered afresh (24 renders for a
+ring24 capture).
+
 Calibration targets: :meth:`SimulatedCamera.show_target` puts a chrome
 sphere (``"chrome"``, :func:`algorithms.render.sphere_surface`) or a flat
 white Lambertian card (``"flat"``, :func:`algorithms.render.flat_surface`)
@@ -111,6 +119,9 @@ class SimulatedCamera(CameraSettings):
         (``surface.shape``, with a pixel size scaled by the same factor so the
         field of view in mm is the sensor's): renders and ground truth are
         up-sampled to it. Default: ``surface.shape``.
+    parts : callable, optional
+        ``parts() -> (Surface, truth dict)``: the next part of a line
+        (:meth:`next_part`); without it the camera always shows ``surface``.
     """
 
     kind = "simulated"
@@ -119,7 +130,8 @@ class SimulatedCamera(CameraSettings):
                  exposure_ms: float = REFERENCE_EXPOSURE_MS, gain: float = 1.0, bits: int = 12,
                  noise_sigma: float = 0.002, full_well: float = 20000.0, black_level: float = 0.01,
                  roi: tuple[int, int, int, int] | None = None, seed: int = 0,
-                 sensor_shape: tuple[int, int] | None = None):
+                 sensor_shape: tuple[int, int] | None = None,
+                 parts: Callable[[], tuple[Surface, dict]] | None = None):
         if len(channels) != lights.k:
             raise ValueError(f"{len(channels)} channels for {lights.k} lights")
         if not 8 <= int(bits) <= 16:
@@ -147,6 +159,7 @@ class SimulatedCamera(CameraSettings):
         self._noise: np.ndarray | None = None
         self._cache: dict[int, np.ndarray] = {}
         self._part_cache = self._cache
+        self._parts, self._base, self._base_cache = parts, surface, self._cache
         self._faults: list[str] = []
         self._open = False
         self._count = 0
@@ -158,6 +171,23 @@ class SimulatedCamera(CameraSettings):
         if fault not in ("timeout", "unplug"):
             raise ValueError(f"unknown camera fault {fault!r}; expected 'timeout' or 'unplug'")
         self._faults.extend([fault] * int(count))
+
+    # -- a line of parts ---------------------------------------------------------
+    def next_part(self) -> dict | None:
+        """Put the next part of ``parts`` under the camera; returns its ground truth (``None``: no line).
+
+        The part is shown from the next grab on (after a calibration target,
+        once the target is taken away). The good part keeps its cached renders.
+        """
+        if self._parts is None:
+            return None
+        surface, truth = self._parts()
+        if surface is not self._part:
+            self._part = surface
+            self._part_cache = self._base_cache if surface is self._base else {}
+            if self.target == "part":
+                self.surface, self._cache = self._part, self._part_cache
+        return truth
 
     # -- calibration targets ---------------------------------------------------
     def show_target(self, target: str) -> None:
