@@ -99,7 +99,8 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma, p: HighlightParams,
     bright = chromatic & (r > 12.0 * sref)  # ratio statistics from well-exposed pixels: little noise
     stats = {"chromatic_px": int(chromatic.sum())}
     if not (refine and p.refine_rounds > 0):  # the opening of the per-pixel min / range estimate
-        a, _ = _ink_ratios(hb, t / np.maximum(r, 1e-6), r, bright, sref, p)
+        ratio = t / np.maximum(r, 1e-6)
+        a, _ = _ink_ratios(hb, ratio, sref * np.sqrt(1.0 + ratio * ratio) / np.maximum(r, 1e-6), bright, p)
         a_px = a[hb]
         known = chromatic & np.isfinite(a_px)
         s_pix = np.where(known, t - np.where(known, a_px, 0.0) * r, np.inf).astype(np.float32)
@@ -123,7 +124,8 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
     m = q[hb, 0] * J[..., 0] + q[hb, 1] * J[..., 1] + q[hb, 2] * J[..., 2]  # chroma along the bin's ink
     chromatic = chromatic & (m > 4.0 * sref)
     bright = bright & (m > 6.0 * sref)
-    b, b_unc = _ink_ratios(hb, g / np.maximum(m, 1e-6), m, bright, sref, p)
+    ratio = g / np.maximum(m, 1e-6)
+    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), bright, p, deconvolve=True)
     known = chromatic & np.isfinite(b[hb])
     s_pix, _ = _per_pixel(g, m, hb, q, b, sig, known)
     start = _smooth_field(s_pix, known, t, p.field_radius)
@@ -147,6 +149,19 @@ def _ink_directions(J: np.ndarray, hb: np.ndarray, bright: np.ndarray, n_hues: i
     return (d / np.maximum(norm, 1e-12)).astype(np.float32)
 
 
+def _noise_moments(q, sig):
+    """``(var g, var m per bin, cov(g, m) per bin)`` of ``g = mean(J)`` and ``m = q . J`` under channel noise ``sig``."""
+    sig2 = np.square(np.asarray(sig, np.float64))
+    return sig2.sum() / 9.0, (q.astype(np.float64) ** 2 * sig2).sum(1), (q * sig2).sum(1) / 3.0
+
+
+def _ratio_sd(ratio, m, hb, q, sig):
+    """Noise deviation of a pixel's ratio ``g / m`` (first order)."""
+    var_g, var_m, cov = _noise_moments(q, sig)
+    v = var_g + ratio * ratio * var_m[hb] - 2.0 * ratio * cov[hb]
+    return np.sqrt(np.maximum(v, 0.0)) / np.maximum(m, 1e-6)
+
+
 def _per_pixel(g, m, hb, q, b, sig, known):
     """``(s, var)``: per-pixel specular estimate ``s = mean(J) - b m`` and its noise variance.
 
@@ -156,11 +171,8 @@ def _per_pixel(g, m, hb, q, b, sig, known):
     linear in ``J`` (unbiased under noise), ``var = var g + b^2 var m - 2 b cov``
     with the channel noise ``sig``.
     """
-    sig2 = np.square(np.asarray(sig, np.float64))
     bk = np.where(np.isfinite(b), b, 0.0)
-    var_g = sig2.sum() / 9.0
-    var_m = (q.astype(np.float64) ** 2 * sig2).sum(1)
-    cov = (q * sig2).sum(1) / 3.0
+    var_g, var_m, cov = _noise_moments(q, sig)
     var = (var_g + bk * bk * var_m - 2.0 * bk * cov)[hb].astype(np.float32)
     s = np.where(known, g - bk[hb].astype(np.float32) * m, np.inf).astype(np.float32)
     return s, var
@@ -183,9 +195,12 @@ def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams):
     """
     field, sd = start, None
     s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
-    pure = known & ~_mixtures(m, known, sig, p.field_radius)
+    # spikes (1-2 px: ink-ink edge pixels) stand above the 3 x 3 opening; a highlight's profile does not
+    spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
+    pure = known & ~_mixtures(m, known, sig, p.field_radius) & ~spikes
     for k in range(p.refine_rounds):
-        inl = pure if k == 0 else pure & (np.abs(s_pix - field) < p.outlier_sd * np.sqrt(var_pix))
+        dev = (s_pix - field) / np.sqrt(var_pix)
+        inl = pure if k == 0 else pure & (dev < HI_SD) & (dev > -p.outlier_sd)
         field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
                               p.ici_gamma)
         if k + 1 < p.refine_rounds:
@@ -226,6 +241,7 @@ def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray, n_hues: i
 
 
 #: scales (Gaussian sigma, pixels) of the refinement
+HI_SD = 2.0
 ICI_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 
 
@@ -249,32 +265,35 @@ def _ici_mean(ws, wt, wv, gamma: float):
     Pixels without any inlier at any scale get ``sd = inf`` (not changed).
     """
     ws, wv = (wt * ws).astype(np.float32), (wt * wv).astype(np.float32)
-    est = np.zeros(wt.shape, np.float32)
-    sd = np.full(wt.shape, np.inf, np.float32)
-    lo, hi = np.full_like(est, -np.inf), np.full_like(est, np.inf)
-    alive = np.ones(wt.shape, bool)
     own = wt > 0  # scale 0: the pixel's own estimate
-    est = np.where(own, ws, est)
-    sd = np.where(own, np.sqrt(wv), sd)
-    lo, hi = np.where(own, est - gamma * sd, lo), np.where(own, est + gamma * sd, hi)
+    est = np.where(own, ws, np.float32(0.0))
+    sd = np.where(own, np.sqrt(wv), np.float32(np.inf))
+    lo, hi = est - gamma * sd, est + gamma * sd  # (-inf, inf) where not own
+    alive = np.ones(wt.shape, bool)
     for h in ICI_SCALES:
         den = _blur(wt, h)
+        inv = 1.0 / np.maximum(den, 1e-6)
+        e = _blur(ws, h) * inv
+        d = np.sqrt(np.maximum(_blur(wv, h / np.sqrt(2.0)), 0.0) * np.float32(1.0 / (4.0 * np.pi * h * h))) * inv
         ok = den > 1e-3
-        dd = np.maximum(den, 1e-6)
-        e = _blur(ws, h) / dd
-        d = np.sqrt(np.maximum(_blur(wv, h / np.sqrt(2.0)), 0.0) / (4.0 * np.pi * h * h)) / dd
-        nlo = np.maximum(lo, np.where(ok, e - gamma * d, -np.inf))
-        nhi = np.minimum(hi, np.where(ok, e + gamma * d, np.inf))
+        d[~ok] = np.inf  # no inlier within reach: no constraint, not taken
+        nlo = np.maximum(lo, e - gamma * d)
+        nhi = np.minimum(hi, e + gamma * d)
         alive &= nlo <= nhi
         take = alive & ok
-        est, sd = np.where(take, e, est), np.where(take, d, sd)
-        lo, hi = np.where(alive, nlo, lo), np.where(alive, nhi, hi)
+        np.copyto(est, e, where=take)
+        np.copyto(sd, d, where=take)
+        np.copyto(lo, nlo, where=alive)
+        np.copyto(hi, nhi, where=alive)
+        own &= ~take
+    # a pixel left at scale 0 is judged on its own noise: twice the deviations (a lone noisy pixel is not a highlight)
+    sd[own] *= 2.0
     return est, sd
 
 
-def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, r: np.ndarray, bright: np.ndarray, sigma: float,
-                p: HighlightParams) -> np.ndarray:
-    """Diffuse ``min / range`` ratio of each hue bin (inf: too few pixels), from one sort of (bin, ratio) keys.
+def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright: np.ndarray, p: HighlightParams,
+                *, deconvolve: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Diffuse ratio of each hue bin (inf: too few pixels), from one sort of (bin, ratio) keys.
 
     The ``ratio_percentile`` of a bin's ratios, de-biased for noise: the low
     percentile of noisy ratios of one ink sits ``z`` of their noise deviations
@@ -282,13 +301,27 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, r: np.ndarray, bright: np.nda
     of that is added back (1: exact for an ink seen without any specular
     light somewhere; a varnish glow over the whole print already raises the
     low percentile, and the full correction then under-removes it).
+
+    ``deconvolve=True`` (the refinement) sets the correction from the data
+    instead: the distance from the bin's median down to its percentile is the
+    spread of the true ratios and the noise's ``z sd`` added in quadrature
+    (exact for Gaussian spreads), so the true distance is
+    ``sqrt(max(d_obs^2 - (z sd)^2, 0))``: an ink seen without specular light
+    (ratios = noise around one value) gets its median, an ink under a glow of
+    varied strength keeps nearly its low percentile.
+
+    Returns
+    -------
+    ratios : (n_hues,) float32
+    uncertainty : (n_hues,) float
+        The share of the noise bias left uncorrected (0 with ``deconvolve``).
     """
     n_hues = p.n_hues
     hc, rc = hb[bright], np.clip(ratio[bright], 0.0, 999.0)
     key = hc.astype(np.float64) * 1000.0 + rc
     order = np.argsort(key)
     keys = key[order]
-    sd_ratio = (sigma * np.sqrt(1.0 + rc * rc) / np.maximum(r[bright], 1e-6))[order]
+    sd_sorted = sd_ratio[bright][order]
     counts = np.bincount(hc, minlength=n_hues)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     a = np.full(n_hues, np.inf, np.float32)
@@ -297,12 +330,22 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, r: np.ndarray, bright: np.nda
         return a, np.zeros(n_hues)
     pos = np.minimum(starts + np.floor(p.ratio_percentile / 100.0 * np.maximum(counts - 1, 0)).astype(np.int64),
                      keys.size - 1)
-    med_sd = np.array([np.median(sd_ratio[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
-    z = p.ratio_noise_correction * _z_of_percentile(p.ratio_percentile)
-    a[full] = (keys[pos] - np.arange(n_hues) * 1000.0 + z * med_sd)[full]
-    # the share of the noise bias not corrected: how uncertain the ratio is (the glow/paler-ink ambiguity)
-    unc = abs(1.0 - p.ratio_noise_correction) * _z_of_percentile(p.ratio_percentile) * med_sd
-    return a, unc
+    med_sd = np.array([np.median(sd_sorted[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
+    z = _z_of_percentile(p.ratio_percentile)
+    low = keys[pos] - np.arange(n_hues) * 1000.0
+    if deconvolve:
+        mid = np.minimum(starts + np.maximum(counts - 1, 0) // 2, keys.size - 1)
+        med = keys[mid] - np.arange(n_hues) * 1000.0
+        # the noise's own median-to-percentile distance, of these pixels' deviations (a seeded draw: the
+        # deviations differ within a bin), plus 3 sampling errors of the two quantiles
+        noise = np.random.default_rng(0).standard_normal(keys.size) * sd_sorted
+        nkeys = np.sort(np.floor(keys / 1000.0) * 1000.0 + np.clip(noise, -499.0, 499.0))
+        d_noise = nkeys[mid] - nkeys[pos] + 3.0 * 2.1 * med_sd / np.sqrt(np.maximum(counts, 1))
+        d_true = np.sqrt(np.maximum(np.square(med - low) - np.square(d_noise), 0.0))
+        a[full] = (med - d_true)[full]
+        return a, np.zeros(n_hues)
+    a[full] = (low + p.ratio_noise_correction * z * med_sd)[full]
+    return a, abs(1.0 - p.ratio_noise_correction) * z * med_sd
 
 
 def _smooth_field(s_pix: np.ndarray, known: np.ndarray, t: np.ndarray, radius: int) -> np.ndarray:

@@ -105,8 +105,8 @@ class HighlightParams:
     outlier_sd: float = _p(3.0, "Field refinement: a pixel's own estimate further than this many noise deviations "
                            "from the field is an outlier (ink-paper mixture, edge) and not averaged.", lo=0,
                            lo_open=True)
-    refine_rounds: int = _p(0, "Field refinement: passes of inlier selection + multi-scale mean (0: the opening "
-                            "alone, as before issue #10's noisy print).", kind="int", lo=0, hi=10)
+    refine_rounds: int = _p(3, "Field refinement: passes of inlier selection + multi-scale mean (0: the opening "
+                            "alone, the method before issue #10: faster, noise-biased on textured print).", kind="int", lo=0, hi=10)
     # --- detection (Sun et al. 2017, section 2.2)
     log_threshold: float = _p(0.1, "Detection: ``|Delta|`` (intensity-logarithmic differential against the "
                               "specular-free image) above which a pixel pair is specular (the paper: Delta != 0).", lo=0)
