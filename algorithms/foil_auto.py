@@ -418,11 +418,13 @@ def _seed_hulls(seeds: np.ndarray, link_px: float) -> np.ndarray:
     Seeds closer than ``link_px`` belong to one cluster (the arcs a 4-light
     rig makes glint on one outline).
     """
-    n, lab = cv2.connectedComponents(dilate(seeds, link_px).astype(np.uint8), connectivity=8)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(dilate(seeds, link_px).astype(np.uint8), connectivity=8)
     hulls = np.zeros(seeds.shape, np.uint8)
-    for i in range(1, n):  # loop over clusters (a handful)
-        rows, cols = np.nonzero((lab == i) & seeds)
-        cv2.fillConvexPoly(hulls, cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32)), 1)
+    for i in range(1, n):  # loop over clusters (a handful), each in its bounding box
+        x0, y0, bw, bh = st[i, :4]
+        rows, cols = np.nonzero((lab[y0:y0 + bh, x0:x0 + bw] == i) & seeds[y0:y0 + bh, x0:x0 + bw])
+        if rows.size:
+            cv2.fillConvexPoly(hulls, cv2.convexHull(np.stack([cols + x0, rows + y0], axis=1).astype(np.int32)), 1)
     return hulls > 0
 
 
@@ -482,48 +484,48 @@ def _upsample(grid_mask: np.ndarray, d: int, shape: tuple[int, int]) -> np.ndarr
     return up
 
 
-def _refine(stack: ImageStack, grid_mask: np.ndarray, d: int, ev: dict, r: int) -> tuple[np.ndarray, dict]:
+def _refine(stack: ImageStack, grid_mask: np.ndarray, d: int, ev: dict) -> tuple[np.ndarray, dict]:
     """Full-resolution outline of a grid mask (step 5 of the module docstring).
 
-    The grid cells within one cell of the outline are undecided; with the
-    cells one further out (sure foil inside, sure print outside) they form a
-    band. Full-resolution evidence and features are computed for the band
-    only (plus ``r`` px for the local windows); a two-class histogram model
-    trained on the band's sure parts decides the undecided pixels (smoothed
-    log-likelihood ratio > 0, opened by 1 px). Returns the mask and its stats.
+    The grid cells on either side of the outline are undecided (the outline
+    lies somewhere in them); the cells one further out are sure foil
+    (inside) or sure print (outside). Full-resolution evidence ``e`` and log
+    level are computed for the undecided pixels and for every third row and
+    column of the sure cells (only those: a band of about ``2.3 d`` px along
+    the outline); a two-class histogram model on these two per-pixel
+    features, trained on the sure samples, decides the undecided pixels
+    (log-likelihood ratio smoothed by a 1 px Gaussian > 0, opened by 1 px).
+    Returns the mask and its stats.
     """
     h, w = stack.shape
     near = dilate(grid_mask, 1) & ~erode(grid_mask, 1)
-    band_g = dilate(grid_mask, 2) & ~erode(grid_mask, 2)
-    rows_g, cols_g = np.nonzero(band_g)
-    if rows_g.size == 0:
-        return _upsample(grid_mask, d, (h, w)), {"band_px": 0}
-    y0, y1 = max(rows_g.min() * d - r, 0), min((rows_g.max() + 1) * d + r, h)
-    x0, x1 = max(cols_g.min() * d - r, 0), min((cols_g.max() + 1) * d + r, w)
-    sub = (slice(y0, y1), slice(x0, x1))
-    inside = _upsample(grid_mask, d, (h, w))[sub]
-    undecided = _upsample(near, d, (h, w))[sub]
-    band = _upsample(band_g, d, (h, w))[sub]
-    rows, cols = np.nonzero(dilate(band, r))
-    ev_full = _evidence_at(stack.frames, rows + y0, cols + x0, ev["tables"], ev["drop"])
-    e = np.zeros(band.shape, np.float32)
-    level = np.zeros(band.shape, np.float32)
-    pred = np.maximum(ev_full["pred"], 0)
-    e[rows, cols] = (ev_full["mx"] - pred) / (ev_full["mx"] + ev["white"])
-    level[rows, cols] = ev_full["level"]
-    x = _features(e, level, ev["white"], r)
-    fg, bg = band & inside & ~undecided, band & ~inside & ~undecided
-    out = inside.copy()
-    if fg.any() and bg.any():
-        idx = _quantise(x, x[:, band])
-        table, _ = _llr_table(idx, fg, bg, x.shape[0])
-        llr = np.where(band, table[idx], np.where(inside, 1.0, -1.0)).astype(np.float32)
-        new = cv2.GaussianBlur(llr, (0, 0), 1.0) > 0
-        new = cv2.morphologyEx(new.astype(np.uint8), cv2.MORPH_OPEN, disk(1)) > 0
-        out = np.where(undecided, new, inside)
-    mask = _upsample(grid_mask, d, (h, w))
-    mask[sub] = out
-    return mask, {"band_px": int(band.sum()), "changed_px": int(np.count_nonzero(out != inside))}
+    sure = dilate(grid_mask, 2) & ~erode(grid_mask, 2) & ~near
+    inside = _upsample(grid_mask, d, (h, w))
+    rows_u, cols_u = np.nonzero(_upsample(near, d, (h, w)))
+    sub = _upsample(sure, d, (h, w))[::3, ::3]
+    rows_s, cols_s = np.nonzero(sub)
+    rows_s, cols_s = rows_s * 3, cols_s * 3
+    stats = {"undecided_px": int(rows_u.size), "samples_px": int(rows_s.size)}
+    fg = inside[rows_s, cols_s]
+    if rows_u.size == 0 or fg.all() or not fg.any():
+        return inside, stats
+    rows, cols = np.concatenate([rows_u, rows_s]), np.concatenate([cols_u, cols_s])
+    full = _evidence_at(stack.frames, rows, cols, ev["tables"], ev["drop"])
+    e = (full["mx"] - np.maximum(full["pred"], 0)) / (full["mx"] + ev["white"])
+    lv = np.log(np.maximum(full["level"], 0) + np.float32(0.01) * ev["white"])
+    x = np.stack([e, lv]).astype(np.float32)
+    n_u = rows_u.size
+    idx = _quantise(x, x[:, n_u:])
+    table, _ = _llr_table(idx[n_u:], fg, ~fg, 2)
+    y0, y1, x0, x1 = rows_u.min(), rows_u.max() + 1, cols_u.min(), cols_u.max() + 1
+    llr = np.where(inside[y0:y1, x0:x1], np.float32(1), np.float32(-1))
+    llr[rows_u - y0, cols_u - x0] = table[idx[:n_u]]
+    new = cv2.GaussianBlur(llr, (0, 0), 1.0) > 0
+    new = cv2.morphologyEx(new.astype(np.uint8), cv2.MORPH_OPEN, disk(1)) > 0
+    mask = inside.copy()
+    mask[rows_u, cols_u] = new[rows_u - y0, cols_u - x0]
+    stats["changed_px"] = int(np.count_nonzero(mask[rows_u, cols_u] != inside[rows_u, cols_u]))
+    return mask, stats
 
 
 # ----------------------------------------------------------------------------- confidence and entry point
@@ -618,7 +620,7 @@ def auto_foil(stack: ImageStack, normals=None, *, radius_px: int = 1, max_iter: 
     grow.update(components_dropped=dropped, holes_filled=filled, extensions_dropped=trimmed)
     conf, parts = _auto_confidence(fe, tau, mask, valid, grow.get("bhattacharyya", 1.0))
     if d > 1 and mask.any():
-        mask, grow["refine"] = _refine(stack, mask, d, ev, radius_px)
+        mask, grow["refine"] = _refine(stack, mask, d, ev)
     stats = {"lambert_fit": ev["lambert"], "grid_step": d, "evidence_threshold": tau, "evidence_weak_threshold": weak,
              "otsu_eta": eta, "seed_px": int(seeds.sum()), **grow, **parts, "confidence": conf,
              "candidate_area_px": int(mask.sum()),

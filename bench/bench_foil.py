@@ -18,7 +18,13 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   mask against the L2 normal map (mm, None without a mask), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
-Run: ``.venv/bin/python -m bench foil`` (``--quick``: 1000 x 1000, fewer shapes).
+* ``resolution_rows()``: seconds (wall and CPU) of ``auto`` at 24 x 1500 x 1500, 24 x 2048 x 2448 and
+  24 x 3000 x 4096 (a 512 px distant24 zoo scene tiled), the grid step, IoU, and the scaling exponent.
+
+Run: ``.venv/bin/python -m bench foil`` (``--quick``: 1000 x 1000, fewer shapes);
+``.venv/bin/python -m bench.bench_foil accuracy [--quick] [--jobs N]`` (the matrix alone, progress per cell,
+``bench/results/foil_accuracy.json``); ``.venv/bin/python -m bench.bench_foil resolution [--repeat N]``
+(``bench/results/foil_resolution.json``).
 """
 
 from __future__ import annotations
@@ -130,12 +136,63 @@ def _indexed_cell(item: tuple[int, tuple]) -> tuple[int, dict]:
     return item[0], _cell(item[1])
 
 
-def _write(path: Path, rows: list[dict], quick: bool, wall_s: float, done: bool) -> None:
-    doc = {"benchmark": "foil_accuracy", "quick": quick, "complete": done, "wall_s": round(wall_s, 1),
+def _write(path: Path, rows: list[dict], quick: bool, wall_s: float, done: bool, name: str = "foil_accuracy") -> None:
+    doc = {"benchmark": name, "quick": quick, "complete": done, "wall_s": round(wall_s, 1),
            "load_average": os.getloadavg(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "rows": rows}
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=1, default=lambda v: v.item() if isinstance(v, np.generic) else str(v)))
     tmp.replace(path)
+
+
+#: frame sizes (h, w) of ``resolution_rows``: 2.25, 5 and 12.3 MP
+RESOLUTIONS = ((1500, 1500), (2048, 2448), (3000, 4096))
+
+
+def tiled_scene(shape: tuple[int, int], tile: int = 512):
+    """A zoo foil scene (sparkle foil on halftone, distant24, seed 1) tiled to ``shape``.
+
+    Distant lights make a tiled stack a valid scene (each tile the same part
+    under the same lights), with its foil mask tiled alike; rendering 12 MP
+    directly would take minutes. Returns ``(stack, foil_mask)``.
+    """
+    from algorithms.stack import ImageStack
+
+    sc = render_family("foil-sparkle", tile, rig="distant24", seed=1, print="halftone", contrast="dark")
+    reps = (-(-shape[0] // tile), -(-shape[1] // tile))
+    frames = np.tile(sc.stack.frames, (1, *reps))[:, :shape[0], :shape[1]]
+    truth = np.tile(sc.foil_mask, reps)[:shape[0], :shape[1]]
+    return ImageStack(np.ascontiguousarray(frames), sc.stack.lights, meta=dict(sc.stack.meta)), truth
+
+
+def resolution_rows(sizes=RESOLUTIONS, repeat: int = 3) -> list[dict]:
+    """Seconds of ``extract_foil`` (auto, the default) per frame size, and the scaling exponent (issue #15).
+
+    Per size: median wall and CPU seconds of ``repeat`` runs on :func:`tiled_scene`,
+    the grid step, IoU against the tiled truth; a last row ``exponent`` =
+    slope of log(seconds) over log(pixels) between the smallest and the largest size.
+    """
+    rows = []
+    for shape in sizes:
+        stack, truth = tiled_scene(shape)
+        extract_foil(stack)  # warm-up
+        wall, cpu = [], []
+        for _ in range(repeat):
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = extract_foil(stack)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        mp = shape[0] * shape[1] / 1e6
+        rows.append({"case": "resolution", "size": f"{stack.k}x{shape[0]}x{shape[1]}", "mp": round(mp, 2),
+                     "median_s": round(float(np.median(wall)), 3), "cpu_s": round(float(np.median(cpu)), 3),
+                     "grid_step": res.stats["grid_step"], "iou": round(iou(res.mask, truth), 3),
+                     "verdict": res.verdict, "load_average": round(os.getloadavg()[0], 1)})
+        del stack, truth
+    if len(rows) > 1:
+        a, b = rows[0], rows[-1]
+        rows.append({"case": "exponent", "size": f"{a['size']} -> {b['size']}",
+                     "median_s": round(float(np.log(b["median_s"] / a["median_s"]) / np.log(b["mp"] / a["mp"])), 3),
+                     "cpu_s": round(float(np.log(b["cpu_s"] / a["cpu_s"]) / np.log(b["mp"] / a["mp"])), 3)})
+    return rows
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -164,3 +221,30 @@ def run(quick: bool = False) -> list[dict]:
                          "dx_mm": mis.dx_mm and round(mis.dx_mm, 3), "dy_mm": mis.dy_mm and round(mis.dy_mm, 3),
                          "mis_err_mm": err and round(err, 3), "confidence": round(mis.confidence, 2)})
     return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.bench_foil accuracy|resolution`` (the sections ``python -m bench foil`` does not run)."""
+    import argparse
+
+    from bench.__main__ import _table
+
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_foil", description=main.__doc__)
+    ap.add_argument("what", choices=("accuracy", "resolution"),
+                    help="accuracy: the zoo matrix (accuracy_rows); resolution: auto seconds at 2.25, 5 and 12.3 MP")
+    ap.add_argument("--quick", action="store_true", help="accuracy: 128 px, two prints")
+    ap.add_argument("--jobs", type=int, default=None, help="accuracy: worker processes (default: CPUs, at most 4)")
+    ap.add_argument("--repeat", type=int, default=3, help="resolution: runs per size (median)")
+    args = ap.parse_args(argv)
+    if args.what == "accuracy":
+        rows = accuracy_rows(args.quick, jobs=args.jobs)
+    else:
+        rows = resolution_rows(repeat=args.repeat)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        _write(RESULTS / "foil_resolution.json", rows, False, 0.0, done=True, name="foil_resolution")
+    print(_table(rows), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
