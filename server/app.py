@@ -68,7 +68,7 @@ class Daemon:
         self.broker = EventBroker()
         self.shift = Shift(settings.data_dir, self.broker)
         self.metrics = Metrics(self.store.counts)
-        self.pool = WorkerPool(settings.workers or st.workers, st.scheduler)
+        self.pool = WorkerPool(settings.workers or st.workers, st.scheduler, on_stage=self._stage)
         self.metrics.workers.set(self.pool.size)
         self.rig = RigRunner(self.profile, self.broker, self.metrics, rig_factory=rig_factory,
                              calibrations=CalibrationStore(settings.data_dir, self.profile.name),
@@ -90,6 +90,12 @@ class Daemon:
             self.opcua.start()
         self.rig.start()
         self.jobs.start(self.recovered["reprocess"], self.recovered["archive"])
+
+    def _stage(self, job_id: str, stage: str) -> None:
+        """A worker started pipeline ``stage`` of ``job_id`` (the pool's reader thread)."""
+        jobs = getattr(self, "jobs", None)  # reports can only come once jobs run, but keep start-up safe
+        if jobs is not None:
+            jobs.stage(job_id, stage)
 
     def _state_changed(self) -> None:
         self.jobs.publish_state()

@@ -38,9 +38,10 @@ Kinds (:class:`EventKind`) and their payloads on the wire:
 ``calibration``
     ``kind``, ``version`` (:class:`CalibrationEvent`: a new calibration is in force).
 ``progress``
-    ``id``, ``part_id``, ``stage``, ``done``, ``total`` (:class:`ProgressEvent`:
+    ``id``, ``part_id``, ``stage``, ``done``, ``total``, ``step`` (:class:`ProgressEvent`:
     the part in flight; ``capture`` after every step of the light sequence,
-    ``processing`` when it is handed to the workers, ``done`` when its result is in).
+    ``processing`` when it is handed to the workers and again with ``step`` at
+    each pipeline stage, ``done`` when its result is in).
 ``shift``
     ``started_at`` (:class:`ShiftEvent`: the shift was reset or a failure
     acknowledged; the status page re-reads its shift and fault panels).
@@ -160,18 +161,24 @@ class CalibrationEvent:
 class ProgressEvent:
     """Progress of inspection ``id``: ``stage`` is ``capture`` (``done`` of ``total``
     sequence steps, dark and ambient frames included), ``processing`` or ``done``
-    (``done == total == 1``); ``processing`` carries ``done = 0, total = 1``."""
+    (``done == total == 1``). ``processing`` first carries ``done = 0, total = 1``
+    and ``step = None`` (handed to the workers); then, as the worker starts each
+    pipeline stage (:data:`algorithms.pipeline.STAGES`), ``step`` names it
+    (``solve``, ``views``, ``depth``, ``foil``, ``verdict``; ``dehighlight``
+    first when asked for) with ``done`` = the stages before it and ``total`` =
+    the stages the run can announce."""
 
     id: str
     part_id: str
     stage: str
     done: int
     total: int
+    step: str | None = None
     kind: ClassVar[EventKind] = EventKind.PROGRESS
 
     def payload(self) -> dict:
         return {"id": self.id, "part_id": self.part_id, "stage": self.stage, "done": self.done,
-                "total": self.total}
+                "total": self.total, "step": self.step}
 
 
 @dataclass(frozen=True)

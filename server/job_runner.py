@@ -27,8 +27,9 @@ change of the combined station state as a
 :class:`~server.events.StationEvent`, and the progress of each part in
 flight as a :class:`~server.events.ProgressEvent` (``capture`` after every
 step of the light sequence, from the rig thread; ``processing`` when it is
-submitted to the pool; ``done``/``failed`` from the pool callback: worker
-processes cannot publish). :attr:`JobRunner.in_flight` holds the latest
+submitted to the pool, then with ``step`` at each pipeline stage the worker
+reports through the pool's stage queue (:meth:`JobRunner.stage`);
+``done``/``failed`` from the pool callback: worker processes cannot publish). :attr:`JobRunner.in_flight` holds the latest
 progress of every part still in flight, for the server-rendered page. In-process consumers hook in with
 ``broker.listen`` (see :mod:`server.events`).
 
@@ -89,6 +90,7 @@ class JobRunner:
         self._cycle_s: float | None = None
         self._capture_t0: float | None = None
         self._progress: dict[str, ProgressEvent] = {}
+        self._progress_lock = threading.Lock()
         self._wake, self._stop = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="relief-jobs", daemon=True)
         self.archiver = Archiver(store)
@@ -360,10 +362,28 @@ class JobRunner:
     def _publish_progress(self, job: Job, stage: str, done: int, total: int) -> None:
         """Publish ``stage`` of ``job`` and keep it in :attr:`in_flight` while the part is not final."""
         event = ProgressEvent(job.id, job.part_id, stage, done, total)
-        if stage in ("capture", "processing"):
-            self._progress[job.id] = event
-        else:
-            self._progress.pop(job.id, None)
+        with self._progress_lock:
+            if stage in ("capture", "processing"):
+                self._progress[job.id] = event
+            else:
+                self._progress.pop(job.id, None)
+        self.broker.publish(event)
+
+    def stage(self, job_id: str, step: str) -> None:
+        """A worker started pipeline stage ``step`` of ``job_id`` (``WorkerPool(on_stage=...)``, reader thread).
+
+        Published as a ``processing`` progress event with ``step``, while the
+        part is still processing (a late report after its result is dropped).
+        """
+        from algorithms.pipeline import STAGES
+
+        with self._progress_lock:
+            current = self._progress.get(job_id)
+            if current is None or current.stage != "processing" or step not in STAGES:
+                return
+            stages = STAGES if current.step == "dehighlight" or step == "dehighlight" else STAGES[1:]
+            event = ProgressEvent(job_id, current.part_id, "processing", stages.index(step), len(stages), step)
+            self._progress[job_id] = event
         self.broker.publish(event)
 
     def _announce(self, job: Job) -> None:

@@ -81,7 +81,9 @@ def progress_text(p: dict) -> str:
     """What the bar of one part in flight says (a ``ProgressEvent`` payload); relief.js words it the same."""
     if p["stage"] == "capture":
         return f"part {p['part_id']}: capturing, frame {p['done']}/{p['total']}"
-    return f"part {p['part_id']}: processing (solve, views, depth, foil)"
+    if p.get("step"):
+        return f"part {p['part_id']}: processing, {p['step']} (stage {p['done'] + 1}/{p['total']})"
+    return f"part {p['part_id']}: processing, handed to the workers"
 
 
 def progress_fragment(in_flight: list[dict]) -> str:
@@ -90,7 +92,7 @@ def progress_fragment(in_flight: list[dict]) -> str:
         f'<div class="part-progress {_e(p["stage"])}" data-id="{_e(p["id"])}">'
         f'<span class="label">{_e(progress_text(p))}</span>'
         + (f'<progress max="{int(p["total"])}" value="{int(p["done"])}">{int(p["done"])}/{int(p["total"])}</progress>'
-           if p["stage"] == "capture" else '<progress>processing</progress>')
+           if p["stage"] == "capture" or p.get("step") else '<progress>processing</progress>')
         + '</div>'
         for p in in_flight
     ) or '<p class="idle">no part in flight</p>'

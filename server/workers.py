@@ -20,6 +20,12 @@ writing beside it. When the profile's
 ``station.scheduler`` names a Dask scheduler and ``distributed`` is
 installed, the same function is submitted to that cluster instead; the
 cluster's workers must see the data folder at the same path.
+
+Stage progress: a local pool's workers put ``(job id, stage)`` on one
+``multiprocessing`` queue as :func:`algorithms.pipeline.run` starts each of
+its :data:`~algorithms.pipeline.STAGES`; a reader thread in the daemon hands
+them to ``on_stage`` (the job runner publishes them as progress events).
+Jobs on a Dask cluster report no stages.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 import shutil
@@ -36,10 +43,13 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from typing import Callable
 
 from server.archive import RAW_FRAMES, archive_listing, read_raw
 
 __all__ = ["process_job", "WorkerPool", "BrokenProcessPool", "JobFolderBusy", "PARENT_POLL_S", "WRITER_WAIT_S"]
+
+log = logging.getLogger("relief.workers")
 
 #: Seconds between a worker's checks that the daemon that started it is alive.
 PARENT_POLL_S = 0.25
@@ -49,6 +59,26 @@ WRITER_WAIT_S = 30.0
 
 class JobFolderBusy(RuntimeError):
     """Another process kept writing the job folder for longer than :data:`WRITER_WAIT_S`."""
+
+
+#: In a worker process: where :func:`_process` reports pipeline stages (set by :func:`_init_worker`).
+_STAGES = None
+
+
+def _init_worker(parent_pid: int, stages) -> None:
+    """Worker initializer: watch the daemon (:func:`_watch_parent`) and keep its stage queue."""
+    global _STAGES
+    _STAGES = stages
+    stages.cancel_join_thread()  # a worker's exit never waits for the daemon to read its last stage
+    _watch_parent(parent_pid)
+
+
+def _stage_reporter(job_id: str):
+    """``progress(stage)`` for :func:`algorithms.pipeline.run`: puts ``(job_id, stage)`` on the stage queue."""
+    queue = _STAGES
+    if queue is None:  # a Dask worker, or called in-process
+        return None
+    return lambda stage: queue.put((job_id, stage))
 
 
 def _watch_parent(parent_pid: int) -> None:
@@ -142,7 +172,7 @@ def _process(job: Path, options: dict) -> dict:
     mapped = (raw / RAW_FRAMES).is_file()
     stack = read_raw(raw) if mapped else load_stack(job / "frames")
     t_load = time.perf_counter() - t0
-    result = run(stack, Options(**options), timings={"load": t_load})
+    result = run(stack, Options(**options), timings={"load": t_load}, progress=_stage_reporter(job.name))
     result.report["frames_from"] = "raw" if mapped else "files"
     # the station's calibration of this capture (server.calibration); a simulated line's part truth
     result.report.update({key: stack.meta[key] for key in ("calibration", "simulated_part") if key in stack.meta})
@@ -203,6 +233,10 @@ class WorkerPool:
         Dask scheduler address (``tcp://host:8786``); needs ``distributed``.
     connect_timeout_s : float
         How long to try reaching the scheduler.
+    on_stage : callable, optional
+        ``on_stage(job_id, stage)``, called on a reader thread as a local
+        worker starts each pipeline stage of job ``job_id`` (the job folder's
+        name); it must not block, and what it raises is logged.
 
     Raises
     ------
@@ -212,8 +246,11 @@ class WorkerPool:
         The scheduler cannot be reached within ``connect_timeout_s``.
     """
 
-    def __init__(self, workers: int, scheduler: str | None = None, *, connect_timeout_s: float = 10.0):
+    def __init__(self, workers: int, scheduler: str | None = None, *, connect_timeout_s: float = 10.0,
+                 on_stage: Callable[[str, str], None] | None = None):
         self.size = workers
+        self.on_stage = on_stage
+        self._stages = None
         self.scheduler = scheduler
         self._client = None
         self._pool: ProcessPoolExecutor | None = None
@@ -231,10 +268,37 @@ class WorkerPool:
             self._start_local()
 
     def _start_local(self) -> None:
-        self._pool = ProcessPoolExecutor(self.size, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_watch_parent, initargs=(os.getpid(),))
+        ctx = multiprocessing.get_context("spawn")
+        self._end_stages()
+        self._stages = ctx.Queue()  # a new one per pool: a worker killed mid-put may leave the old one locked
+        threading.Thread(target=self._read_stages, args=(self._stages,), name="relief-stages", daemon=True).start()
+        self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init_worker,
+                                         initargs=(os.getpid(), self._stages))
         for _ in range(self.size):
             self._pool.submit(_warm)
+
+    def _read_stages(self, queue) -> None:
+        """Hand ``(job id, stage)`` items to ``on_stage`` until the ``None`` that :meth:`_end_stages` puts."""
+        while True:
+            try:
+                item = queue.get()
+            except (EOFError, OSError):  # the queue was closed under us
+                return
+            except Exception:  # a half-written item from a killed worker
+                log.exception("unreadable stage report")
+                continue
+            if item is None:
+                return
+            if self.on_stage is not None:
+                try:
+                    self.on_stage(*item)
+                except Exception:
+                    log.exception("stage listener failed on %r", item)
+
+    def _end_stages(self) -> None:
+        if self._stages is not None:
+            self._stages.put(None)
+            self._stages = None
 
     @property
     def kind(self) -> str:
@@ -270,6 +334,7 @@ class WorkerPool:
     def close(self) -> None:
         """Stop at once: running jobs are abandoned (they stay ``processing``
         in the store and are reprocessed by the next start's recovery)."""
+        self._end_stages()
         if self._client is not None:
             self._client.close()
         if self._pool is not None:

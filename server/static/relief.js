@@ -5,7 +5,7 @@
   const watch = document.body.dataset.watch;
   const pending = new Set();
   const generation = {};  // per fragment: only the newest request's answer is applied
-  const capturing = new Map();  // part id -> its latest capture progress event
+  const capturing = new Map();  // part id -> its latest capture step or processing stage event
   let timer = null;
 
   function swap(id, url) {
@@ -43,15 +43,22 @@
   // The same words as server/ui.py progress_text.
   function progressText(d) {
     if (d.stage === "capture") return "part " + d.part_id + ": capturing, frame " + d.done + "/" + d.total;
-    return "part " + d.part_id + ": processing (solve, views, depth, foil)";
+    if (d.step) return "part " + d.part_id + ": processing, " + d.step + " (stage " + (d.done + 1) + "/" + d.total + ")";
+    return "part " + d.part_id + ": processing, handed to the workers";
   }
 
-  // Move a part's capture bar in place; false when the panel has no capture bar for it (yet).
+  // Capture steps, then processing stages: an event older than what a bar shows is not applied.
+  function rank(d) { return d.stage === "capture" ? d.done : 10000 + d.done; }
+  function moves(d) { return d.stage === "capture" || (d.stage === "processing" && !!d.step); }
+
+  // Move a part's bar in place (capture step or processing stage); false when the panel has no bar for it (yet).
   function moveBar(d) {
     const box = document.getElementById("progress");
     const row = box && box.querySelector('[data-id="' + CSS.escape(d.id) + '"]');
     const bar = row && row.querySelector("progress");
-    if (!bar || !bar.hasAttribute("value") || Number(bar.value) > d.done) return false;
+    if (!bar || Number(row.dataset.rank || -1) > rank(d)) return false;
+    row.dataset.rank = rank(d);
+    row.className = "part-progress " + d.stage;
     bar.max = d.total;
     bar.value = d.done;
     bar.textContent = d.done + "/" + d.total;
@@ -77,12 +84,13 @@
     return moveBar(d);
   }
 
-  // A capture step moves the part's bar (adding it for a new part); processing and done re-render the panel.
+  // A capture step or processing stage moves the part's bar (adding it for a new part); the hand-over to
+  // the workers and the end re-render the panel.
   function onProgress(ev) {
     let d;
     try { d = JSON.parse(ev.data); } catch (e) { return; }
-    if (d.stage === "capture") capturing.set(d.id, d); else capturing.delete(d.id);
-    if (d.stage !== "capture") { refresh("progress"); return; }
+    if (moves(d)) capturing.set(d.id, d); else capturing.delete(d.id);
+    if (!moves(d)) { refresh("progress"); return; }
     const box = document.getElementById("progress");
     const known = box && box.querySelector('[data-id="' + CSS.escape(d.id) + '"]');
     if (!(known ? moveBar(d) : addBar(d))) refresh("progress");

@@ -126,11 +126,16 @@ def test_progress_bar_fills_frame_by_frame_then_shows_processing(live, browser, 
         assert live.wait(job)["state"] == "done"
         page.wait_for_selector(f'#progress [data-id="{job}"]', state="detached", timeout=30_000)
         seen = [s for s in page.evaluate("window.__seen") if s[0] == job]
-        capture = [s for s in seen if s[2] is not None]
+        capture = [s for s in seen if s[2] is not None and ": capturing, " in s[1]]
         values, total = [s[2] for s in capture], capture[-1][3]
         assert total >= 24 and values == sorted(values) and len(set(values)) >= 3  # filled step by step
         assert values[-1] == total and capture[-1][1] == f"part bar-1: capturing, frame {total}/{total}"
         assert any("processing" in s[1] for s in seen)
+        # then the pipeline's stages move the same bar, in order, their names in the label
+        stages = [s for s in seen if ": processing, " in s[1] and "(stage " in s[1]]
+        names = list(dict.fromkeys(s[1].split(", ")[1].split(" (")[0] for s in stages))
+        assert names and names == [n for n in ("solve", "views", "depth", "foil", "verdict") if n in names]
+        assert [s[2] for s in stages] == sorted(s[2] for s in stages) and stages[0][3] == 5
     finally:
         page.close()
 

@@ -26,6 +26,9 @@ def test_progress_panel_says_the_frame_in_text_and_escapes_the_part():
     assert '<progress max="26" value="7">7/26</progress>' in html
     assert "part p6: processing" in html and "<progress>processing</progress>" in html
     assert "no part in flight" in progress_fragment([])
+    html = progress_fragment([{"id": "c3", "part_id": "p8", "stage": "processing", "done": 2, "total": 5,
+                               "step": "depth"}])
+    assert "part p8: processing, depth (stage 3/5)" in html and '<progress max="5" value="2">2/5</progress>' in html
 
 
 def _inspection(**over):
