@@ -92,9 +92,12 @@ def test_a_reconnect_with_last_event_id_gets_exactly_what_it_missed(live):
     # then handed to the workers, each pipeline stage as the worker starts it, then done
     after = [(d["stage"], d["step"], d["done"], d["total"]) for d in prog[len(steps):]]
     assert after[0] == ("processing", None, 0, 1) and after[-1] == ("done", None, 1, 1)
-    stages = [a[1] for a in after[1:-1]]
-    assert stages == ["solve", "views", "depth", "verdict"]  # no foil, no dehighlight asked for
-    assert [a[2:] for a in after[1:-1]] == [(0, 5), (1, 5), (2, 5), (4, 5)]  # done = stages before it
+    from algorithms.pipeline import STAGES
+
+    run = STAGES[1:]  # no dehighlight asked for
+    expected = [s for s in run if s != "foil"]  # nor foil
+    assert [a[1] for a in after[1:-1]] == expected
+    assert [a[2:] for a in after[1:-1]] == [(run.index(s), len(run)) for s in expected]  # done = stages before it
     assert prog[0]["part_id"] == "resume-1"
 
     # resume after the first event seen: the rest again, same ids and payloads, no snapshot first

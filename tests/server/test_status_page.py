@@ -59,7 +59,8 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         assert strip.count() >= 24 and strip.nth(7).inner_text() == "light 7"
         first_frame = strip.nth(0).locator("img")
         first_frame.scroll_into_view_if_needed()
-        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=first_frame.element_handle())
+        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=first_frame.element_handle(),
+                               timeout=90_000)  # the frames archive is written after the verdict
         link = page.locator('ul.files a[download="report.json"]')
         assert live.client.get(link.get_attribute("href")).json()["foil"]["misalignment"]
         page.screenshot(path=str(tmp_path / "inspection-page.png"), full_page=True)
@@ -134,7 +135,9 @@ def test_progress_bar_fills_frame_by_frame_then_shows_processing(live, browser, 
         # then the pipeline's stages move the same bar, in order, their names in the label
         stages = [s for s in seen if ": processing, " in s[1] and "(stage " in s[1]]
         names = list(dict.fromkeys(s[1].split(", ")[1].split(" (")[0] for s in stages))
-        assert names and names == [n for n in ("solve", "views", "depth", "foil", "verdict") if n in names]
+        from algorithms.pipeline import STAGES
+
+        assert names and names == [n for n in STAGES if n in names]
         assert [s[2] for s in stages] == sorted(s[2] for s in stages) and stages[0][3] == 5
     finally:
         page.close()
