@@ -19,7 +19,8 @@ left the station unjudged counts against it. The state lives in
 every count, so a restart (or a crash) keeps the shift; a part is counted
 once (its id is remembered until the shift is reset). The state also keeps
 ``acked_seq``: failed inspections up to that store sequence number have been
-acknowledged on the status page (``server.ui_faults``).
+acknowledged on the status page (``server.ui_faults``), and ``acked_fault``:
+the device-fault reason last acknowledged.
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ class Shift:
 
     @staticmethod
     def _fresh(started_at: float, *, acked_seq: int) -> dict:
-        return {"started_at": started_at, "counts": dict.fromkeys(COUNTS, 0), "counted": [], "acked_seq": acked_seq}
+        return {"started_at": started_at, "counts": dict.fromkeys(COUNTS, 0), "counted": [], "acked_seq": acked_seq,
+                "acked_fault": None}
 
     def _load(self) -> dict | None:
         try:
@@ -74,7 +76,8 @@ class Shift:
             counts = {k: int(state["counts"].get(k, 0)) for k in COUNTS}
             return {"started_at": float(state["started_at"]), "counts": counts,
                     "counted": [str(i) for i in state.get("counted", [])][-_REMEMBER:],
-                    "acked_seq": int(state.get("acked_seq", 0))}
+                    "acked_seq": int(state.get("acked_seq", 0)),
+                    "acked_fault": None if state.get("acked_fault") is None else str(state["acked_fault"])}
         except FileNotFoundError:
             return None
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -98,6 +101,10 @@ class Shift:
     @property
     def acked_seq(self) -> int:
         return self._state["acked_seq"]
+
+    @property
+    def acked_fault(self) -> str | None:
+        return self._state["acked_fault"]
 
     def snapshot(self) -> dict:
         """``started_at`` (Unix s), ``counts`` (:data:`COUNTS`), ``parts``, ``yield`` (0..1 or ``None``)."""
@@ -129,16 +136,23 @@ class Shift:
     def reset(self, now: float | None = None) -> dict:
         """Start a new shift now: counters to zero (acknowledgements kept); returns :meth:`snapshot`."""
         with self._lock:
-            self._state = self._fresh(time.time() if now is None else now, acked_seq=self._state["acked_seq"])
+            acked = self._state
+            self._state = self._fresh(time.time() if now is None else now, acked_seq=acked["acked_seq"])
+            self._state["acked_fault"] = acked["acked_fault"]
             self._save()
         snap = self.snapshot()
         self.broker.publish(ShiftEvent(snap["started_at"]))
         return snap
 
-    def acknowledge(self, seq: int) -> None:
-        """Failed inspections up to store sequence ``seq`` were seen by an operator."""
+    def acknowledge(self, *, seq: int | None = None, fault: str | None = None) -> dict:
+        """An operator saw the failed inspections up to store sequence ``seq`` and/or the device fault
+        whose reason is ``fault``; returns ``{"acked_seq", "acked_fault"}``."""
         with self._lock:
-            if seq > self._state["acked_seq"]:
+            if seq is not None and seq > self._state["acked_seq"]:
                 self._state["acked_seq"] = int(seq)
-                self._save()
+            if fault is not None:
+                self._state["acked_fault"] = fault
+            self._save()
+            out = {"acked_seq": self._state["acked_seq"], "acked_fault": self._state["acked_fault"]}
         self.broker.publish(ShiftEvent(self.started_at))
+        return out

@@ -22,7 +22,7 @@ from server import ui_overlay
 from server.models import InspectionPublic
 
 __all__ = ["page", "station_fragment", "inspections_fragment", "progress_fragment",
-           "progress_text", "last_fragment", "fault_fragment", "banner"]
+           "progress_text", "last_fragment", "banner"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
 
@@ -175,31 +175,6 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) ->
             f'<div class="switcher" hidden>{buttons}</div>'
             f'<p class="zoom-hint" hidden>click a view to zoom in (3x) where you click; click again to zoom out</p>'
             f'<div class="large-views">{figures}</div></section>')
-
-
-#: What an operator does about a faulted device, by device kind.
-_FAULT_ADVICE = {
-    "lights": "LED controller not answering on its serial port: check its USB/serial cable and its power supply",
-    "imager": "camera not answering: check its cable (USB or network) and its power supply",
-}
-
-
-def fault_fragment(st: dict, retry_s: float) -> str:
-    """A banner at the top while the station is faulted (``StationPublic`` dict): what, and what to do.
-
-    Empty when the station is not faulted; the station retries every
-    ``retry_s`` seconds and the banner goes when a retry succeeds.
-    """
-    if st["state"] != "fault":
-        return ""
-    bad = [d for d in st["devices"] if not d.get("healthy")]
-    advice = [_FAULT_ADVICE.get(d.get("kind"), f"{d.get('kind')} {d.get('name')} not answering: check its cable"
-                                                 " and power") for d in bad] or ["check the devices' cables and power"]
-    return (f'<div class="fault-banner" role="alert"><strong>FAULT: station stopped</strong>'
-            f' <span class="what">{_e(st["reason"] or "a device failed")}</span>'
-            f'<ul class="todo">{"".join(f"<li>{_e(a)}</li>" for a in dict.fromkeys(advice))}</ul>'
-            f'<p>The station retries every {retry_s:g} s and resumes by itself once the device answers;'
-            f' parts sent meanwhile are refused (503).</p></div>')
 
 
 def _thumb(job: InspectionPublic) -> str:

@@ -215,7 +215,7 @@ def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path,
     from bench._daemon import small_profile
     from drivers.lights.simulated import SimulatedDevice, SimulatedLightController
     from server.station_factory import build_rig
-    from tests.server.conftest import LiveServer
+    from tests.server.conftest import TOKEN, LiveServer
 
     board = SimulatedDevice()
     factory = lambda profile: build_rig(profile, lights=SimulatedLightController(sim=board))  # noqa: E731
@@ -229,8 +229,10 @@ def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path,
             assert page.locator(".fault-banner").count() == 0
             job = srv.client.post("/v1/inspections", json={"part_id": "before-fault"}).json()["id"]
             page.wait_for_selector(f'tr[data-id="{job}"] td.state:text-is("done")', timeout=120_000)
-            board.unplug()  # mid-run: the cable is pulled
-            banner = page.wait_for_selector(".fault-banner", timeout=30_000)
+            hit = srv.client.post("/v1/inspections", json={"part_id": "hit-by-fault"}).json()["id"]
+            page.wait_for_selector(f'#progress [data-id="{hit}"] progress[value]', timeout=60_000)
+            board.unplug()  # mid-run, mid-capture: the cable is pulled
+            banner = page.wait_for_selector('.fault-banner[role="alert"]:not(.failed-parts)', timeout=30_000)
             text = banner.inner_text()
             assert text.startswith("FAULT") and "lights" in text
             assert "LED controller not answering on its serial port: check its USB/serial cable" in text
@@ -239,9 +241,29 @@ def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path,
             tops = page.evaluate("""() => ["fault", "progress", "last", "station"].map(
                 id => document.getElementById(id).getBoundingClientRect().top)""")
             assert tops == sorted(tops) and tops[0] < 100
+            # the part in the capture failed: its own banner, with what to do, until acknowledged
+            assert srv.wait(hit)["state"] == "failed"
+            parts = page.wait_for_selector(".fault-banner.failed-parts", timeout=30_000)
+            assert "FAILED: 1 part not inspected" in parts.inner_text()
+            assert "part hit-by-fault: capture failed" in parts.inner_text()
+            assert "What to do: the capture failed: check the lights and the camera" in parts.inner_text()
             page.screenshot(path=str(tmp_path / "fault.png"), full_page=True)
+            # acknowledged (the token typed into the banner's form): the device fault shrinks to one line
+            device = page.locator(".fault-banner:not(.failed-parts)")
+            device.locator('input[name="token"]').fill(TOKEN)
+            device.locator('button:text-is("acknowledge")').click()
+            page.wait_for_selector(".fault-banner.acked", timeout=30_000)
+            assert "FAULT (acknowledged)" in page.locator(".fault-banner.acked").inner_text()
+            assert page.locator(".fault-banner.failed-parts").count() == 1  # a part's failure is acknowledged apart
+            page.wait_for_selector("#live.on", timeout=30_000)
             board.replug()
-            page.wait_for_selector(".fault-banner", state="detached", timeout=60_000)  # clears without a reload
+            page.wait_for_selector(".fault-banner.acked", state="detached", timeout=60_000)  # cleared, no reload
+            assert page.locator(".fault-banner.failed-parts").count() == 1  # stays: nobody acknowledged it yet
+            failed = page.locator(".fault-banner.failed-parts")
+            failed.locator('input[name="token"]').fill(TOKEN)
+            failed.locator("button").click()
+            page.wait_for_selector("#fault .fault-banner", state="detached", timeout=30_000)
+            assert srv.client.get("/v1/shift").json()["counts"]["error"] == 1
             page.screenshot(path=str(tmp_path / "fault-cleared.png"), full_page=True)
         finally:
             page.close()

@@ -143,3 +143,53 @@ def test_last_part_views_carry_the_overlay_and_the_stack_gif_is_a_view():
     overlay, gif = html.split('<figure data-view="stack">')
     assert 'class="arrow"' in overlay and ">0.100 mm</text>" in overlay and ">limit 0.2 mm: within" in overlay
     assert 'loading="lazy"' in gif and 'loading="lazy"' not in overlay  # hidden views load when shown
+
+
+def _station(state="fault", reason="lights: no answer on /dev/ttyACM0"):
+    return {"state": state, "reason": reason, "devices": [
+        {"kind": "lights", "name": "ctl", "healthy": state != "fault"}, {"kind": "imager", "name": "cam", "healthy": True}]}
+
+
+def test_fault_banners_say_what_to_do_and_shrink_once_acknowledged():
+    from server.ui_faults import faults_fragment
+
+    html = faults_fragment(_station(), 5.0, [])
+    assert html.startswith('<div class="fault-banner" role="alert"><strong>FAULT: station stopped</strong>')
+    assert "LED controller not answering on its serial port: check its USB/serial cable" in html
+    assert "retries every 5 s" in html and 'action="/ui/faults/ack"' in html
+    assert 'name="fault" value="lights: no answer on /dev/ttyACM0"' in html
+    acked = faults_fragment(_station(), 5.0, [], acked_fault="lights: no answer on /dev/ttyACM0")
+    assert "FAULT (acknowledged):" in acked and "station stopped" in acked and "<form" not in acked
+    assert "FAULT: station stopped" in faults_fragment(_station(reason="imager: timeout"), 5.0, [],
+                                                       acked_fault="lights: no answer on /dev/ttyACM0")
+    assert faults_fragment(_station("idle", None), 5.0, []) == ""
+
+
+def test_failed_parts_banner_names_each_part_with_what_to_do_and_acks_up_to_the_newest():
+    from server.job import Job
+    from server.ui_faults import failure_advice, faults_fragment
+
+    def failed(seq, error):
+        return Job(seq=seq, id=f"{seq:032x}", kind="inspection", part_id=f"<p{seq}>", profile=None, options={},
+                   state="failed", error=error, created_at=1.0)
+
+    html = faults_fragment(_station("idle", None), 5.0, [failed(9, "capture failed: lights: timeout"),
+                                                           failed(4, "interrupted")])
+    assert "FAILED: 2 parts not inspected" in html and "part &lt;p9&gt;</a>: capture failed: lights: timeout" in html
+    assert "What to do: the capture failed: check the lights and the camera" in html
+    assert "What to do: the daemon stopped during this part&#x27;s capture: send the part again" in html
+    assert 'name="seq" value="9"' in html and "acknowledge all" in html
+    assert failure_advice("processing failed: bad stack").startswith("the part's images could not be processed")
+    assert failure_advice(None).startswith("send the part again")
+
+
+def test_acknowledgements_persist_and_survive_a_shift_reset(tmp_path):
+    from server.events import EventBroker
+    from server.shift import Shift
+
+    shift = Shift(tmp_path, EventBroker())
+    assert shift.acknowledge(seq=12, fault="lights: gone") == {"acked_seq": 12, "acked_fault": "lights: gone"}
+    assert shift.acknowledge(seq=3)["acked_seq"] == 12  # never goes back
+    shift.reset()
+    again = Shift(tmp_path, EventBroker())
+    assert (again.acked_seq, again.acked_fault) == (12, "lights: gone")

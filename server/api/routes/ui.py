@@ -13,7 +13,7 @@ from fastapi import APIRouter, Form, Query
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from algorithms.errors import ReliefError
-from server import ui, ui_detail, ui_overlay, ui_shift
+from server import ui, ui_detail, ui_faults, ui_overlay, ui_shift
 from server.api.common import get_job, public
 from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
@@ -74,7 +74,11 @@ def detail(job_id: str, daemon: DaemonDep):
 
 
 def _fault(daemon: Daemon) -> str:
-    return ui.fault_fragment(station_public(daemon).model_dump(), daemon.rig.reopen_s)
+    """The fault banners: a device fault, then failed inspections nobody has acknowledged yet."""
+    acked = daemon.shift.acked_seq
+    failed = [j for j in daemon.store.list(state="failed", limit=5) if j.kind == "inspection" and j.seq > acked]
+    return ui_faults.faults_fragment(station_public(daemon).model_dump(), daemon.rig.reopen_s, failed,
+                                     daemon.shift.acked_fault)
 
 
 @router.get("/ui/fault", response_class=HTMLResponse, dependencies=[ReadAuth])
@@ -118,6 +122,16 @@ def shift_reset_form(daemon: DaemonDep, token: str = Form(min_length=1, max_leng
     if not token_ok(daemon, token):
         raise ApiError(403, "forbidden", "the API token is not valid: the shift was not reset")
     daemon.shift.reset()
+    return RedirectResponse("/", status_code=303)
+
+
+@router.post("/ui/faults/ack", dependencies=[ReadAuth])
+def faults_ack_form(daemon: DaemonDep, token: str = Form(min_length=1, max_length=512),
+                    seq: int | None = Form(None, ge=0), fault: str | None = Form(None, max_length=2000)):
+    """The banners' acknowledge forms (token in the form, never the cookie), then back to ``/``."""
+    if not token_ok(daemon, token):
+        raise ApiError(403, "forbidden", "the API token is not valid: nothing was acknowledged")
+    daemon.shift.acknowledge(seq=seq, fault=fault)
     return RedirectResponse("/", status_code=303)
 
 
