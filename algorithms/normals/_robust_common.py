@@ -250,8 +250,14 @@ class PixelLights:
         """
         if self.shared:
             a7 = matmul_cols(self._o7, w)
-            return a7[:6], matmul_cols(self._lt, wy), a7[6]
-        return np.einsum("kn,ckn->cn", w, self.o6), np.einsum("kn,ckn->cn", wy, self.l), w.sum(axis=0)
+            return a7[:6], self.weighted_sum(wy), a7[6]
+        return np.einsum("kn,ckn->cn", w, self.o6), self.weighted_sum(wy), w.sum(axis=0)
+
+    def weighted_sum(self, wy: np.ndarray) -> np.ndarray:
+        """``(3, n)`` ``sum_j wy_j l_j`` (one BLAS product for shared lights)."""
+        if self.shared:
+            return matmul_cols(self._lt, wy)
+        return np.einsum("kn,ckn->cn", wy, self.l)
 
     def normal_equations(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``A (6, n)`` (upper triangles of ``sum_j w l l^T``) and ``b (3, n) = sum_j w y l``."""

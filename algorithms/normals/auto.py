@@ -1,24 +1,34 @@
-"""Fast robust normals, with the gloss modelled where the robust fit shows a lobe ("auto").
+"""Fast robust normals, with the gloss modelled where the data show a lobe that tilts them ("auto").
 
 ``robust`` is fast and right wherever the specular light is sparse (glints
 on a few observations); on a broad lobe it is biased by degrees, which
-``gloss`` removes at 100-300 x the cost. This solver runs ``robust`` on
-every pixel and ``gloss``'s sum-of-lobes fit only on the pixels whose robust
-fit leaves a lobe in its residuals:
+``gloss`` removes at 30-200 x the cost. This solver runs ``robust`` on every
+pixel and ``gloss``'s sum-of-lobes fit only on the pixels where one fused
+sweep over the robust fit finds that modelling the specular light would
+move the normal (:func:`lobe_shift`):
 
-    evidence = sum_j max(r_j - delta, 0) / sum_j y_j      (lit, unclipped observations)
+* **lobe shift**: the closed-form least-squares fit of the Lambertian term
+  plus one broad lobe ``(n.h)^8`` at the robust normal; where the lobe's
+  coefficient is positive and significant (``lobe_z`` standard errors, from
+  the pixel's own residual variance: the noise level comes from the data),
+  the angle by which it tilts the Lambertian solution. A faint broad lobe
+  (coated board, paint) biases ``robust`` by 1-3 deg while leaving residuals
+  at the noise level, so the residuals alone do not show it; the tilt does.
+  Refit above ``shift_threshold`` (2 deg).
+* **clipping shift**: on pixels with clipped observations, the angle between
+  the robust normal and the fit without them; refit above
+  ``clip_threshold`` (0.5 deg).
+* **residual test** (the previous one): the share of the lit intensity
+  above the robust fit beyond a 2 % noise floor,
 
-with ``y_j`` the observations over the pixel's RMS intensity and ``r_j = y_j
-- l_j . g / RMS`` the residuals of the robust fit (``delta`` = 0.02 is the
-noise floor), counted on pixels with at least ``lobe_observations`` (5)
-observations above that floor. A Lambertian pixel, or one whose sparse
-glints the trimming removed, has evidence 0; a broad lobe lights several
-observations above the diffuse fit. Pixels above ``gloss_threshold`` are refitted (from the robust
-normal); the rest keep the robust solution.
+      evidence = sum_j max(r_j - delta, 0) / sum_j y_j,
 
-The evidence costs one sweep (a prediction and a few elementwise operations
-over the ``(k, n)`` block), so on a matte part the solver costs about
-``robust`` + 25 %; on a glossy one it approaches ``gloss``.
+  on pixels with at least ``lobe_observations`` (5) such observations (an
+  ambient offset or a strong lobe); refit above ``gloss_threshold`` (0.02).
+
+Only pixels with enough usable observations for the refit (2 per unknown,
+as ``gloss``) are tested. The rest keep the robust solution; the refit
+starts from the robust normal.
 """
 
 from __future__ import annotations
@@ -31,53 +41,166 @@ import numpy as np
 from algorithms.normals._common import Block, default_workers, make_block, map_blocks
 from algorithms.normals._params import CHUNK_PIXELS, INLIER_THRESHOLD, MAX_ITER, WORKERS, SolverParams, param
 from algorithms.normals._registry import NormalResult, register
-from algorithms.normals._robust_common import BlockOut, PixelLights, planar_block, solve_blocks
-from algorithms.normals.gloss import DEFAULT_EXPONENTS, GLOSS_BLOCK, clip_level, lobe_terms, refine, robust_start
+from algorithms.normals._robust_common import BlockOut, PixelLights, planar_block, solve_blocks, sym3_apply, sym3_inverse
+from algorithms.normals.gloss import (
+    DEFAULT_EXPONENTS,
+    GLOSS_BLOCK,
+    OBSERVATIONS_PER_UNKNOWN,
+    clip_level,
+    lobe_terms,
+    refine,
+    robust_start,
+)
 from algorithms.normals.robust import PIECE, ROBUST_BLOCK, Workspace
 from algorithms.stack import ImageStack
 
-#: residual level (fraction of the pixel's RMS) below which a positive residual is noise, for the evidence
-EVIDENCE_FLOOR = 0.02
+#: default refit threshold: predicted normal shift (deg) of the lobe test
+SHIFT_THRESHOLD = 2.0
+
+#: default refit threshold of pixels with clipped observations: the normal's shift (deg) without them
+CLIP_THRESHOLD = 0.5
+
+#: default significance of the lobe test (standard errors)
+LOBE_Z = 3.0
+
+#: the shift test's lobe is ``(n.h)^(2^TEST_SQUARINGS)``: ``(n.h)^8`` is about 35 deg wide (microfacet roughness ~0.45), broad
+#: enough to see every lobe of the zoo's paints, boards and foils on its flank
+TEST_SQUARINGS = 3
 
 #: largest near-field block (its (9, k, n) light planes), as for ``robust``
 NEAR_FIELD_BLOCK = 1 << 14
 
 
-def lobe_evidence(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
-                  shadow_threshold: float, saturation: float, min_count: int) -> np.ndarray:
-    """``(n,)`` float32 share of the lit, unclipped intensity that lies above the Lambertian fit ``g (3, n)``.
+#: residual level (fraction of the pixel's RMS) below which a positive residual is noise, for the residual test
+EVIDENCE_FLOOR = 0.02
 
-    Only the part of each residual above :data:`EVIDENCE_FLOOR` x the pixel's
-    RMS ``s`` counts (noise), and only on pixels with at least ``min_count``
-    such observations (a broad lobe lights several, a sparse glint one or
-    two); ``i (k, n)`` are the raw observations. One fused sweep, piece by
-    piece, in the thread's scratch arrays.
+
+def _half_factors(lights: PixelLights, sl: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``e``, ``alpha``, ``beta`` of a piece with ``n.h_j = alpha_j (l_j . g) / |g| + beta_j n_z``.
+
+    ``h_j = (u_j + z) / sqrt(2 + 2 u_jz)`` for unit light directions ``u_j =
+    l_j / e_j`` and the view ``z``; ``(k, 1)`` for shared lights, ``(k, m)``
+    planes for per-pixel ones.
+    """
+    e = lights.norms()
+    lz = lights.l[:, 2] if lights.shared else lights.l[2][:, sl]
+    if lights.shared:
+        e = e[:, None]
+        lz = lz[:, None]
+    else:
+        e = e[:, sl]
+    beta = np.float32(1) / np.sqrt(np.float32(2) + np.float32(2) * lz / e)
+    return e, beta / e, beta
+
+
+def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_threshold: float, saturation: float,
+                  band: float) -> dict:
+    """One fused sweep: moments of the Lambertian + one-lobe model at ``g (3, n)``, and the residual test.
+
+    The lobe image is ``B_j = e_j [l_j . g > 0] (n.h_j)^8`` (light length
+    ``e_j``, half vector ``h_j``, view ``+z``, :func:`_half_factors`). The
+    weights ``w`` keep the lit, unclipped observations within ``band`` x the
+    pixel's RMS ``s`` of the fit (sparse glints stay out: they are the
+    trimming's). Returns float64 ``A (6, n)``, ``b (3, n)``, ``C (3, n) =
+    sum w B l``, ``d = sum w B^2``, ``e = sum w B i``, ``wii = sum w i^2``,
+    ``count = sum w``, ``clipped`` (observations at the clip level) and the
+    residual test's ``num`` (lit intensity above the fit beyond
+    :data:`EVIDENCE_FLOOR` x ``s``), ``den`` (lit intensity) and ``above``
+    (observations above that floor).
     """
     k, n = i.shape
-    num = np.empty(n, np.float32)
-    den = np.empty(n, np.float32)
-    cnt = np.empty(n, np.int64)
-    r_, u_, _, b_ = ws.pieces(k, n)
+    rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
+    nz, irho = g[2] / rho, np.float32(1) / rho
+    out = {name: np.empty(shape) for name, shape in (("A", (6, n)), ("b", (3, n)), ("C", (3, n)))}
+    out.update({name: np.zeros(n) for name in ("d", "e", "wii", "count", "clipped", "num", "den", "above")})
+    f_, w_, b_, m_ = ws.pieces(k, n)
+    clips = bool(np.isfinite(saturation))
     for c in range(0, n, PIECE):
         sl = slice(c, min(c + PIECE, n))
         m = sl.stop - c
-        ic, r, use, big = i[:, sl], r_[:, :m], u_[:, :m], b_[:, :m]
-        lights.take(sl).predict(g[:, sl], out=r)
-        np.subtract(ic, r, out=r)
-        r -= np.float32(EVIDENCE_FLOOR) * s[sl]
-        np.greater_equal(ic, np.float32(shadow_threshold) * s[sl], out=big)
-        np.less(ic, np.float32(saturation), out=use)  # float 0/1 from the comparison
-        use *= big
-        np.greater(r, 0, out=big)
-        np.maximum(r, 0, out=r)
-        r *= use
-        num[sl] = r.sum(axis=0)
-        den[sl] = np.einsum("kn,kn->n", ic, use)
-        big &= use.astype(bool)
-        cnt[sl] = big.sum(axis=0)
-    ev = num / np.maximum(den, np.float32(1e-30))
-    ev[cnt < min_count] = 0  # a glint on a few lights is the trimming's job
-    return ev
+        ic, f, w, B, keep = i[:, sl], f_[:, :m], w_[:, :m], b_[:, :m], m_[:, :m]
+        lc = lights.take(sl)
+        lc.predict(g[:, sl], out=f)
+        lit = ic >= np.float32(shadow_threshold) * s[sl]
+        if clips:
+            out["clipped"][sl] = np.count_nonzero(ic >= np.float32(saturation), axis=0)
+            lit &= ic < np.float32(saturation)
+        np.subtract(ic, f, out=w)
+        above = w - np.float32(EVIDENCE_FLOOR) * s[sl]  # residual test: the share above the fit
+        np.maximum(above, 0, out=above)
+        above *= lit
+        out["num"][sl], out["above"][sl] = above.sum(axis=0), np.count_nonzero(above, axis=0)
+        out["den"][sl] = np.einsum("kn,kn->n", ic, lit.astype(np.float32))
+        np.abs(w, out=w)
+        np.less_equal(w, np.float32(band) * s[sl], out=keep)
+        keep &= lit
+        keep &= f > 0  # attached shadows of the model: no lobe either
+        np.copyto(w, keep)
+        e, alpha, beta = _half_factors(lights, sl)
+        np.multiply(f, irho[sl], out=B)
+        B *= alpha
+        B += beta * nz[sl]  # n.h
+        np.maximum(B, 0, out=B)
+        for _ in range(TEST_SQUARINGS):  # (n.h)^8 by squaring
+            B *= B
+        B *= e
+        B *= w
+        wi = w * ic
+        out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, wi)
+        out["C"][:, sl] = lc.weighted_sum(B)
+        out["d"][sl], out["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
+        out["wii"][sl] = np.einsum("kn,kn->n", wi, ic)
+    return out
+
+
+def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
+               shadow_threshold: float, saturation: float, band: float, z_min: float,
+               min_count: int, lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How far (deg) a lobe the data supports, or the clipped observations, move each normal ``g (3, n)``.
+
+    Returns three ``(n,)`` float32 arrays: the lobe shift, the clipping
+    shift and the residual test's evidence (the share of the lit intensity
+    above the fit beyond the noise floor, on pixels with at least
+    ``lobe_observations`` such observations; the previous test of ``auto``).
+
+    Per pixel, the least-squares fit of ``i_j = l_j . g + c B_j`` (the
+    Lambertian term plus one broad lobe, :func:`_lobe_moments`) is solved
+    in closed form from the 3 x 3 Lambertian system ``A`` (Schur
+    complement): ``q = A^-1 C``, ``c = (e - C . A^-1 b) / (d - C . q)``,
+    ``g' = A^-1 b - c q``. The shift is the angle between ``g'`` and the
+    Lambertian ``A^-1 b``, counted only where the lobe is there: ``c > 0``
+    and significant, ``c / se(c) > z_min`` with ``se(c)^2 = sigma^2 / (d - C
+    . q)`` and ``sigma^2`` the residual variance of the pixel's own fit (so
+    the noise level comes from the data), on at least ``min_count``
+    observations. A Lambertian pixel, or one whose lobe the fit can absorb
+    without tilting the normal, scores 0. A pixel with clipped observations
+    scores at least the angle between ``g`` and ``A^-1 b`` (the fit without
+    them).
+    """
+    mo = _lobe_moments(i, s, g, lights, ws, shadow_threshold=shadow_threshold, saturation=saturation, band=band)
+    a, b, C, d, e, wii, cnt = (mo[name] for name in ("A", "b", "C", "d", "e", "wii", "count"))
+    inv, ok = sym3_inverse(a)
+    g0, q = sym3_apply(inv, b), sym3_apply(inv, C)
+    den = d - np.einsum("cn,cn->n", C, q)
+    good = ok & (den > 1e-12 * np.maximum(d, 1e-300)) & (cnt >= min_count)
+    den = np.where(good, den, 1.0)
+    coef = (e - np.einsum("cn,cn->n", C, g0)) / den
+    g1 = g0 - coef * q
+    rss = np.maximum(wii - np.einsum("cn,cn->n", g1, b) - coef * e, 0)
+    se = np.sqrt(rss / np.maximum(cnt - 4, 1) / den)
+    good &= (coef > 0) & (coef > z_min * se)
+    lobe = np.where(good, _angle_deg(g0, g1), 0)
+    # clipped observations bias the robust fit (it keeps those within its band): refit where dropping them moves it
+    clip = np.where(ok & (cnt >= min_count) & (mo["clipped"] > 0), _angle_deg(g.astype(np.float64), g0), 0)
+    evidence = np.where(mo["above"] >= lobe_observations, mo["num"] / np.maximum(mo["den"], 1e-30), 0)
+    return lobe.astype(np.float32), clip.astype(np.float32), evidence.astype(np.float32)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(n,)`` angles (deg) between the columns of ``a`` and ``b`` ``(3, n)``."""
+    cos = np.einsum("cn,cn->n", a, b) / np.sqrt(np.maximum(np.einsum("cn,cn->n", a, a)
+                                                           * np.einsum("cn,cn->n", b, b), 1e-300))
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 
 
 @dataclass(frozen=True)
@@ -85,11 +208,23 @@ class AutoParams(SolverParams):
     """Parameters of ``auto`` (``robust`` everywhere, ``gloss`` where a lobe shows)."""
 
     gloss_threshold: float = param(
-        0.02, "Pixels whose lobe evidence (share of the lit intensity above the robust Lambertian fit, beyond "
-              "the 2 % noise floor) exceeds this are refitted with the sum-of-lobes model; 0 refits every "
-              "pixel with a lobe, 1 none (plain robust).", ge=0, le=1)
+        0.02, "Residual test: pixels whose lobe evidence (share of the lit intensity above the robust Lambertian "
+              "fit, beyond the 2 % noise floor) exceeds this are refitted; 1 turns this test off.", ge=0, le=1)
     lobe_observations: int = param(5, "Fewest observations above the fit (beyond the noise floor) that make a "
-                                      "lobe: sparser glints are left to the robust trimming.", ge=1, le=1024)
+                                      "lobe for the residual test: sparser glints are left to the robust trimming.",
+                                   ge=1, le=1024)
+    shift_threshold: float = param(
+        SHIFT_THRESHOLD, "Pixels where a significant lobe would move the Lambertian normal by more than this "
+                         "(deg) are refitted with the sum-of-lobes model; 0 refits every pixel with a significant "
+                         "lobe, 180 none.", ge=0, le=180)
+    clip_threshold: float = param(
+        CLIP_THRESHOLD, "Pixels whose robust normal moves by more than this (deg) when their clipped observations "
+                        "are left out are refitted (the refit never uses clipped observations); 180: never.",
+        ge=0, le=180)
+    lobe_z: float = param(LOBE_Z, "Significance of the lobe test: its coefficient must exceed this many standard "
+                                  "errors (from the pixel's own residual variance).", ge=0, le=1e3)
+    test_band: float = param(0.25, "Observations further than this fraction of the pixel's RMS intensity from the "
+                                   "robust fit stay out of the lobe test (sparse glints, cast shadows).", gt=0, le=10)
     exponents: tuple[float, ...] = param(DEFAULT_EXPONENTS, "Lobe exponents of the refit (as ``gloss.exponents``).",
                                          ge=1, le=4096, max_len=8)
     max_iter: int = MAX_ITER(12, "Levenberg-Marquardt iterations per refitted pixel.")
@@ -122,15 +257,19 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     sat = clip_level(stack) if p.saturation is None else p.saturation
     flagged: list[np.ndarray] = []
     local = threading.local()
+    min_count = OBSERVATIONS_PER_UNKNOWN * (len(p.exponents) + 3)  # what the refit needs (diffuse + lobes + 2)
 
     def robust_kernel(blk: Block, lights: PixelLights) -> BlockOut:
         if not hasattr(local, "ws"):
             local.ws = Workspace()
         i = blk.intensities
         s, fit, valid = robust_start(i, lights, local.ws, p.shadow_threshold)
-        ev = lobe_evidence(i, s, fit.g, lights, local.ws, shadow_threshold=p.shadow_threshold, saturation=sat,
-                           min_count=p.lobe_observations)
-        flagged.append(blk.index[valid & (ev > np.float32(p.gloss_threshold))])
+        shift, clip, ev = lobe_shift(i, s, fit.g, lights, local.ws, shadow_threshold=p.shadow_threshold,
+                                     saturation=sat, band=p.test_band, z_min=p.lobe_z, min_count=min_count,
+                                     lobe_observations=p.lobe_observations)
+        hit = (shift > np.float32(p.shift_threshold)) | (clip > np.float32(p.clip_threshold))
+        hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
+        flagged.append(blk.index[valid & hit])
         resid = np.sqrt(fit.residual_sq() / np.maximum(fit.count, 1))
         return BlockOut(np.where(valid, fit.g, 0).T.copy(), np.where(valid, fit.count / np.float32(i.shape[0]), 0),
                         np.where(valid, resid, 0).astype(np.float32), np.full(i.shape[1], 2, np.int32), valid)

@@ -46,19 +46,53 @@ def test_matte_object_is_robust():
     np.testing.assert_array_equal(res.confidence, rob.confidence)
 
 
-def test_threshold_one_is_plain_robust(ggx):
-    res, rob = solve(ggx.stack, "auto", gloss_threshold=1.0), solve(ggx.stack, "robust")
+def test_thresholds_off_is_plain_robust(ggx):
+    res, rob = solve(ggx.stack, "auto", gloss_threshold=1.0, shift_threshold=180.0,
+                            clip_threshold=180.0), solve(ggx.stack, "robust")
     assert res.stats["gloss_fraction"] == 0
     np.testing.assert_array_equal(res.normals, rob.normals)
 
 
-def test_sparse_glints_are_left_to_the_trimming():
-    """The distant24 carton (foil glints on one or two lights, faint paper lobe): few pixels refitted,
-    and not worse than robust (the share bounds the bench's 1500 x 1500 time)."""
-    sc = carton(128, rig="distant24", specular=True, cast_shadows=True)
-    res = solve(sc.stack, "auto")
-    assert res.stats["gloss_fraction"] < 0.02
-    assert mean_err(res, sc) <= mean_err(solve(sc.stack, "robust"), sc) + 0.01
+def test_coated_carton_distant24():
+    """The distant24 carton (foil glints on one or two lights, faint broad lobe of the coated paper): the
+    residual test alone refitted 0.4 % of it and stayed at robust's 0.63 deg; the shift test refits the
+    pixels the lobe tilts by > 2 deg: 0.34 deg at 96 px, gloss 0.13."""
+    sc = carton(96, rig="distant24", specular=True, cast_shadows=True)
+    err = {m: mean_err(solve(sc.stack, m), sc) for m in ("robust", "gloss", "auto")}
+    assert err["auto"] < err["gloss"] + 0.25, err
+    assert err["auto"] < 0.6 * err["robust"], err
+
+
+@pytest.mark.parametrize("family, rig", [("print-gradient", None), ("ggx-r0.5-sphere", None),
+                                         ("camera-saturated", None), ("foil-mirror", None)])
+def test_within_a_quarter_degree_of_gloss(family, rig):
+    """The rows the residual test missed (issue #10: ring24 prints and foils, broad GGX, clipped frames):
+    within 0.25 deg of ``gloss`` (the 0.3 deg bound with a margin), and better than ``robust``."""
+    sc = render_family(family, 64, rig=rig, seed=0)
+    err = {m: mean_err(solve(sc.stack, m), sc) for m in ("robust", "gloss", "auto")}
+    assert err["auto"] < err["gloss"] + 0.25, err
+    assert err["auto"] < err["robust"] - 0.2, err
+
+
+def test_lobe_shift_sees_lobes_not_noise():
+    """The shift test: 0 on a noisy Lambertian sphere (the lobe is not significant), degrees on a GGX one."""
+    from algorithms.normals._robust_common import PixelLights
+    from algorithms.normals.auto import lobe_shift
+    from algorithms.normals.gloss import robust_start
+    from algorithms.normals.robust import Workspace
+
+    out = {}
+    for name in ("lambertian-sphere", "ggx-r0.35-sphere"):
+        sc = render_family(name, 48, seed=1)
+        st = sc.stack
+        m = st.solve_mask().ravel()
+        i = np.ascontiguousarray(st.frames.reshape(st.k, -1)[:, m])
+        lights = PixelLights(st.lights.matrix())
+        s, fit, valid = robust_start(i, lights, Workspace(), 0.05)
+        out[name] = lobe_shift(i, s, fit.g, lights, Workspace(), shadow_threshold=0.05, saturation=np.inf,
+                               band=0.25, z_min=3.0, min_count=14, lobe_observations=5)[0][valid]
+    assert np.mean(out["lambertian-sphere"] > 1.0) < 0.01, np.percentile(out["lambertian-sphere"], 99)
+    assert np.median(out["ggx-r0.35-sphere"]) > 1.0, np.median(out["ggx-r0.35-sphere"])
 
 
 def test_domes_not_worse_than_robust():
@@ -84,6 +118,8 @@ def test_bad_input():
     st = ImageStack(rng.random((6, 8, 8), dtype=np.float32), DistantLights(rng.normal(size=(6, 3)) + [0, 0, 3]))
     for kw, name in [({"gloss_threshold": -0.1}, "gloss_threshold"), ({"gloss_threshold": 2}, "gloss_threshold"),
                      ({"lobe_observations": 0}, "lobe_observations"), ({"exponents": (0.0,)}, "exponents"),
+                     ({"shift_threshold": -1.0}, "shift_threshold"), ({"lobe_z": -1.0}, "lobe_z"),
+                     ({"test_band": 0.0}, "test_band"), ({"clip_threshold": 181.0}, "clip_threshold"),
                      ({"workers": 0}, "workers")]:
         with pytest.raises(ParamError, match=name):
             solve(st, "auto", **kw)
