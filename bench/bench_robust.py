@@ -41,10 +41,11 @@ METHODS = (
 SLOW = {"gloss"}
 
 
-def _big_stack(side: int) -> ImageStack:
+def _big_stack(side: int, width: int | None = None) -> ImageStack:
+    """24 x ``side`` x ``width`` (default square) frames of the rendered 250 px carton tile, repeated."""
+    width = side if width is None else width
     tile = carton(250, rig="distant24", specular=True, cast_shadows=True).stack
-    reps = -(-side // 250)
-    frames = np.tile(tile.frames, (1, reps, reps))[:, :side, :side]
+    frames = np.tile(tile.frames, (1, -(-side // 250), -(-width // 250)))[:, :side, :width]
     return ImageStack(np.ascontiguousarray(frames), tile.lights)
 
 
@@ -57,6 +58,47 @@ def _object_stack() -> ImageStack:
 
 def _ring_stack(side: int) -> ImageStack:
     return carton(side, rig="ring24", noise_sigma=0.003, seed=1).stack
+
+
+#: (height, width) of the scaling rows: 2.25, 9 and 12.3 MP
+SCALING_SIZES = ((1500, 1500), (3000, 3000), (3000, 4096))
+
+
+def scaling_rows(methods=("l2", "robust", "auto"), sizes=SCALING_SIZES, repeat: int = 2) -> list[dict]:
+    """Time (wall and CPU) and peak memory of ``methods`` at growing sizes, 24 distant lights.
+
+    Each row after the first size has ``exponent_wall`` / ``exponent_cpu``:
+    ``log(t / t0) / log(pixels / pixels0)`` against the first size (1 =
+    linear in pixels). CPU time is the process's (all threads): on a shared
+    machine it is steadier than wall time.
+    """
+    import time
+
+    first: dict[str, tuple[float, float, int]] = {}
+    rows = []
+    for h, w in sizes:
+        st = _big_stack(h, w)
+        for m in methods:
+            walls, cpus = [], []
+            for _ in range(repeat):
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = solve(st, m)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            wall, cpu = min(walls), min(cpus)
+            peak = measure(lambda: solve(st, m), repeat=1, warmup=0)["peak_bytes"]
+            row = {"case": f"24x{h}x{w}", "method": m, "MP": round(h * w / 1e6, 2), "wall_s": wall, "cpu_s": cpu,
+                   "peak_x_stack": peak / st.nbytes(), "gloss_fraction": res.stats.get("gloss_fraction")}
+            if m in first:
+                w0, c0_, n0 = first[m]
+                ratio = np.log(h * w / n0)
+                row.update(exponent_wall=float(np.log(wall / w0) / ratio), exponent_cpu=float(np.log(cpu / c0_) / ratio))
+            else:
+                first[m] = (wall, cpu, h * w)
+            rows.append(row)
+            print(row, flush=True)
+        del st
+    return rows
 
 
 def run(quick: bool) -> list[dict]:
@@ -90,3 +132,20 @@ def run(quick: bool) -> list[dict]:
                 "gloss_fraction": stats.get("gloss_fraction"),
             })
     return rows
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_robust", description="robust solvers: scaling in pixels")
+    ap.add_argument("--scaling", action="store_true", help="time l2/robust/auto at 2.25, 9 and 12.3 MP (24 lights)")
+    ap.add_argument("--methods", default="l2,robust,auto", help="comma-separated methods (default l2,robust,auto)")
+    args = ap.parse_args()
+    if not args.scaling:
+        ap.error("use python -m bench robust for the timing table; --scaling for the pixel scaling")
+    out = scaling_rows(tuple(args.methods.split(",")))
+    path = Path(__file__).parent / "results" / "robust_scaling.json"
+    path.write_text(json.dumps({"benchmark": "robust --scaling", "rows": out}, indent=2))
+    print(f"wrote {path}")
