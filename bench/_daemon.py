@@ -29,7 +29,8 @@ __all__ = ["RELIEF", "small_profile", "free_port", "start", "stop", "wait_final"
 RELIEF = Path(sys.executable).with_name("relief")
 
 
-def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring24-simulated", size: int = 96,
+def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring24-simulated",
+                  size: int | tuple[int, int] = 96,
                   queue_size: int = 16, workers: int = 1, lights_port: str | None = None, foil: bool = False,
                   scheduler: str | None = None, simulation: dict | None = None,
                   defects: dict | None = None) -> Path:
@@ -37,8 +38,8 @@ def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring2
 
     Parameters
     ----------
-    size : int
-        Frames of ``size`` x ``size`` pixels.
+    size : int or (width, height)
+        Frames of ``size`` x ``size`` pixels, or ``width`` x ``height``.
     queue_size, workers : int
         ``[station]`` capacity.
     lights_port : str, optional
@@ -59,7 +60,8 @@ def small_profile(folder: Path, name: str = "ring24-test", *, base: str = "ring2
     text = (Path(profile_dir()) / f"{base}.toml").read_text()
     text = re.sub(r"(?ms)^\[simulation\.defects\][^\n]*\n.*?(?=^\[|\Z)", "", text)
     text = text.replace(f'name = "{base}"', f'name = "{name}"')
-    text = re.sub(r"(?m)^size = \[\d+, \d+\]", f"size = [{size}, {size}]", text)
+    w, h = (size, size) if isinstance(size, int) else size
+    text = re.sub(r"(?m)^size = \[\d+, \d+\]", f"size = [{w}, {h}]", text)
     text = re.sub(r"(?m)^queue_size = \d+", f"queue_size = {queue_size}", text)
     text = re.sub(r"(?m)^workers = \d+", f"workers = {workers}", text)
     text = re.sub(r"(?m)^foil = (true|false)", f"foil = {str(foil).lower()}", text)

@@ -6,15 +6,27 @@ size: 24 lit frames + dark + ambient, L2 + foil + depth + GIF) and measures
 - ``throughput``: inspections per minute for a burst of N posts, with and
   without pipelining (capture of N+1 overlapping processing of N);
 - ``latency``: post -> done of one inspection on an idle station at
-  1024 x 1024 (median of several).
+  1024 x 1024 (median of several);
+- ``overhead`` (``-- --overhead 2448x2048,512x512``): post -> done at each
+  frame size against the capture alone, and where the rest goes: queue
+  (post -> capture start), hand-off (``raw/`` written), the worker's load
+  (mapping the raw frames), each pipeline stage (``solve``, ``views``,
+  ``depth``, ``foil``, ``gif``), writing the artifacts, and what is left
+  (pool hand-over, store updates, the client's 20 ms polls); plus the
+  daemon's peak anonymous memory (``RssAnon``, sampled every 20 ms) against
+  the float32 stack.
 
-``python -m bench station`` (``--quick``: smaller frames, fewer parts).
+``python -m bench station`` (``--quick``: smaller frames, fewer parts);
+``python -m bench station -- --overhead 2448x2048,512x512 [--repeat 3] [--method l2] [--workers 2]``
+runs only the overhead rows.
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -80,7 +92,112 @@ def _latency(tmp: Path, size: int, repeat: int, workers: int, foil: bool = True)
             "capture_s": _mean(jobs, "capture_s"), "process_s": _mean(jobs, "process_s")}
 
 
-def run(quick: bool) -> list[dict]:
+#: worker stages broken out by the overhead rows (the worker's report timings, s)
+STAGES = ("load", "solve", "views", "depth", "foil", "gif", "write")
+
+
+def _rss_anon_mb(pid: int) -> float:
+    """Anonymous resident memory of ``pid`` (MB): its own copies, not the page cache it maps."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("RssAnon:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+class _PeakRss:
+    """Samples a process's ``RssAnon`` every 20 ms on a thread; ``peak`` and ``base`` in MB."""
+
+    def __init__(self, pid: int):
+        self.pid, self.base, self.peak = pid, _rss_anon_mb(pid), 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.02):
+            try:
+                self.peak = max(self.peak, _rss_anon_mb(self.pid))
+            except OSError:
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _wait_one(c: httpx.Client, job_id: str, timeout: float = 600) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = c.get(f"/v1/inspections/{job_id}").json()
+        if job.get("state") in ("done", "failed", "cancelled"):
+            return job
+        if time.monotonic() > deadline:
+            raise TimeoutError(job.get("state"))
+        time.sleep(0.02)
+
+
+def _overhead_row(job: dict, post_done: float) -> dict:
+    t, st = job["timings"], job["metrics"].get("timings", {})
+    row = {"post_done_s": post_done, "capture_s": t["capture_s"], "overhead_s": post_done - t["capture_s"],
+           "queue_s": t["queue_s"], "handoff_s": st.get("handoff", 0.0)}
+    row.update({f"{k}_s": st.get(k, 0.0) for k in STAGES})
+    row["pipeline_s"] = st.get("pipeline", 0.0)  # its stages may overlap (views encoded while depth/foil run)
+    known = sum(row[k] for k in ("queue_s", "handoff_s", "load_s", "pipeline_s", "write_s"))
+    row["other_s"] = row["overhead_s"] - known
+    return row
+
+
+def _overhead(tmp: Path, size: tuple[int, int], repeat: int, workers: int, method: str) -> dict:
+    """post -> done against the capture at ``size`` (w, h), with the overhead broken down (medians)."""
+    w, h = size
+    prof = small_profile(tmp, f"bench-ovh-{w}x{h}", size=(w, h), workers=workers, foil=True)
+    port = free_port()
+    proc = start(prof, tmp / f"data-ovh-{w}x{h}", port, TOKEN, timeout=600)
+    rows, peak = [], None
+    try:
+        with _client(port) as c:
+            warm = c.post("/v1/inspections", json={"part_id": "warm-up", "methods": [method], "foil": True})
+            _wait_one(c, warm.json()["id"], 1200)
+            peak = _PeakRss(proc.pid)
+            for i in range(repeat):
+                t0 = time.perf_counter()
+                r = c.post("/v1/inspections", json={"part_id": f"ovh-{i}", "methods": [method], "foil": True})
+                job = _wait_one(c, r.json()["id"])
+                if job["state"] != "done":
+                    raise RuntimeError(f"inspection {job['id']} {job['state']}: {job['error']}")
+                rows.append(_overhead_row(job, time.perf_counter() - t0))
+            peak.stop()
+    finally:
+        stop(proc)
+    out = {"bench": "overhead", "size": f"{w}x{h}", "method": method, "workers": workers, "parts": repeat}
+    out.update({k: statistics.median(r[k] for r in rows) for k in rows[0]})
+    stack_mb = 24 * w * h * 4 / 2**20
+    out.update(stack_mb=stack_mb, rss_anon_base_mb=peak.base, rss_anon_peak_mb=peak.peak,
+               rss_anon_growth_per_stack=(peak.peak - peak.base) / stack_mb)
+    return out
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    return int(w), int(h or w)
+
+
+def _overhead_rows(argv: list[str]) -> list[dict]:
+    ap = argparse.ArgumentParser(prog="python -m bench station --")
+    ap.add_argument("--overhead", default="2448x2048,512x512", help="frame sizes WxH, comma-separated")
+    ap.add_argument("--repeat", type=int, default=3, help="inspections per size (medians)")
+    ap.add_argument("--method", default="l2", help="normal method (the station default is auto)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="relief-bench-") as d:
+        return [_overhead(Path(d), _size(s), args.repeat, args.workers, args.method)
+                for s in args.overhead.split(",")]
+
+
+def run(quick: bool, argv: list[str] | None = None) -> list[dict]:
+    if argv:
+        return _overhead_rows(argv)
     size, n = (256, 4) if quick else (512, 10)
     with tempfile.TemporaryDirectory(prefix="relief-bench-") as d:
         tmp = Path(d)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Literal, Protocol
 
 import numpy as np
@@ -170,6 +170,18 @@ class _Step:
     kind: str  # "dark" | "ambient" | "light"
     exposure_ms: float
     index: int | None = None
+
+
+def _into_stack(buf: list[np.ndarray], f: Frame, i: int, n: int) -> Frame:
+    """``f`` with its pixels moved into slot ``i`` of the ``(n, h, w)`` float32 stack ``buf[0]``
+    (allocated at the first frame), so a capture holds the stack once, not its frames and then their stack.
+    A frame of another shape is kept as it is (:meth:`Rig._assemble` reports the mismatch)."""
+    if not buf:
+        buf.append(np.empty((n,) + f.data.shape, np.float32))
+    if f.data.shape != buf[0].shape[1:]:
+        return f
+    buf[0][i] = f.data
+    return replace(f, data=buf[0][i])
 
 
 class Rig:
@@ -465,11 +477,13 @@ class Rig:
             deadline = time.monotonic() + self.sequence.timeout_s
             frames: dict[str, Frame] = {}
             lit: list[Frame] = []
+            buf: list[np.ndarray] = []  # the stack, filled frame by frame (_into_stack)
+            n_lit = sum(s.kind == "light" for s in steps)
             try:
                 for n, step in enumerate(steps, 1):
                     f = self._run_step(step, deadline, cancel)
                     if step.kind == "light":
-                        lit.append(f)
+                        lit.append(_into_stack(buf, f, len(lit), n_lit))
                     else:
                         frames[step.kind] = f
                     if progress is not None:
@@ -487,15 +501,19 @@ class Rig:
                 raise CaptureError("end: all off", kind="lights", lights_off=False, message=self._errors["lights"])
             self._state = "idle"
             self._errors = {"lights": None, "imager": None}
-            return self._assemble(lit, frames, t_start)
+            return self._assemble(lit, frames, t_start, buf[0] if buf else None)
 
-    def _assemble(self, lit: list[Frame], extra: dict[str, Frame], t_start: float) -> ImageStack:
+    def _assemble(self, lit: list[Frame], extra: dict[str, Frame], t_start: float,
+                  buf: np.ndarray | None = None) -> ImageStack:
         shapes = {f.data.shape for f in lit} | {f.data.shape for f in extra.values()}
         if len(shapes) != 1:
             raise CaptureError("assemble", kind="imager", message=f"frames of different sizes {sorted(shapes)}")
         exp = np.array([f.exposure_ms for f in lit], np.float64)
         ref = float(exp[0]) if exp[0] > 0 else 1.0
-        frames = np.stack([f.data for f in lit]).astype(np.float32)
+        if buf is not None and len(buf) == len(lit) and all(f.data.base is buf for f in lit):
+            frames = buf  # the lit frames are its slices already
+        else:
+            frames = np.stack([f.data for f in lit]).astype(np.float32, copy=False)
         dark = extra["dark"].data.astype(np.float32) if "dark" in extra else None
         if dark is not None:
             frames -= dark[None]

@@ -91,6 +91,7 @@ class JobRunner:
         self._capture_t0: float | None = None
         self._progress: dict[str, ProgressEvent] = {}
         self._progress_lock = threading.Lock()
+        self._handoff_s: dict[str, float] = {}  # seconds writing raw/, until the pool callback
         self._wake, self._stop = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="relief-jobs", daemon=True)
         self.archiver = Archiver(store)
@@ -270,7 +271,7 @@ class JobRunner:
         self._capturing = (job.id, cancel)
         try:
             stack = self.rig.capture(CaptureRequest(cancel, on_start, progress)).result()
-            captured = stack is not None
+            captured, t_captured = stack is not None, time.time()
             if captured and not cancel.is_set():
                 self._save_raw(job, stack)
             del stack  # the daemon keeps no copy of the stack: the workers map raw/frames.npy
@@ -284,10 +285,11 @@ class JobRunner:
             self._capturing = self._capture_t0 = None
         if not captured or cancel.is_set():
             return
-        t1 = time.time()
+        t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
         cycle = t1 - started[0]
         self._cycle_s = cycle if self._cycle_s is None else 0.8 * self._cycle_s + 0.2 * cycle
-        upd = self.store.transition(job.id, ("capturing",), "processing", capture_ended=t1, process_started=t1)
+        self._handoff_s[job.id] = t1 - t_captured
+        upd = self.store.transition(job.id, ("capturing",), "processing", capture_ended=t_captured)
         if upd is None:
             return
         self.process(upd)
@@ -314,6 +316,7 @@ class JobRunner:
     def _processed(self, job_id: str, fut: Future, recipe: str | None = None) -> None:
         with self._inflight_lock:
             self._inflight.pop(job_id, None)
+        handoff = self._handoff_s.pop(job_id, None)
         if fut.cancelled():
             self.publish_state()
             return
@@ -337,6 +340,8 @@ class JobRunner:
             return
         verdict, metrics = evaluate(res["report"], limits, recipe=recipe)
         metrics["timings"] = res["report"].get("timings", {})
+        if handoff is not None:  # the capture thread's raw/ write
+            metrics["timings"]["handoff"] = handoff
         for key in ("calibration", "simulated_part"):  # versions applied; a simulated line's injected defect
             if key in res["report"]:
                 metrics[key] = res["report"][key]
