@@ -17,8 +17,9 @@ time of one call: on a loaded machine closer to the quiet wall time than ``secon
 ``illuminant`` (how the light colour was obtained), ``confidence`` (mean over
 the changed pixels), ``peak_mb`` (traced peak allocation, run only).
 
-:func:`run` also has rows ``... refine_rounds=3``: the opt-in refinement of the
-field on the print families (not in :func:`accuracy_rows`, which is the default).
+:func:`run` also has rows ``... refine_rounds=0``: the field without its
+refinement (the default before the noisy-print work) on the print families, for
+comparison (not in :func:`accuracy_rows`, which is the default).
 
 Issue #10 targets: never ``psnr_out < psnr_in``; >= 30 dB on the textured print
 families with noise and non-white light; >= 35 dB on the smooth families;
@@ -87,10 +88,10 @@ def run(quick: bool = False) -> list[dict]:
         for method in ("field", "paper"):
             extra = {"noise_sigma": noise} if noise and method == "paper" else {}
             rows.append(_row(f"smooth seed {seed} noise {noise}", s, 1 if quick else 3, method=method, **extra))
-    # the opt-in refinement of the field (refine_rounds=3) on the textured print families, seed 1
+    # the field without its refinement (refine_rounds=0, the default before issue #10's noisy print), seed 1
     for fam in (f for f in ZOO_FAMILIES if f.startswith("print")):
-        row = _row(f"{fam} seed 1, refine_rounds=3", zoo_scene(fam, (480, 640), seed=1), 1 if quick else 3,
-                   refine_rounds=3)
+        row = _row(f"{fam} seed 1, refine_rounds=0", zoo_scene(fam, (480, 640), seed=1), 1 if quick else 3,
+                   refine_rounds=0)
         row["family"] = fam
         rows.append(row)
     return rows + accuracy_rows(quick)

@@ -292,15 +292,16 @@ def test_never_further_from_the_truth_than_the_input(family):
 
 
 @pytest.mark.parametrize("family, bound, gain", [
-    ("print_warm_n010", 24.0, 5.0), ("print_warm_n020", 20.0, 2.0), ("print_cool_n010", 23.0, 5.0),
-    ("print_white_n010", 24.0, 5.0), ("smooth_white", 42.0, 5.0), ("smooth_warm_n005", 35.0, 5.0),
-    ("smooth_cool_n010", 34.0, 5.0),
+    ("print_warm_n010", 27.5, 5.0), ("print_warm_n020", 25.0, 2.0), ("print_cool_n010", 26.0, 5.0),
+    ("print_white_n010", 26.0, 5.0), ("smooth_white", 42.0, 5.0), ("smooth_warm_n005", 35.0, 5.0),
+    ("smooth_cool_n010", 36.0, 5.0),
 ])
 def test_zoo_accuracy_320x240(family, bound, gain):
     """Textured varnished print with noise and warm / cool / white LEDs, and the smooth families (320 x 240).
 
-    Measured 26.2, 22.1, 24.9, 26.2 dB (print) and 43+, 37+, 38+ dB (smooth) on seed 2; the issue's
-    >= 30 dB on the print is not reached yet (see docs/highlights.md).
+    Measured 30.1, 27.4, 28.5, 28.2 dB (print) and 43.5, 36.7, 38.3 dB (smooth) on seed 2 (before
+    the field refinement: 26.2, 22.1, 24.9, 26.2); the issue's >= 30 dB on the print is reached at
+    sigma 0.01 with the warm LED only here (see docs/highlights.md for what bounds it).
     """
     s = zoo_scene(family, (240, 320), seed=2)
     res = remove_highlights(s.image)
@@ -335,21 +336,14 @@ def test_exemplar_fill_option():
     assert psnr(res.diffuse, s.diffuse) > psnr(s.image, s.diffuse) + 8.0
 
 
-@pytest.mark.parametrize("family, bound", [("print_warm_n020", 24.5), ("print_white_n010", 26.0),
-                                           ("smooth_cool_n010", 36.0)])
-def test_field_refinement_on_noisy_print(family, bound):
-    """``refine_rounds=3`` (opt-in, issue #10): linear per-pixel estimates + ICI means of the field (320 x 240).
+@pytest.mark.parametrize("family, margin", [("print_warm_n020", 3.0), ("print_white_n010", 1.0)])
+def test_field_refinement_beats_the_opening_on_noisy_print(family, margin):
+    """The refinement (default ``refine_rounds=3``) against the opening alone (``refine_rounds=0``), 320 x 240.
 
-    Measured 25.9, 27.1 and 38.2 dB on seed 2 (the default: 22.1, 25.8, 38.0).
+    Measured 27.4 vs 22.1 dB and 28.2 vs 25.8 dB on seed 2.
     """
     s = zoo_scene(family, (240, 320), seed=2)
-    res = remove_highlights(s.image, refine_rounds=3)
-    assert psnr(res.diffuse, s.diffuse) >= bound
-    assert psnr(res.diffuse, s.diffuse) > psnr(s.image, s.diffuse) + 5.0
+    refined = psnr(remove_highlights(s.image).diffuse, s.diffuse)
+    opening = psnr(remove_highlights(s.image, refine_rounds=0).diffuse, s.diffuse)
+    assert refined > opening + margin
 
-
-def test_field_refinement_leaves_a_diffuse_only_image_alone():
-    s = dichromatic_scene((120, 160), seed=3, specular=0.0, noise=0.01)
-    res = remove_highlights(s.image, refine_rounds=3)
-    assert psnr(res.diffuse, s.diffuse) >= psnr(s.image, s.diffuse) - 0.2
-    assert float(np.abs(res.diffuse - s.image).mean()) < 0.003
