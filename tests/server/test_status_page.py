@@ -101,6 +101,19 @@ def test_page_goes_live_again_after_the_daemon_restarts_without_a_reload(tmp_pat
         page.close()
 
 
+#: Elements sticking out of a phone's viewport (inside a horizontally scrolling box is fine), and the page's width.
+_OVERFLOW = """() => {
+  const out = [];
+  if (document.documentElement.scrollWidth > document.documentElement.clientWidth)
+    out.push("page " + document.documentElement.scrollWidth + " > " + document.documentElement.clientWidth);
+  for (const e of document.querySelectorAll("body *")) {
+    if (e.closest(".scroll, .frames, .frame") || e.closest("svg")) continue;
+    const r = e.getBoundingClientRect();
+    if (r.width && r.right > window.innerWidth + 1) out.push(e.tagName + "." + e.className + " " + r.right);
+  }
+  return out;
+}"""
+
 _RECORD_PROGRESS = """() => {
   window.__seen = [];
   const box = document.getElementById("progress");
@@ -209,6 +222,16 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert page.locator("#last figure:visible").count() == len(labels)
     finally:
         ctx.close()
+    # a phone (390 x 844): nothing overflows the page sideways (wide tables and strips scroll inside their box)
+    page = browser.new_page(viewport={"width": 390, "height": 844})
+    try:
+        for path in ("/", f"/inspections/{job}"):
+            page.goto(live.url + path)
+            page.wait_for_selector("#live.on", timeout=30_000)
+            assert page.evaluate(_OVERFLOW) == [], path
+            page.screenshot(path=str(tmp_path / f"phone{path.replace('/', '-')}.png"), full_page=True)
+    finally:
+        page.close()
 
 
 def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path, browser):
