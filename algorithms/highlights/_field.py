@@ -24,7 +24,12 @@ used, each on a different pixel class:
    ``s`` from above (diffuse >= 0) and the opening takes the lowest bound
    around (black text gives it tightly).
 
-The field is then bounded by ``min(J)`` at every pixel. Detection is noise
+The field is then bounded by ``min(J)`` at every pixel. That opening is the
+start; the refinement (``refine_rounds`` > 0, the default) replaces it with
+noise-unbiased linear per-pixel estimates ``s = mean(J) - b (q . J)`` (``q``
+the ink's unit chroma direction), ink ratios ``b`` with the noise
+deconvolved, and inlier means over scales chosen per pixel by the
+intersection of confidence intervals [4]_ (see :func:`_refine`). Detection is noise
 aware: ``sd``, the field's noise (from the estimated sensor noise), sets a
 soft confidence ``c = clip((s / sd - z0) / (z1 - z0), 0, 1)``; only pixels
 with ``c > 0`` change, by ``c s``: a pixel not confidently specular is kept.
@@ -37,6 +42,8 @@ References
    surfaces using a single image", IEEE TPAMI 27(2), 178-193, 2005.
 .. [3] S. A. Shafer, "Using color to separate reflection components",
    Color Res. Appl. 10(4), 210-218, 1985.
+.. [4] V. Katkovnik, "A new method for varying adaptive bandwidth selection",
+   IEEE Trans. Signal Processing 47(9), 2567-2571, 1999.
 """
 
 from __future__ import annotations
