@@ -48,6 +48,8 @@ References
 
 from __future__ import annotations
 
+from statistics import NormalDist
+
 import cv2
 import numpy as np
 
@@ -132,7 +134,8 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
     chromatic = chromatic & (m > 4.0 * sref)
     bright = bright & (m > 6.0 * sref)
     ratio = g / np.maximum(m, 1e-6)
-    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), bright, p, deconvolve=True)
+    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), bright, p, deconvolve=True,
+                           percentile=p.refine_percentile)
     known = chromatic & np.isfinite(b[hb])
     s_pix, _ = _per_pixel(g, m, hb, q, b, sig, known)
     start = _smooth_field(s_pix, known, t, p.field_radius)
@@ -299,7 +302,7 @@ def _ici_mean(ws, wt, wv, gamma: float):
 
 
 def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright: np.ndarray, p: HighlightParams,
-                *, deconvolve: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                *, deconvolve: bool = False, percentile: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Diffuse ratio of each hue bin (inf: too few pixels), from one sort of (bin, ratio) keys.
 
     The ``ratio_percentile`` of a bin's ratios, de-biased for noise: the low
@@ -335,10 +338,10 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
     full = counts >= 20
     if not keys.size:
         return a, np.zeros(n_hues)
-    pos = np.minimum(starts + np.floor(p.ratio_percentile / 100.0 * np.maximum(counts - 1, 0)).astype(np.int64),
-                     keys.size - 1)
+    pct = p.ratio_percentile if percentile is None else percentile  # (refinement: ``refine_percentile``)
+    pos = np.minimum(starts + np.floor(pct / 100.0 * np.maximum(counts - 1, 0)).astype(np.int64), keys.size - 1)
     med_sd = np.array([np.median(sd_sorted[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
-    z = _z_of_percentile(p.ratio_percentile)
+    z = _z_of_percentile(pct)
     low = keys[pos] - np.arange(n_hues) * 1000.0
     if deconvolve:
         mid = np.minimum(starts + np.maximum(counts - 1, 0) // 2, keys.size - 1)
@@ -347,7 +350,9 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
         # deviations differ within a bin), plus 3 sampling errors of the two quantiles
         noise = np.random.default_rng(0).standard_normal(keys.size) * sd_sorted
         nkeys = np.sort(np.floor(keys / 1000.0) * 1000.0 + np.clip(noise, -499.0, 499.0))
-        d_noise = nkeys[mid] - nkeys[pos] + 3.0 * 2.1 * med_sd / np.sqrt(np.maximum(counts, 1))
+        # standard error of a sample quantile: sqrt(q (1 - q) / n) / pdf(z), in noise deviations
+        se = np.sqrt(pct / 100.0 * (1.0 - pct / 100.0)) / NormalDist().pdf(z) * med_sd / np.sqrt(np.maximum(counts, 1))
+        d_noise = nkeys[mid] - nkeys[pos] + 3.0 * se
         d_true = np.sqrt(np.maximum(np.square(med - low) - np.square(d_noise), 0.0))
         a[full] = (med - d_true)[full]
         return a, np.zeros(n_hues)

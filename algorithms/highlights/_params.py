@@ -99,6 +99,10 @@ class HighlightParams:
                                "kept, confidence 0).", lo=0)
     confidence_high: float = _p(3.0, "Field: from this many noise deviations on the field is removed in full "
                                 "(confidence 1); must exceed ``confidence_low``.", lo=0)
+    refine_percentile: float = _p(2.0, "Field refinement: percentile of a hue bin's ratios that starts the ink's "
+                                  "diffuse ratio (its noise is deconvolved, so it can sit lower than "
+                                  "``ratio_percentile``: a varnish glow over every pixel biases it less).",
+                                  lo=0, lo_open=True, hi=50)
     ici_gamma: float = _p(1.5, "Field refinement: half-width (noise deviations) of each scale's confidence "
                           "interval; a pixel takes the largest scale whose interval meets those of all smaller "
                           "ones (intersection of confidence intervals).", lo=0, lo_open=True)
