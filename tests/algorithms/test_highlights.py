@@ -292,14 +292,14 @@ def test_never_further_from_the_truth_than_the_input(family):
 
 
 @pytest.mark.parametrize("family, bound, gain", [
-    ("print_warm_n010", 27.5, 5.0), ("print_warm_n020", 25.0, 2.0), ("print_cool_n010", 26.0, 5.0),
+    ("print_warm_n010", 29.0, 5.0), ("print_warm_n020", 26.0, 2.0), ("print_cool_n010", 27.0, 5.0),
     ("print_white_n010", 26.0, 5.0), ("smooth_white", 42.0, 5.0), ("smooth_warm_n005", 35.0, 5.0),
     ("smooth_cool_n010", 36.0, 5.0),
 ])
 def test_zoo_accuracy_320x240(family, bound, gain):
     """Textured varnished print with noise and warm / cool / white LEDs, and the smooth families (320 x 240).
 
-    Measured 30.1, 27.4, 28.5, 28.2 dB (print) and 43.5, 36.7, 38.3 dB (smooth) on seed 2 (before
+    Measured 32.1, 28.4, 29.1, 27.8 dB (print) and 43.5, 37.3, 38.3 dB (smooth) on seed 2 (before
     the field refinement: 26.2, 22.1, 24.9, 26.2); the issue's >= 30 dB on the print is reached at
     sigma 0.01 with the warm LED only here (see docs/highlights.md for what bounds it).
     """
@@ -340,7 +340,7 @@ def test_exemplar_fill_option():
 def test_field_refinement_beats_the_opening_on_noisy_print(family, margin):
     """The refinement (default ``refine_rounds=3``) against the opening alone (``refine_rounds=0``), 320 x 240.
 
-    Measured 27.4 vs 22.1 dB and 28.2 vs 25.8 dB on seed 2.
+    Measured 28.4 vs 22.1 dB and 27.8 vs 25.8 dB on seed 2.
     """
     s = zoo_scene(family, (240, 320), seed=2)
     refined = psnr(remove_highlights(s.image).diffuse, s.diffuse)
