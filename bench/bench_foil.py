@@ -24,7 +24,8 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
 Run: ``.venv/bin/python -m bench foil`` (``--quick``: 1000 x 1000, fewer shapes);
 ``.venv/bin/python -m bench.bench_foil accuracy [--quick] [--jobs N]`` (the matrix alone, progress per cell,
 ``bench/results/foil_accuracy.json``); ``.venv/bin/python -m bench.bench_foil resolution [--repeat N]``
-(``bench/results/foil_resolution.json``).
+(``bench/results/foil_resolution.json``); ``.venv/bin/python -m bench.bench_foil markdown [--quick]``
+(the docs/foil.md tables from the matrix JSON).
 """
 
 from __future__ import annotations
@@ -223,6 +224,24 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
+def markdown(doc: dict) -> str:
+    """The docs/foil.md tables of a ``foil_accuracy.json`` document: bounds per rig, then every cell."""
+    rows = doc["rows"]
+    lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm (of IoU >= 0.85) | worst mis. err mm "
+             "| largest area / truth (candidate) | uncertain |", "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |"]
+    for w in (r for r in rows if r["family"] == "WORST"):
+        lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
+                     f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
+                     f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
+    cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
+            "confidence", "verdict", "seconds")
+    lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    for r in rows:
+        if r["family"] != "WORST":
+            lines.append("| " + " | ".join(str(r[c]).removeprefix("foil-") for c in cols) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m bench.bench_foil accuracy|resolution`` (the sections ``python -m bench foil`` does not run)."""
     import argparse
@@ -230,12 +249,17 @@ def main(argv: list[str] | None = None) -> int:
     from bench.__main__ import _table
 
     ap = argparse.ArgumentParser(prog="python -m bench.bench_foil", description=main.__doc__)
-    ap.add_argument("what", choices=("accuracy", "resolution"),
-                    help="accuracy: the zoo matrix (accuracy_rows); resolution: auto seconds at 2.25, 5 and 12.3 MP")
+    ap.add_argument("what", choices=("accuracy", "resolution", "markdown"),
+                    help="accuracy: the zoo matrix (accuracy_rows); resolution: auto seconds at 2.25, 5 and 12.3 MP; "
+                         "markdown: the docs tables from bench/results/foil_accuracy.json")
     ap.add_argument("--quick", action="store_true", help="accuracy: 128 px, two prints")
     ap.add_argument("--jobs", type=int, default=None, help="accuracy: worker processes (default: CPUs, at most 4)")
     ap.add_argument("--repeat", type=int, default=3, help="resolution: runs per size (median)")
     args = ap.parse_args(argv)
+    if args.what == "markdown":
+        name = "foil_accuracy_quick.json" if args.quick else "foil_accuracy.json"
+        print(markdown(json.loads((RESULTS / name).read_text())))
+        return 0
     if args.what == "accuracy":
         rows = accuracy_rows(args.quick, jobs=args.jobs)
     else:
