@@ -22,7 +22,7 @@ from server.events import EventBroker
 from server.job_runner import JobRunner
 from server.metrics import Metrics
 from server.rig_runner import RigRunner
-from server.shift import Shift
+from server.shift import TREND_PARTS, Shift
 from server.store import JobStore
 from server.workers import WorkerPool
 
@@ -66,8 +66,8 @@ class Daemon:
         rig_factory = rig_factory or _build_rig
         self.store = JobStore(settings.data_dir)
         self.broker = EventBroker()
-        self.shift = Shift(settings.data_dir, self.broker)
         self.metrics = Metrics(self.store.counts)
+        self.shift = Shift(settings.data_dir, self.broker, history=lambda: self.store.list(limit=TREND_PARTS + 50))
         self.pool = WorkerPool(settings.workers or st.workers, st.scheduler, on_stage=self._stage)
         self.metrics.workers.set(self.pool.size)
         self.rig = RigRunner(self.profile, self.broker, self.metrics, rig_factory=rig_factory,

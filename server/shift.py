@@ -25,24 +25,62 @@ the device-fault reason last acknowledged.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from server.events import EventBroker, InspectionEvent, ShiftEvent
+from server.job import Job
 
-__all__ = ["Shift", "COUNTS"]
+__all__ = ["Shift", "COUNTS", "Part", "TREND_PARTS"]
 
 log = logging.getLogger("relief.shift")
 
 #: The counters, in display order.
 COUNTS = ("pass", "fail", "no_verdict", "error")
 
+#: Finished inspections kept in memory for the trend charts.
+TREND_PARTS = 200
+
 #: Ids of counted parts remembered (a part finishing twice, e.g. reprocessed after a crash, counts once).
 _REMEMBER = 1000
+
+
+def _limit(job: Job, rule: str):
+    return next((c.get("limit") for c in (job.metrics or {}).get("checks", []) if c.get("rule") == rule), None)
+
+
+@dataclass(frozen=True)
+class Part:
+    """What the trend charts need of one finished inspection (mm, s, fraction 0..1; ``None``: not measured).
+
+    ``process_s`` is the pipeline's own time (``metrics.timings.pipeline``),
+    else the job's process time; the limits are the ones its verdict used.
+    """
+
+    id: str
+    state: str
+    verdict: str | None
+    finished_at: float | None
+    misalignment_mm: float | None
+    misalignment_limit: float | None
+    process_s: float | None
+    valid_fraction: float | None
+    valid_limit: float | None
+
+    @classmethod
+    def of(cls, job: Job) -> "Part":
+        m = job.metrics or {}
+        pipe = (m.get("timings") or {}).get("pipeline")
+        return cls(job.id, job.state, job.verdict, job.finished_at, m.get("foil_misalignment_mm"),
+                   _limit(job, "max_foil_misalignment_mm"), pipe if pipe is not None else job.timings()["process_s"],
+                   m.get("valid_fraction"), _limit(job, "min_valid_fraction"))
 
 
 class Shift:
@@ -55,14 +93,22 @@ class Shift:
     broker : EventBroker
         Its ``done`` / ``failed`` inspection events are counted; a reset
         publishes a :class:`~server.events.ShiftEvent`.
+    history : callable, optional
+        ``() -> jobs, newest first`` (``JobStore.list``): read once, to start
+        the trend of the last :data:`TREND_PARTS` parts after a restart;
+        from then on the trend follows the events (no store read per page).
     """
 
-    def __init__(self, data_dir: str | Path, broker: EventBroker):
+    def __init__(self, data_dir: str | Path, broker: EventBroker, history: Callable[[], list[Job]] | None = None):
         self.path = Path(data_dir) / "shift.json"
         self.broker = broker
         self._lock = threading.Lock()
         self._state = self._load() or self._fresh(time.time(), acked_seq=0)
         self._save()
+        done = [j for j in (history() if history is not None else [])
+                if j.kind == "inspection" and j.state in ("done", "failed")]
+        self._trail: collections.deque[Part] = collections.deque((Part.of(j) for j in done[:TREND_PARTS][::-1]),
+                                                                 maxlen=TREND_PARTS)
         self._stop = broker.listen(self._on_event)
 
     @staticmethod
@@ -106,6 +152,11 @@ class Shift:
     def acked_fault(self) -> str | None:
         return self._state["acked_fault"]
 
+    def recent(self) -> list[Part]:
+        """The last :data:`TREND_PARTS` finished inspections, oldest first."""
+        with self._lock:
+            return list(self._trail)
+
     def snapshot(self) -> dict:
         """``started_at`` (Unix s), ``counts`` (:data:`COUNTS`), ``parts``, ``yield`` (0..1 or ``None``)."""
         with self._lock:
@@ -127,7 +178,11 @@ class Shift:
         else:
             key = job.verdict if job.verdict in ("pass", "fail") else "no_verdict"
         with self._lock:
-            if job.id in self._state["counted"] or (job.finished_at or time.time()) < self._state["started_at"]:
+            if job.id in self._state["counted"]:
+                return
+            if not any(p.id == job.id for p in list(self._trail)[-8:]):
+                self._trail.append(Part.of(job))
+            if (job.finished_at or time.time()) < self._state["started_at"]:
                 return
             self._state["counts"][key] += 1
             self._state["counted"] = (self._state["counted"] + [job.id])[-_REMEMBER:]

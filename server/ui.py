@@ -46,9 +46,11 @@ def _secs(v: float | None) -> str:
     return "" if v is None else f"{v:.2f} s"
 
 
-def page(title: str, body: str, *, watch: str = "") -> str:
-    """A whole HTML page; ``watch`` is the inspection id a detail page follows."""
-    return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch))
+def page(title: str, body: str, *, watch: str = "", event_id: int | None = None) -> str:
+    """A whole HTML page; ``watch`` is the inspection id a detail page follows, ``event_id`` the last
+    event id before ``body`` was rendered (the page's stream resumes after it)."""
+    return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch),
+                                             event_id="" if event_id is None else int(event_id))
 
 
 def _identity(identity: dict | None) -> str:
@@ -143,7 +145,7 @@ def _foil_line(job: InspectionPublic) -> str:
     return f'<p class="foil">foil misalignment <strong>{value:.3f} mm</strong>{_e(lim)}{dxdy}</p>'
 
 
-_LAZY = ' loading="lazy"'  # views after the first: hidden ones are not fetched until shown
+_LAZY = ' loading="lazy"'  # views after the first start hidden and lazy: not fetched until shown
 
 
 def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) -> str:
@@ -152,9 +154,11 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) ->
     ``geometry`` (:func:`server.ui_overlay.geometry`: frame size, pixel
     size, foil centroid) adds an SVG layer over each view: the scale bar,
     and on the foil overlay the misalignment arrow with its value and the
-    limit. Without JavaScript every view is shown one under the other (each
-    a link to the full image); ``relief.js`` un-hides the switcher's buttons,
-    shows one view at a time and zooms a view where it is clicked.
+    limit. Views after the first are rendered ``hidden`` (and lazy), so the
+    first load fetches one image; ``relief.js`` un-hides the switcher's
+    buttons, shows one view at a time and zooms a view where it is clicked.
+    Without JavaScript ``static/noscript.css`` (in a ``<noscript>``) shows
+    every view one under the other, each a link to the full image.
     """
     if job is None:
         return '<section class="last"><h2>Last part</h2><p>no finished inspection yet</p></section>'
@@ -165,7 +169,7 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) ->
     m = job.metrics
     limit = next((c.get("limit") for c in m.get("checks", []) if c.get("rule") == "max_foil_misalignment_mm"), None)
     figures = "".join(
-        f'<figure data-view="{_e(k)}"><div class="frame"><div class="canvas"><a href="{_e(h)}">'
+        f'<figure data-view="{_e(k)}"{" hidden" if i else ""}><div class="frame"><div class="canvas"><a href="{_e(h)}">'
         f'<img alt="{_e(lab)} of part {_e(job.part_id)}"{_LAZY if i else ""} src="{_e(h)}"></a>'
         + (ui_overlay.overlay_svg(geometry, m, limit, arrow=k == "foil-overlay") if geometry else "")
         + f'</div></div><figcaption>{_e(lab)}</figcaption></figure>' for i, (k, lab, h) in enumerate(views)
@@ -182,7 +186,8 @@ def _thumb(job: InspectionPublic) -> str:
     method = (job.options.get("methods") or list(Options().methods))[0]
     for name in (f"normal-{method}.png", "foil-overlay.png", "albedo.png"):
         if name in arts:
-            return f'<img class="thumb" loading="lazy" alt="{_e(name)}" src="{_e(arts[name])}">'
+            return (f'<img class="thumb" loading="lazy" width="96" height="96" alt="{_e(name)}"'
+                    f' src="/ui/inspections/{_e(job.id)}/thumb/{_e(name)}">')
     return '<span class="nothumb"></span>'
 
 

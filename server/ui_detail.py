@@ -19,7 +19,8 @@ import numpy as np
 
 from server.models import InspectionPublic
 
-__all__ = ["detail_fragment", "report_rows", "fmt_value", "frame_preview", "frame_index", "FRAME_PREVIEW_PX"]
+__all__ = ["detail_fragment", "report_rows", "fmt_value", "frame_preview", "frame_index", "thumbnail",
+           "FRAME_PREVIEW_PX"]
 
 #: Longest side (px) of a frame's preview in the strip.
 FRAME_PREVIEW_PX = 160
@@ -128,6 +129,33 @@ def _preview(path: str, mtime_ns: int, max_side: int) -> bytes:
     top = float(np.percentile(img, 99.5)) or 1.0
     shown = np.clip(img / top, 0.0, 1.0) ** (1 / 2.2)  # display gamma
     return png((shown * 255 + 0.5).astype(np.uint8))
+
+
+@lru_cache(maxsize=256)
+def _thumb(path: str, mtime_ns: int, max_side: int) -> bytes:
+    from algorithms.encode import png
+    from algorithms.stack import read_image
+
+    import cv2
+
+    img = read_image(path, colour=True)
+    h, w = img.shape[:2]
+    scale = min(1.0, max_side / max(h, w))
+    if scale < 1.0:
+        img = cv2.resize(img, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    return png((np.clip(img, 0.0, 1.0) * 255 + 0.5).astype(np.uint8))
+
+
+def thumbnail(path: Path, max_side: int = 96) -> bytes:
+    """An 8-bit RGB PNG of a view (normal map, overlay, albedo), scaled down to ``max_side`` px (area
+    average), for the list of last inspections; cached per file and modification time.
+
+    Raises
+    ------
+    algorithms.errors.MissingFileError, algorithms.errors.CorruptImageError
+        The view is gone or cannot be decoded.
+    """
+    return _thumb(str(path), path.stat().st_mtime_ns if path.exists() else 0, int(max_side))
 
 
 def frame_preview(path: Path, max_side: int = FRAME_PREVIEW_PX) -> bytes:

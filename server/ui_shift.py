@@ -15,13 +15,10 @@ import time
 from dataclasses import dataclass
 from html import escape
 
-from server.job import Job
-from server.shift import COUNTS
+from server.shift import COUNTS, TREND_PARTS, Part
 
 __all__ = ["TREND_PARTS", "PPM_WINDOW_S", "Trend", "trends", "parts_per_minute", "chart_svg", "shift_fragment"]
 
-#: Parts in each trend chart.
-TREND_PARTS = 200
 #: Window (s) over which parts per minute are counted.
 PPM_WINDOW_S = 300.0
 
@@ -52,40 +49,29 @@ class Trend:
         return v > self.limit if self.limit_is_max else v < self.limit
 
 
-def _limit(job: Job, rule: str):
-    return next((c.get("limit") for c in (job.metrics or {}).get("checks", []) if c.get("rule") == rule), None)
-
-
-def trends(jobs: list[Job]) -> list[Trend]:
-    """Misalignment (mm, limit: the newest part's ``max_foil_misalignment_mm``), processing time (s, the
-    pipeline's own, else the job's process time) and valid-pixel fraction (%, limit ``min_valid_fraction``)
-    of finished inspections, ``jobs`` newest first (as the store lists them)."""
-    parts = [j for j in jobs if j.kind == "inspection" and j.state in ("done", "failed")][:TREND_PARTS][::-1]
-    mis, proc, valid = [], [], []
-    for j in parts:
-        m = j.metrics or {}
-        mis.append(m.get("foil_misalignment_mm"))
-        pipe = (m.get("timings") or {}).get("pipeline")
-        proc.append(pipe if pipe is not None else j.timings()["process_s"])
-        vf = m.get("valid_fraction")
-        valid.append(None if vf is None else 100 * vf)
+def trends(parts: list[Part]) -> list[Trend]:
+    """Misalignment (mm, limit: the newest part's ``max_foil_misalignment_mm``), processing time (s) and
+    valid-pixel fraction (%, limit ``min_valid_fraction``) of ``parts``, oldest first
+    (:meth:`server.shift.Shift.recent`)."""
+    parts = parts[-TREND_PARTS:]
     newest = parts[-1] if parts else None
-    lim_mis = _limit(newest, "max_foil_misalignment_mm") if newest else None
-    lim_valid = _limit(newest, "min_valid_fraction") if newest else None
-    return [Trend("misalignment", "foil misalignment", "mm", tuple(mis), lim_mis, True),
-            Trend("processing", "processing time", "s", tuple(proc)),
-            Trend("valid", "valid pixels", "%", tuple(valid), None if lim_valid is None else 100 * lim_valid, False)]
+    lim_valid = newest.valid_limit if newest else None
+    return [Trend("misalignment", "foil misalignment", "mm", tuple(p.misalignment_mm for p in parts),
+                  newest.misalignment_limit if newest else None, True),
+            Trend("processing", "processing time", "s", tuple(p.process_s for p in parts)),
+            Trend("valid", "valid pixels", "%", tuple(None if p.valid_fraction is None else 100 * p.valid_fraction
+                                                      for p in parts),
+                  None if lim_valid is None else 100 * lim_valid, False)]
 
 
-def parts_per_minute(jobs: list[Job], started_at: float, now: float | None = None) -> float | None:
+def parts_per_minute(parts: list[Part], started_at: float, now: float | None = None) -> float | None:
     """Inspections finished per minute over the last :data:`PPM_WINDOW_S` (or since the shift started,
     when that is shorter); ``None`` in the first 10 s of a shift."""
     now = time.time() if now is None else now
     window = min(PPM_WINDOW_S, now - started_at)
     if window < 10:
         return None
-    n = sum(1 for j in jobs if j.kind == "inspection" and j.state in ("done", "failed")
-            and j.finished_at is not None and now - window <= j.finished_at <= now)
+    n = sum(1 for p in parts if p.finished_at is not None and now - window <= p.finished_at <= now)
     return 60.0 * n / window
 
 
@@ -146,11 +132,11 @@ def _figure(t: Trend) -> str:
             f' latest {latest}{beyond}</figcaption>{chart_svg(t)}</figure>')
 
 
-def shift_fragment(snap: dict, jobs: list[Job], now: float | None = None) -> str:
+def shift_fragment(snap: dict, parts: list[Part], now: float | None = None) -> str:
     """The shift panel: counters in words and numbers, yield, parts/min, the reset form, three trend charts.
 
-    ``snap`` is :meth:`server.shift.Shift.snapshot`; ``jobs`` the newest
-    inspections, newest first (at least :data:`TREND_PARTS` when there are).
+    ``snap`` is :meth:`server.shift.Shift.snapshot`; ``parts`` the last
+    finished inspections, oldest first (:meth:`server.shift.Shift.recent`).
     The reset form posts the API token with it (``/ui/shift/reset``), so it
     works without JavaScript and never relies on a cookie.
     """
@@ -158,7 +144,7 @@ def shift_fragment(snap: dict, jobs: list[Job], now: float | None = None) -> str
     tiles = "".join(f'<div class="count {k}"><span class="n">{counts[k]}</span> <span class="w">{_LABELS[k]}</span></div>'
                     for k in COUNTS)
     y = snap["yield"]
-    ppm = parts_per_minute(jobs, snap["started_at"], now)
+    ppm = parts_per_minute(parts, snap["started_at"], now)
     started = time.strftime("%H:%M", time.localtime(snap["started_at"]))
     rates = (f'<div class="count yield"><span class="n">{"–" if y is None else f"{100 * y:.1f} %"}</span>'
              f' <span class="w">yield</span></div>'
@@ -167,6 +153,6 @@ def shift_fragment(snap: dict, jobs: list[Job], now: float | None = None) -> str
     form = ('<form class="reset" method="post" action="/ui/shift/reset">'
             '<label>API token <input type="password" name="token" autocomplete="current-password" required></label>'
             ' <button type="submit">reset shift</button></form>')
-    charts = "".join(_figure(t) for t in trends(jobs))
+    charts = "".join(_figure(t) for t in trends(parts))
     return (f'<section class="shift"><h2>Shift <small>since {_e(started)}, {snap["parts"]} parts</small></h2>'
             f'<div class="counts">{tiles}{rates}</div><div class="trends">{charts}</div>{form}</section>')

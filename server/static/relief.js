@@ -136,10 +136,14 @@
   // EventSource reconnects by itself (after the server's retry: delay) and sends
   // Last-Event-ID, so the server replays what was missed or sends resync; on every
   // (re)open the fragments are fetched again, which covers a daemon restart.
+  // The first connection resumes after the event the page was rendered at (?after=), so the
+  // server-rendered panels are current and nothing is re-fetched; every later (re)open re-fetches.
   function connect() {
-    const es = new EventSource("/v1/events");
+    const at = document.body.dataset.eventId;
+    const es = new EventSource("/v1/events" + (at ? "?after=" + encodeURIComponent(at) : ""));
     const all = () => { for (const w of ["progress", "last", "shift", "station", "inspections", "detail"]) refresh(w); };
-    es.onopen = () => { live.className = "live on"; all(); };
+    let opened = !at;
+    es.onopen = () => { live.className = "live on"; if (opened) all(); opened = true; };
     es.onerror = () => { live.className = "live off"; };
     es.addEventListener("station", () => refresh("station"));
     es.addEventListener("devices", () => refresh("station"));

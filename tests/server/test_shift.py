@@ -8,7 +8,7 @@ import pytest
 
 from server.events import EventBroker, InspectionEvent, ShiftEvent
 from server.job import Job
-from server.shift import Shift
+from server.shift import Part, Shift
 from server.ui_shift import Trend, chart_svg, parts_per_minute, shift_fragment, trends
 
 
@@ -52,9 +52,20 @@ def test_an_unreadable_shift_file_starts_a_new_shift(tmp_path):
     assert Shift(tmp_path, EventBroker()).snapshot()["parts"] == 0
 
 
-def test_trends_are_oldest_first_inspections_only_with_the_newest_limits():
-    jobs = [_job(3, mis=0.3), _job(2, kind="analysis"), _job(1, mis=None, valid=0.8)]  # newest first
-    mis, proc, valid = trends(jobs)
+def test_the_trail_starts_from_the_store_history_and_follows_the_events(tmp_path):
+    broker = EventBroker()
+    history = [_job(3, mis=0.3), _job(2, kind="analysis"), _job(1, mis=None, valid=0.8)]  # newest first
+    shift = Shift(tmp_path, broker, history=lambda: history)
+    assert [p.id for p in shift.recent()] == [_job(1).id, _job(3).id]  # inspections only, oldest first
+    broker.publish(InspectionEvent(_job(4, state="failed")))
+    broker.publish(InspectionEvent(_job(4, state="failed")))  # once
+    broker.publish(InspectionEvent(_job(5, state="processing")))  # not finished
+    assert [p.id for p in shift.recent()][-1] == _job(4).id and len(shift.recent()) == 3
+
+
+def test_trends_are_oldest_first_with_the_newest_limits():
+    parts = [Part.of(_job(1, mis=None, valid=0.8)), Part.of(_job(3, mis=0.3))]
+    mis, proc, valid = trends(parts)
     assert mis.values == (None, 0.3) and mis.limit == 0.2 and mis.limit_is_max
     assert proc.values == (0.51, 0.53) and proc.limit is None
     assert valid.values == (80.0, 95.0) and valid.limit == 90.0 and not valid.limit_is_max
@@ -73,7 +84,7 @@ def test_chart_draws_the_limit_line_in_words_and_crosses_for_points_beyond_it():
 
 def test_parts_per_minute_over_the_last_five_minutes():
     now = 10_000.0
-    jobs = [_job(i, finished=now - 30 * i) for i in range(20)]  # one every 30 s
+    jobs = [Part.of(_job(i, finished=now - 30 * i)) for i in range(20)]  # one every 30 s
     assert parts_per_minute(jobs, started_at=0.0, now=now) == pytest.approx(2.2)  # 11 in 300 s (0..300 s ago)
     assert parts_per_minute(jobs, started_at=now - 60, now=now) == pytest.approx(3.0)  # 3 in the shift's 60 s
     assert parts_per_minute(jobs, started_at=now - 5, now=now) is None
@@ -82,7 +93,7 @@ def test_parts_per_minute_over_the_last_five_minutes():
 def test_shift_panel_says_counts_yield_and_rate_in_words_and_has_a_token_form():
     snap = {"started_at": time.time() - 120, "counts": {"pass": 7, "fail": 2, "no_verdict": 0, "error": 1},
             "parts": 10, "yield": 0.7}
-    html = shift_fragment(snap, [_job(2), _job(1, mis=0.4)])
+    html = shift_fragment(snap, [Part.of(_job(1, mis=0.4)), Part.of(_job(2))])
     assert '<span class="n">7</span> <span class="w">PASS</span>' in html
     assert '<span class="n">2</span> <span class="w">FAIL</span>' in html and "70.0 %" in html
     assert "parts/min" in html and "10 parts" in html

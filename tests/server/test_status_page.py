@@ -34,12 +34,15 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         assert row.locator(".state").inner_text() == "done"
         thumb = row.locator("img.thumb")
         thumb.wait_for()
+        thumb.scroll_into_view_if_needed()  # thumbnails are lazy: the list is below the fold
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=thumb.element_handle())
+        assert thumb.evaluate("i => i.naturalWidth") == 96  # the 96 px thumbnail, not the full view
         assert page.locator("#live.on").count() == 1 or page.wait_for_selector("#live.on", timeout=10_000)
 
         second = live.client.post("/v1/inspections", json={"part_id": "page-2", "foil": True}).json()["id"]
         # no reload: the row appears and turns "done" through /v1/events
         page.wait_for_selector(f'tr[data-id="{second}"] td.state:text-is("done")', timeout=120_000)
+        page.locator(f'tr[data-id="{second}"] img.thumb').scroll_into_view_if_needed()
         page.wait_for_function(
             "sel => { const i = document.querySelector(sel); return i && i.complete && i.naturalWidth > 0; }",
             arg=f'tr[data-id="{second}"] img.thumb', timeout=30_000)

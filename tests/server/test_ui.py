@@ -140,7 +140,7 @@ def test_last_part_views_carry_the_overlay_and_the_stack_gif_is_a_view():
     html = last_fragment(job, {"width": 64, "height": 64, "pixel_size_mm": 0.1, "centroid": (30.0, 30.0)})
     assert '<button type="button" data-view="stack" aria-pressed="false">stack GIF</button>' in html
     assert 'data-view="frames' not in html
-    overlay, gif = html.split('<figure data-view="stack">')
+    overlay, gif = html.split('<figure data-view="stack" hidden>')
     assert 'class="arrow"' in overlay and ">0.100 mm</text>" in overlay and ">limit 0.2 mm: within" in overlay
     assert 'loading="lazy"' in gif and 'loading="lazy"' not in overlay  # hidden views load when shown
 

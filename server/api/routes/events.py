@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import asyncio
 
-from fastapi import APIRouter, Header
+from fastapi import APIRouter, Header, Query
 from fastapi.responses import StreamingResponse
 
 from server.api.deps import DaemonDep, ReadAuth
@@ -40,13 +40,16 @@ def _last_event_id(value: str | None) -> int | None:
 @router.get("/events", dependencies=[ReadAuth], response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}}},
                        400: {"description": "Last-Event-ID is not an event id"}})
-async def events(daemon: DaemonDep, last_event_id: str | None = Header(None, alias="Last-Event-ID")):
+async def events(daemon: DaemonDep, last_event_id: str | None = Header(None, alias="Last-Event-ID"),
+                 after_id: str | None = Query(None, alias="after", max_length=40)):
     """Inspection, station, device, calibration and progress events, as text/event-stream.
 
     With ``Last-Event-ID`` the stream resumes after that event (replay from
-    a bounded buffer), or starts with ``resync`` when it cannot.
+    a bounded buffer), or starts with ``resync`` when it cannot. ``?after=``
+    does the same for a first connection (the status page passes the id it
+    was rendered at, so it needs no re-fetch); the header wins when both are sent.
     """
-    after = _last_event_id(last_event_id)
+    after = _last_event_id(last_event_id if last_event_id and last_event_id.strip() else after_id)
     snapshot_id = daemon.broker.last_id
     q = daemon.broker.subscribe(after)
 

@@ -19,7 +19,6 @@ from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
 from server.app import Daemon
 from server.errors import ApiError
-from server.job import Job
 from server.models import InspectionPublic
 
 router = APIRouter(include_in_schema=False)
@@ -31,23 +30,22 @@ def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return [public(j) for j in daemon.store.list(limit=_RECENT)]
 
 
-def _shift(daemon: Daemon, jobs: list[Job] | None = None) -> str:
-    """The shift panel from the newest jobs (enough for the trend charts once filtered to inspections)."""
-    jobs = daemon.store.list(limit=ui_shift.TREND_PARTS + 50) if jobs is None else jobs
-    return ui_shift.shift_fragment(daemon.shift.snapshot(), jobs)
+def _shift(daemon: Daemon) -> str:
+    """The shift panel: the counters and the trend of the last parts (kept in memory by ``daemon.shift``)."""
+    return ui_shift.shift_fragment(daemon.shift.snapshot(), daemon.shift.recent())
 
 
 @router.get("/", response_class=HTMLResponse, dependencies=[ReadAuth])
 def index(daemon: DaemonDep):
-    jobs = daemon.store.list(limit=ui_shift.TREND_PARTS + 50)
-    recent = [public(j) for j in jobs[:_RECENT]]
+    event_id = daemon.broker.last_id
+    recent = _recent(daemon)
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
             f'<div id="last">{_last_html(daemon, _last(recent))}</div>'
-            f'<div id="shift">{_shift(daemon, jobs)}</div>'
+            f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{ui.inspections_fragment(recent)}</div>')
-    return ui.page("Station", body)
+    return ui.page("Station", body, event_id=event_id)
 
 
 def _report(daemon: Daemon, job: InspectionPublic) -> dict | None:
@@ -69,8 +67,9 @@ def _detail(daemon: Daemon, job_id: str) -> tuple[InspectionPublic, str]:
 
 @router.get("/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
 def detail(job_id: str, daemon: DaemonDep):
+    event_id = daemon.broker.last_id
     job, html = _detail(daemon, job_id)
-    return ui.page(f"Part {job.part_id}", f'<div id="detail">{html}</div>', watch=job_id)
+    return ui.page(f"Part {job.part_id}", f'<div id="detail">{html}</div>', watch=job_id, event_id=event_id)
 
 
 def _fault(daemon: Daemon) -> str:
@@ -162,6 +161,19 @@ def frame_preview(job_id: str, index: int, daemon: DaemonDep):
         data = ui_detail.frame_preview(daemon.store.job_dir(job_id) / name)
     except ReliefError as exc:
         raise ApiError(404, "not_found", f"frame {index} of inspection {job_id!r} cannot be read: {exc}") from exc
+    return Response(data, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
+
+
+@router.get("/ui/inspections/{job_id}/thumb/{name}", dependencies=[ReadAuth])
+def thumbnail(job_id: str, name: str, daemon: DaemonDep):
+    """A 96 px PNG of one of the inspection's PNG views, for the list of last inspections."""
+    job = get_job(daemon, job_id)
+    if job.artifact(name) is None or not name.endswith(".png") or "/" in name:
+        raise ApiError(404, "not_found", f"inspection {job_id!r} has no view {name!r}")
+    try:
+        data = ui_detail.thumbnail(daemon.store.out_dir(job_id) / name)
+    except ReliefError as exc:
+        raise ApiError(404, "not_found", f"view {name!r} of inspection {job_id!r} cannot be read: {exc}") from exc
     return Response(data, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
 

@@ -1,0 +1,254 @@
+"""The status page's first load with 500 inspections stored (``python -m bench ui``).
+
+Starts ``relief serve`` on the shipped ``ring24-simulated`` station (its own
+512 x 512 frames and its seeded mix of good and bad parts; ``--quick``:
+128 x 128), runs :data:`REAL` real inspections with foil, stops the daemon and
+fills its store to :data:`STORED` finished inspections by cycling those real
+records (each clone gets its own job folder whose files are hard links to
+the real one's, so every image the page shows exists), then restarts it and
+measures:
+
+- ``GET /`` (the HTML alone): bytes and wall time, median and max of
+  :data:`REPEAT` requests on loopback after one warm-up;
+- ``first load`` in headless Chromium (Debian's ``chromium`` through
+  playwright) at 1366 x 768 and at 390 x 844, each a fresh browser context
+  (cold cache): every request the page makes until the ``load`` event
+  (HTML, CSS, JS, the images it shows; lazy images below the fold are not
+  fetched), their transferred bytes and the time to ``load`` from the
+  navigation's start; median of :data:`REPEAT_BROWSER` loads;
+- the same with JavaScript off (what an old panel PC gets).
+
+``python -m bench.bench_ui --screenshot docs/ui-screen.png`` seeds the same
+store, takes a 1366-wide screenshot of ``/`` and draws numbered callouts on
+it (the legend is in ``docs/ui.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from bench._daemon import free_port, small_profile, start, stop, wait_final
+
+TOKEN = "bench-ui-token-0123456789"
+STORED = 500
+REAL = 12
+REPEAT = 20
+REPEAT_BROWSER = 5
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync"]
+
+
+def _clone_folder(src: Path, dst: Path) -> None:
+    """``dst`` mirrors ``src`` with hard links (no bytes copied)."""
+    for root, _dirs, files in os.walk(src):
+        rel = Path(root).relative_to(src)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        for f in files:
+            os.link(Path(root) / f, dst / rel / f)
+
+
+def seed(data: Path, size: int, real: int) -> Path:
+    """A data folder with :data:`STORED` finished inspections (``real`` of them real); returns the profile."""
+    from server.store import JobStore
+
+    profile = small_profile(data.parent, "ring24-bench-ui", size=size, workers=1, foil=True, queue_size=32)
+    port = free_port()
+    proc = start(profile, data, port, TOKEN, "--workers", "1")
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"},
+                          timeout=60) as c:
+            ids = [c.post("/v1/inspections", json={"part_id": f"real-{i}"}).json()["id"] for i in range(real)]
+            wait_final(c, ids, 60 * real)
+            c.get(f"/ui/inspections/{ids[-1]}/frames/0.png")  # the frames archive is written after the verdict
+    finally:
+        stop(proc)
+    store = JobStore(data)
+    try:
+        models = [store.get(i) for i in ids]
+        t0 = time.time() - 2.0 * STORED
+        for n in range(STORED - real):
+            m = models[n % real]
+            job, _ = store.create(kind="inspection", part_id=f"line-{n}", options=m.options, profile=m.profile)
+            _clone_folder(store.job_dir(m.id), store.job_dir(job.id))
+            t = t0 + 2.0 * n
+            store.transition(job.id, ("queued",), m.state, created_at=t, capture_started=t, capture_ended=t + 1,
+                             process_started=t + 1, finished_at=t + 1.8, verdict=m.verdict, metrics=m.metrics,
+                             error=m.error, artifacts=list(m.artifacts))
+    finally:
+        store.close()
+    return profile
+
+
+def _html(url: str) -> dict:
+    with httpx.Client(timeout=30) as c:
+        c.get(url + "/")
+        times, size = [], 0
+        for _ in range(REPEAT):
+            t0 = time.perf_counter()
+            r = c.get(url + "/")
+            times.append(time.perf_counter() - t0)
+            size = len(r.content)
+    return {"case": "GET / (HTML)", "requests": 1, "bytes": size, "median_s": round(statistics.median(times), 4),
+            "max_s": round(max(times), 4)}
+
+
+_RESOURCES = """() => {
+  const nav = performance.getEntriesByType("navigation")[0];
+  const res = performance.getEntriesByType("resource");
+  return {names: res.map(r => r.name.split("/").slice(-2).join("/") + " " + r.transferSize), requests: 1 + res.length, bytes: nav.transferSize + res.reduce((a, r) => a + r.transferSize, 0),
+          load_s: nav.loadEventEnd / 1000};
+}"""
+
+
+def _browser_loads(url: str, viewport: tuple[int, int], js: bool) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    runs = []
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        try:
+            for _ in range(REPEAT_BROWSER + 1):  # the first warms the daemon's caches and is not kept
+                ctx = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}, java_script_enabled=js)
+                page = ctx.new_page()
+                page.goto(url + "/", wait_until="load")
+                runs.append(page.evaluate(_RESOURCES) if js else _no_js_figures(page))
+                ctx.close()
+        finally:
+            b.close()
+    runs = runs[1:]
+    if os.environ.get("BENCH_UI_VERBOSE"):
+        print(viewport, js, runs[-1].get("names"), file=sys.stderr)
+    return {"case": f"first load {viewport[0]}x{viewport[1]}{'' if js else ', JavaScript off'}",
+            "requests": runs[-1]["requests"], "bytes": runs[-1]["bytes"],
+            "median_s": round(statistics.median(r["load_s"] for r in runs), 4),
+            "max_s": round(max(r["load_s"] for r in runs), 4)}
+
+
+def _no_js_figures(page) -> dict:
+    """Without JavaScript the page cannot read its own timings: ask a JS-enabled CDP session instead."""
+    cdp = page.context.new_cdp_session(page)
+    nav = cdp.send("Runtime.evaluate", {"expression": "JSON.stringify((" + _RESOURCES + ")())",
+                                        "returnByValue": True})
+    import json
+
+    return json.loads(nav["result"]["value"])
+
+
+def run(quick: bool = False) -> list[dict]:
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        profile = seed(data, 128 if quick else 512, 4 if quick else REAL)
+        from server.store import JobStore
+
+        store = JobStore(data)
+        stored = sum(store.counts().values())
+        store.close()
+        port = free_port()
+        proc = start(profile, data, port, TOKEN, "--workers", "1")
+        try:
+            url = f"http://127.0.0.1:{port}"
+            rows = [_html(url), _browser_loads(url, (1366, 768), True), _browser_loads(url, (390, 844), True),
+                    _browser_loads(url, (1366, 768), False)]
+            for r in rows:
+                r["stored"] = stored
+                r["frame_px"] = 128 if quick else 512
+        finally:
+            stop(proc)
+    return rows
+
+
+#: The callouts of the annotated screenshot: (selector, what it is); numbered in this order when present.
+CALLOUTS = (
+    ("#fault .fault-banner", "fault banner: what is wrong and what to do, until it clears or is acknowledged"),
+    ("#progress section", "in flight: one bar per part, capture frame k/n then the processing stage"),
+    ("#last .banner", "the last part's verdict in words, with the reasons"),
+    ("#last .foil", "foil misalignment in mm against the profile's limit"),
+    ("#last .switcher", "view switcher (foil overlay, Sobel, normal map, curvature, albedo, depth, stack GIF)"),
+    ("#last .large-views figure:not([hidden]) .canvas", "the view: misalignment arrow, value and limit, scale bar;"
+                                                         " click to zoom"),
+    ("#shift .counts", "shift counters, yield and parts/min since the shift started"),
+    ("#shift .trends", "trends of the last 200 parts with their limit lines (x = beyond the limit)"),
+    ("#shift form.reset", "reset the shift (needs the API token)"),
+    ("#station section", "station state, queue and devices"),
+    ("#inspections section", "last inspections: thumbnail, verdict, reason; each links to its own page"),
+)
+
+_ANNOTATE = """(callouts) => {
+  const css = document.createElement("style");
+  css.textContent = `.callout{position:absolute;z-index:99;width:34px;height:34px;border-radius:50%;background:#ffd400;
+    color:#000;border:3px solid #000;font:bold 18px/28px system-ui,sans-serif;text-align:center;box-sizing:border-box}
+    .callout-box{position:absolute;z-index:98;border:3px dashed #ffd400;outline:2px solid #000;pointer-events:none}`;
+  document.head.append(css);
+  const used = [];
+  let n = 0;
+  for (const [sel, what] of callouts) {
+    const el = document.querySelector(sel);
+    if (!el) continue;
+    const r = el.getBoundingClientRect();
+    if (!r.width) continue;
+    n += 1;
+    const box = document.createElement("div");
+    box.className = "callout-box";
+    Object.assign(box.style, {left: (r.left + scrollX - 3) + "px", top: (r.top + scrollY - 3) + "px",
+                              width: (r.width + 6) + "px", height: (r.height + 6) + "px"});
+    const dot = document.createElement("div");
+    dot.className = "callout";
+    dot.textContent = n;
+    Object.assign(dot.style, {left: Math.max(0, r.right + scrollX - 40) + "px", top: (r.top + scrollY + 4) + "px"});
+    document.body.append(box, dot);
+    used.push([n, what]);
+  }
+  return used;
+}"""
+
+
+def screenshot(path: Path, size: int = 256) -> list[tuple[int, str]]:
+    """Seed a store, open ``/`` at 1366 px wide with a part in flight, draw numbered callouts, save ``path``."""
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        profile = seed(data, size, 6)
+        port = free_port()
+        proc = start(profile, data, port, TOKEN, "--workers", "1")
+        try:
+            url = f"http://127.0.0.1:{port}"
+            with sync_playwright() as pw:
+                b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+                ctx = b.new_context(viewport={"width": 1366, "height": 768}, bypass_csp=True)
+                page = ctx.new_page()
+                page.goto(url + "/")
+                page.wait_for_selector("#live.on", timeout=30_000)
+                httpx.post(url + "/v1/inspections", json={"part_id": "in-flight"},
+                           headers={"Authorization": f"Bearer {TOKEN}"})
+                page.wait_for_selector("#progress .part-progress", timeout=60_000)
+                page.wait_for_timeout(300)
+                used = page.evaluate(_ANNOTATE, [list(c) for c in CALLOUTS])
+                page.screenshot(path=str(path), full_page=True)
+                b.close()
+        finally:
+            stop(proc)
+    return used
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_ui", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--screenshot", type=Path, required=True, help="write the annotated screenshot here (PNG)")
+    ap.add_argument("--size", type=int, default=256, help="frame side of the simulated station (px)")
+    args = ap.parse_args(argv)
+    for n, what in screenshot(args.screenshot, args.size):
+        print(f"{n}. {what}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
