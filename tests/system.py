@@ -12,7 +12,10 @@ import shutil
 
 import pytest
 
-__all__ = ["require", "require_executable"]
+__all__ = ["AVR_DEBIAN", "require", "require_executable", "require_simavr"]
+
+#: the Debian packages the firmware build and its simavr simulation need
+AVR_DEBIAN = "gcc-avr avr-libc simavr libsimavr-dev libsimavrparts1 libelf-dev"
 
 
 def require(missing: str | None, debian: str) -> None:
@@ -30,3 +33,17 @@ def require_executable(name: str, debian: str, *candidates: str) -> str:
     found = shutil.which(name) or next((c for c in candidates if os.access(c, os.X_OK)), None)
     require(None if found else f"{name} not installed", debian)
     return found
+
+
+def require_simavr() -> None:
+    """Skip (or, in CI, fail) the calling test without the AVR toolchain and simavr."""
+    from drivers.lights import simavr
+
+    missing = simavr.missing_tools()
+    require(None if missing is None else f"firmware simulation unavailable: {missing}", AVR_DEBIAN)
+
+
+@pytest.fixture
+def simavr_tools() -> None:
+    """A fixture form of :func:`require_simavr` for ``pytest.mark.usefixtures("simavr_tools")``."""
+    require_simavr()

@@ -16,8 +16,7 @@ from drivers.lights import SerialLightController, simavr
 from server.profiles import parse_profile
 from server.station_factory import build_rig
 
-pytestmark = [pytest.mark.timeout(180),
-              pytest.mark.skipif(simavr.missing_tools() is not None, reason=str(simavr.missing_tools()))]
+pytestmark = [pytest.mark.timeout(180), pytest.mark.usefixtures("simavr_tools")]
 
 PROFILE = """
 name = "ring8-simavr"

@@ -9,8 +9,7 @@ import pytest
 
 from drivers.lights import simavr
 
-pytestmark = pytest.mark.skipif(simavr.missing_tools() is not None,
-                                reason=f"firmware toolchain unavailable: {simavr.missing_tools()}")
+pytestmark = pytest.mark.usefixtures("simavr_tools")
 
 
 def test_make_builds_firmware_harness_and_runs_host_tests():

@@ -9,9 +9,7 @@ import serial
 from drivers.lights import simavr
 from drivers.lights.protocol import decode, frame
 
-pytestmark = [pytest.mark.timeout(120),
-              pytest.mark.skipif(simavr.missing_tools() is not None,
-                                 reason=f"firmware simulation unavailable: {simavr.missing_tools()}")]
+pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("simavr_tools")]
 
 
 @pytest.fixture

@@ -36,7 +36,7 @@ def test_bad_channel_and_missing_port_are_clear_errors(tmp_path):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.skipif(simavr.missing_tools() is not None, reason=f"firmware simulation unavailable: {simavr.missing_tools()}")
+@pytest.mark.usefixtures("simavr_tools")
 def test_against_the_firmware_in_simavr(tmp_path):
     with simavr.FirmwareSim(tmp_path / "leds") as sim:
         port = str(sim.link)

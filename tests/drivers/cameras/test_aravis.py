@@ -10,7 +10,6 @@ pixel-conversion tests run everywhere.
 from __future__ import annotations
 
 import json
-import os
 import re
 
 import numpy as np
@@ -28,6 +27,7 @@ from drivers.rig import CaptureError
 from server.cli import app
 from server.profiles import load_profile, parse_profile
 from server.station_factory import build_rig
+from tests.system import require
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -35,21 +35,13 @@ PROFILE = "quad4-gige-simulated"
 STRIPS = [24, 25, 26, 27]
 ROI = (768, 768, 512, 512)  # 512 x 512 of the fake's 2048 x 2048 sensor, as the profile reads
 runner = CliRunner()
-
-
-def _require_aravis() -> None:
-    """Skip without Aravis (naming the packages); in CI (``CI`` set) that is a failure."""
-    missing = aravis_missing() or fake_tool_missing()
-    if not missing:
-        return
-    if os.environ.get("CI"):
-        pytest.fail(f"{missing}; .ci/run should have installed them")
-    pytest.skip(missing)
+#: what .ci/run installs for these tests (README)
+ARAVIS_DEBIAN = "aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config; PyPI pygobject<3.51"
 
 
 @pytest.fixture(scope="module")
 def fake():
-    _require_aravis()
+    require(aravis_missing() or fake_tool_missing(), ARAVIS_DEBIAN)
     cam = FakeGigECamera()  # serial GV01: the device id the shipped profile names
     cam.start()
     yield cam

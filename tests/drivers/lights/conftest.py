@@ -25,10 +25,10 @@ import serial
 
 from drivers.lights import FaultPlan, SerialLightController, SimulatedLightController
 from drivers.lights import simavr
+from tests.system import require_simavr
 
 pytestmark = pytest.mark.timeout(120)
 
-MISSING = simavr.missing_tools()
 
 
 class LineProxy:
@@ -200,20 +200,12 @@ class SimavrRig:
         self.sim.stop()
 
 
-def _require_simavr() -> None:
-    """Skip on a developer machine without the AVR toolchain; in CI (``CI`` set) that is a failure."""
-    if not MISSING:
-        return
-    message = f"firmware simulation unavailable: {MISSING} (Debian: gcc-avr avr-libc simavr libsimavr-dev libsimavrparts1 libelf-dev)"
-    if os.environ.get("CI"):
-        pytest.fail(message + "; .ci/run should have installed them")
-    pytest.skip(message)
 
 
 @pytest.fixture(params=["simulated", "simavr"])
 def rig(request, tmp_path):
     if request.param == "simavr":
-        _require_simavr()
+        require_simavr()
         r = SimavrRig(tmp_path)
     else:
         r = SimulatedRig()
@@ -223,7 +215,7 @@ def rig(request, tmp_path):
 
 @pytest.fixture
 def simavr_rig(tmp_path):
-    _require_simavr()
+    require_simavr()
     r = SimavrRig(tmp_path)
     yield r
     r.close()
