@@ -49,7 +49,9 @@ class PlcSession:
     def __init__(self, endpoint: str, timeout: float = 30):
         from asyncua import Client
 
-        self.client = Client(endpoint, timeout=timeout)
+        # asyncua's watchdog probes the server every watchdog_intervall s and gives up after as long
+        # (default 1 s): on a loaded station host that drops the session mid-run
+        self.client = Client(endpoint, timeout=timeout, watchdog_intervall=10)
         self._ready: dict[str, asyncio.Future] = {}
 
     async def __aenter__(self):

@@ -325,7 +325,7 @@ from asyncua import Client, ua
 
 async def main(endpoint):
     out = {}
-    async with Client(endpoint, timeout=30) as c:
+    async with Client(endpoint, timeout=30, watchdog_intervall=10) as c:  # 1 s probes drop it on a busy host
         await c.load_data_type_definitions()
         ns = await c.get_namespace_index("http://opcfoundation.org/UA/MachineVision")
         vs = await c.nodes.objects.get_child(f"{ns}:VisionSystem")

@@ -60,8 +60,9 @@ def test_the_recipe_sets_processing_and_verdict_limits(station):
     assert tight["metrics"]["limits"]["max_foil_misalignment_mm"] == 0.0
     assert tight["metrics"]["limits"]["min_valid_fraction"] == 0.9  # from [verdict]: not set by the recipe
     assert loose["verdict"] == "pass", loose["metrics"]["reasons"]
-    assert loose["metrics"]["limits"] == {"max_foil_misalignment_mm": 5.0, "foil_area_mm2": None,
-                                          "min_valid_fraction": 0.5}
+    limits = loose["metrics"]["limits"]
+    assert (limits["max_foil_misalignment_mm"], limits["min_valid_fraction"]) == (5.0, 0.5)  # the recipe's
+    assert limits["foil_coverage"] == station.daemon.profile.verdict.foil_coverage  # [verdict]'s: not set by it
     checks = {c["rule"]: c for c in loose["metrics"]["checks"]}
     assert checks["max_foil_misalignment_mm"]["limit"] == 5.0 and checks["max_foil_misalignment_mm"]["ok"]
 
