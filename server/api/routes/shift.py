@@ -4,7 +4,7 @@ page's fault banners (writes: ``Authorization: Bearer``)."""
 from __future__ import annotations
 
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictInt
 
 from server.api.deps import DaemonDep, ReadAuth, WriteAuth
 
@@ -27,8 +27,10 @@ def reset_shift(daemon: DaemonDep) -> dict:
 class FaultsAck(BaseModel):
     """What was seen: failed inspections up to store sequence ``seq``, and/or the device fault ``fault``."""
 
-    seq: int | None = Field(None, ge=0, description="the newest failed inspection's seq acknowledged")
-    fault: str | None = Field(None, max_length=2000, description="the device-fault reason acknowledged")
+    model_config = ConfigDict(extra="forbid")
+
+    seq: StrictInt | None = Field(None, ge=0, description="the newest failed inspection's seq acknowledged")
+    fault: str | None = Field(None, min_length=1, max_length=2000, description="the device-fault reason acknowledged")
 
 
 @router.post("/faults/ack", dependencies=[WriteAuth])
