@@ -239,7 +239,7 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
 
 def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path, browser):
     from bench._daemon import small_profile
-    from drivers.lights.simulated import SimulatedDevice, SimulatedLightController
+    from drivers.lights.simulated import FaultPlan, SimulatedDevice, SimulatedLightController
     from server.station_factory import build_rig
     from tests.server.conftest import TOKEN, LiveServer
 
@@ -255,9 +255,8 @@ def test_a_device_fault_shows_a_banner_with_what_to_do_until_it_clears(tmp_path,
             assert page.locator(".fault-banner").count() == 0
             job = srv.client.post("/v1/inspections", json={"part_id": "before-fault"}).json()["id"]
             page.wait_for_selector(f'tr[data-id="{job}"] td.state:text-is("done")', timeout=120_000)
+            board.faults = FaultPlan(unplug_after=board.lines_seen + 6)  # the cable is pulled mid-capture
             hit = srv.client.post("/v1/inspections", json={"part_id": "hit-by-fault"}).json()["id"]
-            page.wait_for_selector(f'#progress [data-id="{hit}"] progress[value]', timeout=60_000)
-            board.unplug()  # mid-run, mid-capture: the cable is pulled
             banner = page.wait_for_selector('.fault-banner[role="alert"]:not(.failed-parts)', timeout=30_000)
             text = banner.inner_text()
             assert text.startswith("FAULT") and "lights" in text
