@@ -173,12 +173,11 @@ def depth_from_normals(
         m = m.astype(bool, copy=False)
     if not m.any():
         raise ValueError("mask is empty: no pixel to integrate")
-    _check_finite(n, m)
     scale = 1.0 if pixel_size_mm is None else float(pixel_size_mm)
     if m.all() and min(h, w) >= 2:  # the full frame: exact DCT solve in float32, no mask bookkeeping
-        z = _dct_poisson(_full_frame_rhs(n, nz_min), overwrite=True)
-        z -= z.mean(dtype=np.float64)
-        return np.multiply(z, np.float32(0.5 * scale), out=z)  # 0.5: the right-hand side is 2 D^T g
+        # 0.5: the right-hand side is 2 D^T g; zero mean: the DCT's constant mode is set to 0
+        return _dct_poisson(_full_frame_rhs(n, nz_min, check_finite=True), overwrite=True, gain=0.5 * scale)
+    _check_finite(n, m)
     rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
     mb = m[box]
@@ -199,7 +198,7 @@ def depth_from_normals(
     return out
 
 
-def _full_frame_rhs(n: np.ndarray, nz_min: float, rows_per_strip: int = 128) -> np.ndarray:
+def _full_frame_rhs(n: np.ndarray, nz_min: float, rows_per_strip: int = 32, *, check_finite: bool = False) -> np.ndarray:
     """``2 D^T g`` of the whole frame (float32), straight from the normals, in threaded row strips.
 
     With the trapezoidal pair gradients, the divergence at an inner pixel is
@@ -208,12 +207,15 @@ def _full_frame_rhs(n: np.ndarray, nz_min: float, rows_per_strip: int = 128) -> 
     along rows); at the frame's edge the missing pair drops out. This gives
     :func:`_divergence` of :func:`surface_gradients`, times 2, in a few
     passes per strip (numpy releases the GIL, so the strips run on
-    :data:`FFT_WORKERS` threads). Needs ``h, w >= 2``.
+    :data:`FFT_WORKERS` threads; a strip of 32 rows stays in the core's
+    cache between its passes). Needs ``h, w >= 2``. With ``check_finite``,
+    each strip also checks its own normals while they are in cache, and a
+    NaN / infinite normal raises :func:`_check_finite`'s ``ValueError``.
     """
     h, w = n.shape[:2]
     out = np.empty((h, w), np.float32)
 
-    def strip(r0: int) -> None:
+    def strip(r0: int) -> bool:
         r1 = min(r0 + rows_per_strip, h)
         lo, hi = max(r0 - 1, 0), min(r1 + 1, h)
         blk = n[lo:hi]
@@ -233,9 +235,12 @@ def _full_frame_rhs(n: np.ndarray, nz_min: float, rows_per_strip: int = 128) -> 
             o[0] -= c[0] + c[1]
         if r1 == h:
             o[-1] += c[h - 2 - lo] + c[h - 1 - lo]
+        return not check_finite or bool(np.isfinite(blk[r0 - lo:r1 - lo]).all())
 
     with ThreadPoolExecutor(max_workers=FFT_WORKERS) as pool:
-        list(pool.map(strip, range(0, h, rows_per_strip)))
+        finite = all(pool.map(strip, range(0, h, rows_per_strip)))
+    if not finite:
+        _check_finite(n, np.ones((h, w), bool))  # raises, naming the first bad pixel
     return out
 
 
@@ -288,21 +293,52 @@ def _laplacian_eigenvalues(shape: tuple[int, int]) -> np.ndarray:
     return lam
 
 
-def _dct_poisson(b: np.ndarray, lam: np.ndarray | None = None, *, overwrite: bool = False) -> np.ndarray:
-    """Zero-mean solution of ``L z = b`` with ``L`` the full-rectangle Neumann Laplacian.
+def _dct_poisson(b: np.ndarray, lam: np.ndarray | None = None, *, overwrite: bool = False,
+                 gain: float = 1.0) -> np.ndarray:
+    """Zero-mean solution of ``L z = gain * b`` with ``L`` the full-rectangle Neumann Laplacian.
 
     Computed in float32 (twice as fast as float64; relative error ~1e-7,
     far below the discretisation error), on :data:`FFT_WORKERS` threads
-    (pocketfft splits the 1-D transforms of each axis among them). With
-    ``overwrite``, a float32 ``b`` may be destroyed (one 4-byte-per-pixel
-    buffer less).
+    (pocketfft splits the 1-D transforms of each axis among them). The mean
+    is removed by zeroing the constant DCT mode. With ``overwrite``, a
+    float32 ``b`` may be destroyed (one 4-byte-per-pixel buffer less).
+    ``lam``: the eigenvalues (:func:`_laplacian_eigenvalues`) of a caller
+    that solves many times on one shape; without it, the spectrum is divided
+    by ``lh[i] + lw[j]`` in threaded row strips, never materialising the
+    eigenvalue array.
+
+    The frame is not padded to a faster FFT length: the DCT-II diagonalises
+    the Neumann Laplacian of exactly this ``h x w`` grid, and zero-padding
+    would couple the border to the pad (a different, biased solution).
+    pocketfft handles any length (mixed radix, Bluestein for large primes).
     """
-    if lam is None:
-        lam = _laplacian_eigenvalues(b.shape)
     f = scipy.fft.dctn(b.astype(np.float32, copy=False), type=2, norm="ortho", overwrite_x=overwrite,
                        workers=FFT_WORKERS)
-    f /= lam
+    if lam is not None:
+        f /= lam
+        if gain != 1.0:
+            f *= np.float32(gain)
+    else:
+        _divide_spectrum(f, gain)
     return scipy.fft.idctn(f, type=2, norm="ortho", overwrite_x=True, workers=FFT_WORKERS)
+
+
+def _divide_spectrum(f: np.ndarray, gain: float, rows_per_strip: int = 64) -> None:
+    """``f *= gain / lam`` in place, ``lam[i, j] = lh[i] + lw[j]`` built per row strip; the constant mode -> 0."""
+    h, w = f.shape
+    inv = np.float32(1.0 / gain)
+    lh = ((2.0 - 2.0 * np.cos(np.pi * np.arange(h) / h)) * inv).astype(np.float32)
+    lw = ((2.0 - 2.0 * np.cos(np.pi * np.arange(w) / w)) * inv).astype(np.float32)
+
+    def strip(r0: int) -> None:
+        r1 = min(r0 + rows_per_strip, h)
+        lam = np.add.outer(lh[r0:r1], lw)
+        if r0 == 0:
+            lam[0, 0] = np.inf  # the constant mode: the integration constant, zero mean
+        np.divide(f[r0:r1], lam, out=f[r0:r1])
+
+    with ThreadPoolExecutor(max_workers=FFT_WORKERS) as pool:
+        list(pool.map(strip, range(0, h, rows_per_strip)))
 
 
 def _masked_laplacian(mask: np.ndarray) -> scipy.sparse.csr_matrix:
