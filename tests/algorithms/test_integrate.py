@@ -225,3 +225,13 @@ def test_full_frame_float32_path_matches_the_float64_solve():
     assert z.dtype == np.float32 and abs(float(z.mean())) < 1e-6 * np.ptp(ref)
     assert np.abs(z - ref).max() < 1e-4 * np.ptp(ref)
     assert rel_rms(z, z_true * 0.05, np.ones(z.shape, bool)) < 0.01
+
+
+@pytest.mark.parametrize("channel, value", [(2, np.inf), (2, -np.inf), (0, np.nan), (1, -np.inf)])
+def test_full_frame_refuses_one_bad_normal_in_a_later_strip(channel, value):
+    """The full-frame path checks finiteness strip by strip: one bad normal in the third strip is found and named."""
+    n = np.zeros((70, 9, 3), np.float32)
+    n[..., 2] = 1.0
+    n[67, 4, channel] = value
+    with pytest.raises(ValueError, match=r"1 mask pixels \(first at row 67, column 4\)"):
+        depth_from_normals(n, mask=np.ones((70, 9), bool))
