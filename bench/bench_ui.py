@@ -104,8 +104,13 @@ def _html(url: str) -> dict:
 _RESOURCES = """() => {
   const nav = performance.getEntriesByType("navigation")[0];
   const res = performance.getEntriesByType("resource");
-  return {names: res.map(r => r.name.split("/").slice(-2).join("/") + " " + r.transferSize), requests: 1 + res.length, bytes: nav.transferSize + res.reduce((a, r) => a + r.transferSize, 0),
-          load_s: nav.loadEventEnd / 1000};
+  const ms = (t) => Math.round(t);
+  return {names: ["HTML " + nav.transferSize + " B, response end " + ms(nav.responseEnd) + " ms, DOMContentLoaded "
+                  + ms(nav.domContentLoadedEventEnd) + " ms, load " + ms(nav.loadEventEnd) + " ms"].concat(
+            res.map(r => r.name.split("/").slice(-2).join("/") + " " + r.transferSize + " B "
+                         + ms(r.startTime) + "-" + ms(r.responseEnd) + " ms")),
+          requests: 1 + res.length, bytes: nav.transferSize + res.reduce((a, r) => a + r.transferSize, 0),
+          load_s: nav.loadEventEnd / 1000, dcl_s: nav.domContentLoadedEventEnd / 1000};
 }"""
 
 
@@ -119,18 +124,26 @@ def _browser_loads(url: str, viewport: tuple[int, int], js: bool) -> dict:
             for _ in range(REPEAT_BROWSER + 1):  # the first warms the daemon's caches and is not kept
                 ctx = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}, java_script_enabled=js)
                 page = ctx.new_page()
+                cdp = page.context.new_cdp_session(page)
+                cdp.send("Performance.enable")
                 page.goto(url + "/", wait_until="load")
                 runs.append(page.evaluate(_RESOURCES) if js else _no_js_figures(page))
+                metrics = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+                runs[-1]["names"].append("renderer, s: " + ", ".join(  # where the browser's own time went
+                    f"{k} {metrics.get(k, 0):.3f}" for k in ("ScriptDuration", "RecalcStyleDuration",
+                                                              "LayoutDuration", "TaskDuration")))
                 ctx.close()
         finally:
             b.close()
     runs = runs[1:]
     if os.environ.get("BENCH_UI_VERBOSE"):
-        print(viewport, js, runs[-1].get("names"), file=sys.stderr)
+        print(viewport, "JavaScript on" if js else "JavaScript off", *runs[-1].get("names"), sep="\n  ",
+              file=sys.stderr)
     return {"case": f"first load {viewport[0]}x{viewport[1]}{'' if js else ', JavaScript off'}",
             "requests": runs[-1]["requests"], "bytes": runs[-1]["bytes"],
             "median_s": round(statistics.median(r["load_s"] for r in runs), 4),
-            "max_s": round(max(r["load_s"] for r in runs), 4)}
+            "max_s": round(max(r["load_s"] for r in runs), 4),
+            "dcl_median_s": round(statistics.median(r["dcl_s"] for r in runs), 4)}
 
 
 def _no_js_figures(page) -> dict:
@@ -143,10 +156,27 @@ def _no_js_figures(page) -> dict:
     return json.loads(nav["result"]["value"])
 
 
-def run(quick: bool = False) -> list[dict]:
+def _options(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m bench ui --", description="options of bench ui")
+    ap.add_argument("--data", type=Path, help="keep the seeded data folder here and reuse it when it is already "
+                                              "seeded (the seeding is most of the run's time)")
+    return ap.parse_args(argv or [])
+
+
+def run(quick: bool = False, argv: list[str] | None = None) -> list[dict]:
+    """The table's rows (module docstring); ``argv``: the options after ``python -m bench ui --``."""
+    opts = _options(argv)
+    size = 128 if quick else 512
     with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "data"
-        profile = seed(data, 128 if quick else 512, 4 if quick else REAL)
+        folder = opts.data or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        data = folder / "data"
+        profile = folder / "ring24-bench-ui.toml"
+        if not (profile.exists() and (data / f"seeded-{size}").exists()):
+            if data.exists():
+                raise SystemExit(f"bench ui: {data} exists but was not seeded at {size} px: pick another --data")
+            profile = seed(data, size, 4 if quick else REAL)
+            (data / f"seeded-{size}").touch()
         from server.store import JobStore
 
         store = JobStore(data)
@@ -160,7 +190,7 @@ def run(quick: bool = False) -> list[dict]:
                     _browser_loads(url, (1366, 768), False)]
             for r in rows:
                 r["stored"] = stored
-                r["frame_px"] = 128 if quick else 512
+                r["frame_px"] = size
         finally:
             stop(proc)
     return rows

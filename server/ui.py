@@ -145,38 +145,48 @@ def _foil_line(job: InspectionPublic) -> str:
     return f'<p class="foil">foil misalignment <strong>{value:.3f} mm</strong>{_e(lim)}{dxdy}</p>'
 
 
-_LAZY = ' loading="lazy"'  # views after the first start hidden and lazy: not fetched until shown
+def _figure(job: InspectionPublic, key: str, label: str, href: str, geometry: dict | None) -> str:
+    """One large view: the display-size preview (the stack GIF itself), linked to the full image (``data-full``:
+    what a zoom loads), with the SVG layer of :mod:`server.ui_overlay` over it."""
+    src = _e(href) if key == "stack" else f"/ui/inspections/{_e(job.id)}/view/{_e(key)}.png"
+    limit = next((c.get("limit") for c in job.metrics.get("checks", [])
+                  if c.get("rule") == "max_foil_misalignment_mm"), None)
+    layer = ui_overlay.overlay_svg(geometry, job.metrics, limit, arrow=key == "foil-overlay") if geometry else ""
+    return (f'<figure data-view="{_e(key)}"><div class="frame"><div class="canvas"><a href="{_e(href)}">'
+            f'<img alt="{_e(label)} of part {_e(job.part_id)}" src="{src}" data-full="{_e(href)}"></a>{layer}'
+            f'</div></div><figcaption>{_e(label)}</figcaption></figure>')
 
 
-def last_fragment(job: InspectionPublic | None, geometry: dict | None = None) -> str:
+def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, view: str | None = None) -> str:
     """The last finished part, large: verdict banner, foil misalignment vs limit, a view switcher.
 
     ``geometry`` (:func:`server.ui_overlay.geometry`: frame size, pixel
     size, foil centroid) adds an SVG layer over each view: the scale bar,
     and on the foil overlay the misalignment arrow with its value and the
-    limit. Views after the first are rendered ``hidden`` (and lazy), so the
-    first load fetches one image; ``relief.js`` un-hides the switcher's
-    buttons, shows one view at a time and zooms a view where it is clicked.
-    Without JavaScript ``static/noscript.css`` (in a ``<noscript>``) shows
-    every view one under the other, each a link to the full image.
+    limit. Only the view ``view`` (a key of the switcher; the first, the foil
+    overlay, when absent or unknown) is in the page; the others are inert
+    ``<template>`` elements, fetched by nobody until chosen, so the first load is
+    one display-size preview (``/ui/inspections/{id}/view/NAME``) with or
+    without JavaScript. The switcher is a GET form: without JavaScript a
+    button reloads ``/?view=KEY``; ``relief.js`` instead shows the chosen
+    view in place (from its template), keeps the choice across refreshes
+    and zooms a view where it is clicked (loading the full image).
     """
     if job is None:
         return '<section class="last"><h2>Last part</h2><p>no finished inspection yet</p></section>'
     views = _views(job)
+    keys = [k for k, _, _ in views]
+    shown = view if view in keys else (keys[0] if keys else None)
     buttons = "".join(
-        f'<button type="button" data-view="{_e(k)}" aria-pressed="{"true" if i == 0 else "false"}">{_e(lab)}</button>'
-        for i, (k, lab, _) in enumerate(views))
-    m = job.metrics
-    limit = next((c.get("limit") for c in m.get("checks", []) if c.get("rule") == "max_foil_misalignment_mm"), None)
+        f'<button type="submit" name="view" value="{_e(k)}" data-view="{_e(k)}"'
+        f' aria-pressed="{"true" if k == shown else "false"}">{_e(lab)}</button>' for k, lab, _ in views)
     figures = "".join(
-        f'<figure data-view="{_e(k)}"{" hidden" if i else ""}><div class="frame"><div class="canvas"><a href="{_e(h)}">'
-        f'<img alt="{_e(lab)} of part {_e(job.part_id)}"{_LAZY if i else ""} src="{_e(h)}"></a>'
-        + (ui_overlay.overlay_svg(geometry, m, limit, arrow=k == "foil-overlay") if geometry else "")
-        + f'</div></div><figcaption>{_e(lab)}</figcaption></figure>' for i, (k, lab, h) in enumerate(views)
+        _figure(job, k, lab, h, geometry) if k == shown else
+        f'<template data-view="{_e(k)}">{_figure(job, k, lab, h, geometry)}</template>' for k, lab, h in views
     ) or "<p>no views</p>"
+    switcher = f'<form class="switcher" method="get" action="/#last">{buttons}</form>' if views else ""
     return (f'<section class="last"><h2>Last part <a href="/inspections/{_e(job.id)}">{_e(job.part_id)}</a>'
-            f' <small>{_e(_ago(job.created_at))}</small></h2>{banner(job)}{_foil_line(job)}'
-            f'<div class="switcher" hidden>{buttons}</div>'
+            f' <small>{_e(_ago(job.created_at))}</small></h2>{banner(job)}{_foil_line(job)}{switcher}'
             f'<p class="zoom-hint" hidden>click a view to zoom in (3x) where you click; click again to zoom out</p>'
             f'<div class="large-views">{figures}</div></section>')
 

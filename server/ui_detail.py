@@ -20,7 +20,7 @@ import numpy as np
 from server.models import InspectionPublic
 
 __all__ = ["detail_fragment", "report_rows", "fmt_value", "frame_preview", "frame_index", "thumbnail",
-           "FRAME_PREVIEW_PX"]
+           "FRAME_PREVIEW_PX", "VIEW_PREVIEW_PX"]
 
 #: Longest side (px) of a frame's preview in the strip.
 FRAME_PREVIEW_PX = 160
@@ -131,9 +131,16 @@ def _preview(path: str, mtime_ns: int, max_side: int) -> bytes:
     return png((shown * 255 + 0.5).astype(np.uint8))
 
 
+#: Longest side (px) of a large view's preview on ``/`` (its box is at most 70 % of a 768 px panel's height).
+VIEW_PREVIEW_PX = 640
+
+#: JPEG quality of thumbnails and previews (the stored PNG is the full image: a zoom or a download).
+JPEG_QUALITY = 88
+
+
 @lru_cache(maxsize=256)
 def _thumb(path: str, mtime_ns: int, max_side: int) -> bytes:
-    from algorithms.encode import png
+    from algorithms.errors import CorruptImageError
     from algorithms.stack import read_image
 
     import cv2
@@ -143,12 +150,18 @@ def _thumb(path: str, mtime_ns: int, max_side: int) -> bytes:
     scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
         img = cv2.resize(img, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-    return png((np.clip(img, 0.0, 1.0) * 255 + 0.5).astype(np.uint8))
+    rgb = (np.clip(img, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1] if rgb.ndim == 3 else rgb,
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise CorruptImageError(f"{path}: cannot be encoded as JPEG", path)
+    return buf.tobytes()
 
 
 def thumbnail(path: Path, max_side: int = 96) -> bytes:
-    """An 8-bit RGB PNG of a view (normal map, overlay, albedo), scaled down to ``max_side`` px (area
-    average), for the list of last inspections; cached per file and modification time.
+    """A JPEG of a view (normal map, overlay, albedo), scaled down (area average) to ``max_side`` px on its
+    long side (never up), for the list of last inspections (96 px) and the large views of ``/``
+    (:data:`VIEW_PREVIEW_PX`); cached per file and modification time.
 
     Raises
     ------

@@ -32,7 +32,7 @@
       for (const w of todo) {
         if (w === "station") { swap("station", "/ui/station"); swap("fault", "/ui/fault"); }
         if (w === "progress") swap("progress", "/ui/progress");
-        if (w === "last") swap("last", "/ui/last").then(switcher);
+        if (w === "last") swap("last", "/ui/last" + (view ? "?view=" + encodeURIComponent(view) : "")).then(switcher);
         if (w === "inspections") swap("inspections", "/ui/inspections");
         if (w === "shift") swap("shift", "/ui/shift");
         if (w === "detail" && watch) swap("detail", "/ui/inspections/" + encodeURIComponent(watch));
@@ -96,7 +96,9 @@
     if (!(known ? moveBar(d) : addBar(d))) refresh("progress");
   }
 
-  // The last part's view switcher: one view at a time, the choice kept across refreshes.
+  // The last part's view switcher: one view at a time, the choice kept across refreshes. The server renders
+  // the chosen view and the others as inert <template>s (nothing fetched); a view is made from its template
+  // the first time it is chosen.
   let view = null;
   function switcher() {
     const box = document.getElementById("last");
@@ -104,14 +106,20 @@
     const buttons = box.querySelectorAll(".switcher button");
     if (!buttons.length) return;
     const keys = Array.from(buttons, (b) => b.dataset.view);
-    const shown = keys.includes(view) ? view : keys[0];
-    box.querySelector(".switcher").hidden = false;
+    const pressed = box.querySelector('.switcher button[aria-pressed="true"]');
+    const shown = keys.includes(view) ? view : (pressed ? pressed.dataset.view : keys[0]);
+    const views = box.querySelector(".large-views");
+    if (views && !views.querySelector('figure[data-view="' + CSS.escape(shown) + '"]')) {
+      const t = views.querySelector('template[data-view="' + CSS.escape(shown) + '"]');
+      if (t) views.append(t.content.cloneNode(true));
+    }
     const hint = box.querySelector(".zoom-hint");
     if (hint) hint.hidden = false;
     for (const b of buttons) b.setAttribute("aria-pressed", b.dataset.view === shown ? "true" : "false");
     for (const f of box.querySelectorAll(".large-views figure")) f.hidden = f.dataset.view !== shown;
   }
-  // Click-to-zoom on a large view: 3x, centred where it was clicked; a second click zooms out.
+  // Click-to-zoom on a large view: 3x, centred where it was clicked, with the full image (the page shows a
+  // display-size preview); a second click zooms out.
   document.addEventListener("click", (ev) => {
     const canvas = ev.target.closest && ev.target.closest("#last .large-views .canvas");
     if (!canvas) return;
@@ -120,6 +128,8 @@
     const r = canvas.getBoundingClientRect();
     const fx = (ev.clientX - r.left) / r.width, fy = (ev.clientY - r.top) / r.height;
     const zoomed = frame.classList.toggle("zoomed");
+    const img = canvas.querySelector("img");
+    if (zoomed && img && img.dataset.full && img.getAttribute("src") !== img.dataset.full) img.src = img.dataset.full;
     if (zoomed) {
       frame.scrollLeft = fx * canvas.offsetWidth - frame.clientWidth / 2;
       frame.scrollTop = fy * canvas.offsetHeight - frame.clientHeight / 2;
@@ -128,6 +138,7 @@
   document.addEventListener("click", (ev) => {
     const b = ev.target.closest && ev.target.closest("#last .switcher button");
     if (!b) return;
+    ev.preventDefault();  // without JavaScript the switcher is a GET form: /?view=KEY
     view = b.dataset.view;
     switcher();
   });

@@ -37,6 +37,11 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         thumb.scroll_into_view_if_needed()  # thumbnails are lazy: the list is below the fold
         page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=thumb.element_handle())
         assert thumb.evaluate("i => i.naturalWidth") == 96  # the 96 px thumbnail, not the full view
+        r = live.client.get(thumb.get_attribute("src"))
+        assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
+        again = live.client.get(thumb.get_attribute("src"), headers={"If-None-Match": r.headers["etag"]})
+        assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == r.headers["etag"]
+        assert live.client.get(f"/ui/inspections/{first}/view/nothing.png").status_code == 404
         assert page.locator("#live.on").count() == 1 or page.wait_for_selector("#live.on", timeout=10_000)
 
         second = live.client.post("/v1/inspections", json={"part_id": "page-2", "foil": True}).json()["id"]
@@ -198,6 +203,9 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert "zoomed" in frame.get_attribute("class") and page.url.endswith("/")  # no navigation
         assert abs(overlay.evaluate("i => i.getBoundingClientRect().width") - 3 * width) < 2
         assert abs(svg.evaluate("s => s.getBoundingClientRect().width") - 3 * width) < 2
+        assert overlay.get_attribute("src").endswith("/artifacts/foil-overlay.png")  # zoomed: the stored PNG
+        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=overlay.element_handle())
+        assert overlay.evaluate("i => i.currentSrc").endswith("/artifacts/foil-overlay.png")
         page.screenshot(path=str(tmp_path / "last-part-zoomed.png"))
         overlay.click(position={"x": 5, "y": 5})
         assert "zoomed" not in frame.get_attribute("class")
@@ -215,14 +223,26 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert gif.get_attribute("src").endswith("/stack.gif")
     finally:
         page.close()
-    # without JavaScript: the same banner and every view, one under the other
+    # without JavaScript: the same banner, one view (its preview), the switcher's buttons reload /?view=KEY
     ctx = browser.new_context(java_script_enabled=False)
     try:
         page = ctx.new_page()
+        fetched = []
+        page.on("request", lambda r: fetched.append(r.url))
         page.goto(live.url + "/")
         assert page.locator("#last .banner").inner_text().startswith(done["verdict"].upper())
-        assert page.locator("#last .switcher").is_hidden()
-        assert page.locator("#last figure:visible").count() == len(labels)
+        assert page.locator("#last .switcher button").all_inner_texts() == labels
+        assert page.locator("#last figure:visible").count() == 1
+        assert page.locator("#last figure:visible img").get_attribute("alt").startswith("foil overlay")
+        views = [u for u in fetched if "/artifacts/" in u or "/view/" in u]
+        assert views == [f"{live.url}/ui/inspections/{job}/view/foil-overlay.png"]  # nothing else, no GIF
+        page.locator(f'#last .switcher button:text-is("{sobel}")').click()
+        page.wait_for_url("**/?view=sobel-*")
+        shown = page.locator("#last figure:visible img")
+        assert page.locator("#last figure:visible").count() == 1 and shown.get_attribute("alt").startswith("Sobel")
+        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=shown.element_handle())
+        assert page.locator(f'#last .switcher button:text-is("{sobel}")').get_attribute("aria-pressed") == "true"
+        assert not any(u.endswith("/stack.gif") for u in fetched)
     finally:
         ctx.close()
     # a phone (390 x 844): nothing overflows the page sideways (wide tables and strips scroll inside their box)

@@ -138,11 +138,22 @@ def test_last_part_views_carry_the_overlay_and_the_stack_gif_is_a_view():
                       metrics={"foil_misalignment_mm": 0.1, "foil_dx_mm": 0.1, "foil_dy_mm": 0.0, "reasons": [],
                                "checks": [{"rule": "max_foil_misalignment_mm", "value": 0.1, "limit": 0.2}]})
     html = last_fragment(job, {"width": 64, "height": 64, "pixel_size_mm": 0.1, "centroid": (30.0, 30.0)})
-    assert '<button type="button" data-view="stack" aria-pressed="false">stack GIF</button>' in html
+    assert ('<form class="switcher" method="get" action="/#last">'
+            '<button type="submit" name="view" value="foil-overlay" data-view="foil-overlay" aria-pressed="true">'
+            'foil overlay</button>') in html  # without JavaScript a button reloads /?view=KEY
+    assert '<button type="submit" name="view" value="stack" data-view="stack" aria-pressed="false">stack GIF</button>' in html
     assert 'data-view="frames' not in html
-    overlay, gif = html.split('<figure data-view="stack" hidden>')
+    overlay, gif = html.split('<template data-view="stack">')  # not chosen: inert, nothing fetched
     assert 'class="arrow"' in overlay and ">0.100 mm</text>" in overlay and ">limit 0.2 mm: within" in overlay
-    assert 'loading="lazy"' in gif and 'loading="lazy"' not in overlay  # hidden views load when shown
+    assert '<figure data-view="foil-overlay">' in overlay and '<figure data-view="foil-overlay">' not in gif
+    base = f"/v1/inspections/{job.id}/artifacts/"
+    assert f'src="/ui/inspections/{job.id}/view/foil-overlay.png" data-full="{base}foil-overlay.png"' in overlay
+    assert f'src="{base}stack.gif" data-full="{base}stack.gif"' in gif  # a preview, zoom the stored view; the GIF itself
+    assert gif.endswith("</template></div></section>")
+    chosen = last_fragment(job, None, view="stack")
+    assert '<template data-view="foil-overlay">' in chosen and '<template data-view="stack">' not in chosen
+    assert 'value="stack" data-view="stack" aria-pressed="true"' in chosen
+    assert last_fragment(job, None, view="nonsense") == last_fragment(job, None)  # unknown: the first view
 
 
 def _station(state="fault", reason="lights: no answer on /dev/ttyACM0"):

@@ -7,9 +7,10 @@ endpoints accept.
 
 from __future__ import annotations
 
+import hashlib
 import json
 
-from fastapi import APIRouter, Form, Query
+from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from algorithms.errors import ReliefError
@@ -35,13 +36,17 @@ def _shift(daemon: Daemon) -> str:
     return ui_shift.shift_fragment(daemon.shift.snapshot(), daemon.shift.recent())
 
 
+#: The last part's view shown (a switcher key, ``server.ui``); without it (or unknown) the foil overlay.
+ViewQuery = Query(None, max_length=64, description="the last part's view to show")
+
+
 @router.get("/", response_class=HTMLResponse, dependencies=[ReadAuth])
-def index(daemon: DaemonDep):
+def index(daemon: DaemonDep, view: str | None = ViewQuery):
     event_id = daemon.broker.last_id
     recent = _recent(daemon)
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
-            f'<div id="last">{_last_html(daemon, _last(recent))}</div>'
+            f'<div id="last">{_last_html(daemon, _last(recent), view)}</div>'
             f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{ui.inspections_fragment(recent)}</div>')
@@ -90,15 +95,15 @@ def _last(recent: list[InspectionPublic]) -> InspectionPublic | None:
     return next((j for j in recent if j.state in ("done", "failed")), None)
 
 
-def _last_html(daemon: Daemon, job: InspectionPublic | None) -> str:
-    """The last part's panel, with the scale bar and the misalignment arrow over its views."""
+def _last_html(daemon: Daemon, job: InspectionPublic | None, view: str | None = None) -> str:
+    """The last part's panel showing ``view``, with the scale bar and the misalignment arrow over its views."""
     geo = None if job is None else ui_overlay.geometry(daemon.store.out_dir(job.id), _report(daemon, job))
-    return ui.last_fragment(job, geo)
+    return ui.last_fragment(job, geo, view)
 
 
 @router.get("/ui/last", response_class=HTMLResponse, dependencies=[ReadAuth])
-def last_fragment(daemon: DaemonDep):
-    return _last_html(daemon, _last(_recent(daemon)))
+def last_fragment(daemon: DaemonDep, view: str | None = ViewQuery):
+    return _last_html(daemon, _last(_recent(daemon)), view)
 
 
 def _progress(daemon: Daemon) -> str:
@@ -149,8 +154,18 @@ def detail_fragment(job_id: str, daemon: DaemonDep):
     return _detail(daemon, job_id)[1]
 
 
+def _image(request: Request, data: bytes, media_type: str) -> Response:
+    """An image the page shows: cacheable for an hour, with a strong ``ETag`` (a hash of the bytes) and
+    ``304 Not Modified`` when the browser already holds it (``If-None-Match``)."""
+    etag = '"' + hashlib.blake2b(data, digest_size=12).hexdigest() + '"'
+    headers = {"Cache-Control": "max-age=3600", "ETag": etag}
+    if etag in [t.strip() for t in request.headers.get("if-none-match", "").split(",")]:
+        return Response(status_code=304, headers=headers)
+    return Response(data, media_type=media_type, headers=headers)
+
+
 @router.get("/ui/inspections/{job_id}/frames/{index}.png", dependencies=[ReadAuth])
-def frame_preview(job_id: str, index: int, daemon: DaemonDep):
+def frame_preview(job_id: str, index: int, daemon: DaemonDep, request: Request):
     """A small 8-bit PNG of frame ``index`` (light ``index`` in capture order) for the page's strip."""
     job = get_job(daemon, job_id)
     name = next((a.name for a in job.artifacts if ui_detail.frame_index(a.name) == index), None)
@@ -161,20 +176,31 @@ def frame_preview(job_id: str, index: int, daemon: DaemonDep):
         data = ui_detail.frame_preview(daemon.store.job_dir(job_id) / name)
     except ReliefError as exc:
         raise ApiError(404, "not_found", f"frame {index} of inspection {job_id!r} cannot be read: {exc}") from exc
-    return Response(data, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
+    return _image(request, data, "image/png")
 
 
-@router.get("/ui/inspections/{job_id}/thumb/{name}", dependencies=[ReadAuth])
-def thumbnail(job_id: str, name: str, daemon: DaemonDep):
-    """A 96 px PNG of one of the inspection's PNG views, for the list of last inspections."""
+def _view_jpeg(daemon: Daemon, job_id: str, name: str, max_side: int) -> bytes:
+    """One of the inspection's PNG views as a JPEG of at most ``max_side`` px (404 naming what is missing)."""
     job = get_job(daemon, job_id)
     if job.artifact(name) is None or not name.endswith(".png") or "/" in name:
         raise ApiError(404, "not_found", f"inspection {job_id!r} has no view {name!r}")
     try:
-        data = ui_detail.thumbnail(daemon.store.out_dir(job_id) / name)
+        return ui_detail.thumbnail(daemon.store.out_dir(job_id) / name, max_side)
     except ReliefError as exc:
         raise ApiError(404, "not_found", f"view {name!r} of inspection {job_id!r} cannot be read: {exc}") from exc
-    return Response(data, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
+
+
+@router.get("/ui/inspections/{job_id}/thumb/{name}", dependencies=[ReadAuth])
+def thumbnail(job_id: str, name: str, daemon: DaemonDep, request: Request):
+    """A 96 px JPEG of the PNG view ``name``, for the list of last inspections."""
+    return _image(request, _view_jpeg(daemon, job_id, name, 96), "image/jpeg")
+
+
+@router.get("/ui/inspections/{job_id}/view/{name}", dependencies=[ReadAuth])
+def view_preview(job_id: str, name: str, daemon: DaemonDep, request: Request):
+    """The PNG view ``name`` as a JPEG of at most ``ui_detail.VIEW_PREVIEW_PX`` px: the last part's large view
+    on ``/`` (a zoom and the link load the stored PNG)."""
+    return _image(request, _view_jpeg(daemon, job_id, name, ui_detail.VIEW_PREVIEW_PX), "image/jpeg")
 
 
 @router.get("/login")
