@@ -134,12 +134,15 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
     chromatic = chromatic & (m > 4.0 * sref)
     bright = bright & (m > 6.0 * sref)
     ratio = g / np.maximum(m, 1e-6)
-    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), bright, p, deconvolve=True,
+    # ink ratios from every chromatic pixel that is not an ink-paper mixture: selecting the well-exposed
+    # ones instead (``bright``) selects by the glow too at high noise (only pixels lit and glowing pass)
+    mixed = _mixtures(m, chromatic, sig, p.field_radius)
+    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), chromatic & ~mixed, p, deconvolve=True,
                            percentile=p.refine_percentile)
     known = chromatic & np.isfinite(b[hb])
     s_pix, _ = _per_pixel(g, m, hb, q, b, sig, known)
     start = _smooth_field(s_pix, known, t, p.field_radius)
-    field, sd = _refine(g, m, hb, q, b, sig, known, bright, start, p)
+    field, sd = _refine(g, m, hb, q, b, sig, known, bright, start, p, mixed)
     sd = np.sqrt(np.square(sd) + np.square(b_unc[hb] * m))  # noise and ratio uncertainty
     field = np.clip(np.minimum(field, t + 2.0 * sref), 0.0, None)  # diffuse >= 0, up to the noise of t
     return field, sd, int(np.isfinite(b).sum())
@@ -188,7 +191,7 @@ def _per_pixel(g, m, hb, q, b, sig, known):
     return s, var
 
 
-def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams):
+def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams, mixed):
     """``(field, sd)``: inlier means over adaptive scales, alternated with the inks' ratios.
 
     Inliers are the known pixels within ``outlier_sd`` noise deviations of the
@@ -207,7 +210,7 @@ def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams):
     s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
     # spikes (1-2 px: ink-ink edge pixels) stand above the 3 x 3 opening; a highlight's profile does not
     spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
-    pure = known & ~_mixtures(m, known, sig, p.field_radius) & ~spikes
+    pure = known & ~mixed & ~spikes  # (mixed: :func:`_mixtures` of the chromatic pixels)
     for k in range(p.refine_rounds):
         dev = (s_pix - field) / np.sqrt(var_pix)
         inl = pure if k == 0 else pure & (dev < HI_SD) & (dev > -p.outlier_sd)
