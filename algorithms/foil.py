@@ -71,6 +71,7 @@ import numpy as np
 from algorithms.foil_auto import auto_foil
 from algorithms.foil_morph import disk as _disk
 from algorithms.foil_morph import fill_holes as _fill_holes
+from algorithms.foil_subpixel import outline_coverage
 from algorithms.stack import ImageStack
 
 __all__ = [
@@ -113,6 +114,10 @@ class FoilResult:
     candidate : (h, w) bool or None
         With ``foil_uncertain``: the mask the method would have given (for
         display and diagnosis only; never measured).
+    coverage : (h, w) float32 or None
+        Sub-pixel foil coverage (:func:`algorithms.foil_subpixel.outline_coverage`):
+        1 inside, 0 outside, the unmixed foil share on the outline pixels;
+        what :func:`foil_misalignment` should be given. None with an empty mask.
     """
 
     mask: np.ndarray
@@ -124,6 +129,7 @@ class FoilResult:
     verdict: str = "foil"
     reason: str | None = None
     candidate: np.ndarray | None = None
+    coverage: np.ndarray | None = None
 
     @property
     def uncertain(self) -> bool:
@@ -147,6 +153,11 @@ class Misalignment:
         shift, in [0, 1] (0: nothing to measure).
     dx_px, dy_px : float
         The same shift in pixels (x right, y up).
+    uncertain : bool
+        True when the match is not trustworthy (nothing to match, best shift
+        on the search border, a second match nearly as good, or edges of one
+        direction only); ``reason`` says which.
+    reason : str or None
     """
 
     dx_mm: float | None
@@ -156,6 +167,8 @@ class Misalignment:
     confidence: float
     dx_px: float
     dy_px: float
+    uncertain: bool = False
+    reason: str | None = None
 
     def to_dict(self) -> dict:
         r = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
@@ -163,6 +176,7 @@ class Misalignment:
             "dx_mm": r(self.dx_mm), "dy_mm": r(self.dy_mm), "magnitude_mm": r(self.magnitude_mm),
             "angle_deg": round(float(self.angle_deg), 2), "confidence": round(float(self.confidence), 3),
             "dx_px": round(float(self.dx_px), 3), "dy_px": round(float(self.dy_px), 3),
+            "uncertain": bool(self.uncertain), "reason": self.reason,
         }
 
 
@@ -182,10 +196,11 @@ def _finish(mask: np.ndarray, stack: ImageStack, stats: dict, t0: float) -> Foil
     cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     area = int(mask.sum())
     ps = stack.pixel_size_mm
-    stats["seconds"] = time.perf_counter() - t0
     candidate = stats.pop("candidate", None)
+    coverage = outline_coverage(stack.frames, mask) if area else None
+    stats["seconds"] = time.perf_counter() - t0
     return FoilResult(mask, area, None if ps is None else area * ps * ps, [c.reshape(-1, 2) for c in cs], stats,
-                      stats.get("confidence"), stats["verdict"], stats.get("reason"), candidate)
+                      stats.get("confidence"), stats["verdict"], stats.get("reason"), candidate, coverage)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -428,6 +443,39 @@ def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **par
 # ----------------------------------------------------------------------------- misalignment
 
 
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _level_field(relief, window_px: int, min_height: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Signed field whose zero level set is the emboss outline, and where that outline is strong.
+
+    A mask gives ``+-0.5`` (its outline the pixel edges between raised and
+    flat: the symmetric definition); a height map ``z - mid`` with ``mid`` the
+    mid-height of the local window (slow drifts of integrated normals cancel),
+    strong where the local range is at least ``min_height`` (default a third
+    of the largest).
+    """
+    r = np.asarray(relief)
+    if r.ndim == 3 and r.shape[-1] == 3:
+        from algorithms.integrate import depth_from_normals
+
+        r = np.nan_to_num(depth_from_normals(r.astype(np.float32)), nan=0.0)
+    if r.ndim != 2:
+        raise ValueError(f"relief must be (h, w) (mask or height) or (h, w, 3) normals, got shape {r.shape}")
+    if r.dtype == bool:
+        return r.astype(np.float32) - np.float32(0.5), np.ones(r.shape, bool)
+    z = r.astype(np.float32)
+    if not np.all(np.isfinite(z)):
+        raise ValueError("relief height map has NaN or infinite values")
+    ker = np.ones((window_px | 1, window_px | 1), np.uint8)
+    hi = cv2.dilate(z, ker)
+    lo = cv2.erode(z, ker)
+    rng = hi - lo
+    thr = float(rng.max()) / 3.0 if min_height is None else float(min_height)
+    return z - 0.5 * (hi + lo), rng >= thr
+
+
 def emboss_edges(relief, *, window_px: int = 21, min_height: float | None = None) -> np.ndarray:
     """``(h, w)`` bool: the outline of the embossing, one pixel thin.
 
@@ -445,44 +493,133 @@ def emboss_edges(relief, *, window_px: int = 21, min_height: float | None = None
         Smallest local height range that counts as an edge (default: a third
         of the largest local range).
     """
-    r = np.asarray(relief)
-    if r.ndim == 3 and r.shape[-1] == 3:
-        from algorithms.integrate import depth_from_normals
+    return _edge_pixels(*_level_field(relief, window_px, min_height))
 
-        r = np.nan_to_num(depth_from_normals(r.astype(np.float32)), nan=0.0)
-    if r.ndim != 2:
-        raise ValueError(f"relief must be (h, w) (mask or height) or (h, w, 3) normals, got shape {r.shape}")
-    if r.dtype == bool:
-        raised = r
-        strong = np.ones(r.shape, bool)
-    else:
-        z = r.astype(np.float32)
-        if not np.all(np.isfinite(z)):
-            raise ValueError("relief height map has NaN or infinite values")
-        ker = np.ones((window_px | 1, window_px | 1), np.uint8)
-        hi = cv2.dilate(z, ker)
-        lo = cv2.erode(z, ker)
-        rng = hi - lo
-        thr = float(rng.max()) / 3.0 if min_height is None else float(min_height)
-        raised = z > 0.5 * (hi + lo)
-        strong = rng >= thr
-    raised_u8 = raised.astype(np.uint8)
-    edge = raised & (cv2.erode(raised_u8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
+
+def _edge_pixels(g: np.ndarray, strong: np.ndarray) -> np.ndarray:
+    """Raised pixels (``g > 0``) with a flat 8-neighbour, where the outline is ``strong``."""
+    raised = g > 0
+    edge = raised & (cv2.erode(raised.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
     return edge & strong
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+def _crossings(g: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel zero crossings of ``g`` between 4-neighbours, with unit normals.
+
+    Returns ``(n, 2)`` points (row, col) on the segment between two
+    neighbouring pixel centres whose ``g > 0`` differ, at the linear
+    interpolation of the zero (the pixel edge for a +-0.5 mask), and ``(n, 2)``
+    unit normals (row, col) towards ``g > 0`` (gradient of ``g`` smoothed by
+    1 px). ``keep``: only pairs with a kept pixel.
+    """
+    pos = g > 0
+    pts = []
+    for axis in (0, 1):
+        lo = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
+        hi = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
+        m = pos[lo] != pos[hi]
+        if keep is not None:
+            m &= keep[lo] | keep[hi]
+        r, c = np.nonzero(m)
+        a, b = g[lo][r, c], g[hi][r, c]
+        t = (a / (a - b)).astype(np.float32)
+        pts.append(np.stack([r + t, c.astype(np.float32)] if axis == 0 else [r.astype(np.float32), c + t], axis=1))
+    p = np.concatenate(pts).astype(np.float32)
+    gs = cv2.GaussianBlur(np.sign(g).astype(np.float32) if g.dtype == bool else g, (0, 0), 1.0)
+    gy, gx = np.gradient(gs)
+    n = np.stack([_bilinear(gy, p[None, :, 1], p[None, :, 0]).ravel(), _bilinear(gx, p[None, :, 1], p[None, :, 0]).ravel()], 1)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return p, n / np.maximum(norm, 1e-12)
+
+def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndarray, float, float]:
+    """Integer chamfer search (Barrow et al. 1977): the best shift (row, col), its cost and the runner-up's.
+
+    Cost of a shift ``s``: mean truncated distance (at ``2 smax`` px) from each
+    foil outline pixel ``p - s`` (``gf > 0`` inside) to the nearest emboss edge pixel. The
+    runner-up is the lowest other local minimum of the cost surface farther
+    than 2 px from the best (``inf`` without one): a second edge that fits
+    almost as well makes the match ambiguous.
+    """
+    rows, cols = np.nonzero(_edge_pixels(gf, np.ones(gf.shape, bool)))
+    dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+    dt = np.minimum(dt, np.float32(2 * smax))  # truncated chamfer: robust to missing foil or emboss parts
+    if rows.size > 4000:  # subsample the outline evenly (cost only)
+        step = rows.size // 4000 + 1
+        rows, cols = rows[::step], cols[::step]
+    shifts = np.arange(-smax, smax + 1)
+    cost = np.empty((shifts.size, shifts.size), np.float32)
+    for a, sr in enumerate(shifts):  # loop over row shifts, vectorised over points and column shifts
+        rr = np.clip(rows - sr, 0, dt.shape[0] - 1)[:, None]
+        cc = np.clip(cols[:, None] - shifts[None, :], 0, dt.shape[1] - 1)
+        cost[a] = dt[rr, cc].mean(axis=0)
+    a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    local = cost <= cv2.erode(cost, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    ia, ib = np.nonzero(local)
+    far = np.maximum(np.abs(ia - a), np.abs(ib - b)) > 2
+    second = float(cost[ia[far], ib[far]].min()) if far.any() else float("inf")
+    return np.array([shifts[a], shifts[b]], np.float64), float(cost[a, b]), second
+
+
+def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol: float = 3.0,
+               iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
+    """Point-to-line ICP for a translation (Chen & Medioni 1992), from the integer shift ``s``.
+
+    Minimises ``sum (n_j . (p_i - s - q_j))^2`` over the foil outline points
+    ``p_i`` whose nearest emboss point ``q_j`` (unit normal ``n_j``) is within
+    ``tol`` px (3: the outline's and the edge's localisation errors of about a
+    pixel each, plus a pixel of residual integer-search error; farther
+    points belong to another edge or to a missed part). Returns the shift (row, col), the residual distances of every
+    foil point (point-to-point, px) and the conditioning of the normal
+    equations (smallest / largest eigenvalue: near 0 when every matched edge
+    has one direction and the shift along it is not observable).
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(q)
+    cond = 0.0
+    for it in range(iters):
+        dist, j = tree.query(p - s, distance_upper_bound=tol)
+        ok = np.isfinite(dist)
+        if ok.sum() < 5:
+            break
+        n = nq[j[ok]].astype(np.float64)
+        r = np.einsum("ij,ij->i", n, p[ok] - s - q[j[ok]])
+        a = n.T @ n
+        ev = np.linalg.eigvalsh(a)
+        cond = float(ev[0] / max(ev[1], 1e-12))
+        if cond < 1e-3:
+            break
+        delta = np.linalg.solve(a, n.T @ r)
+        s = s + delta
+        if it >= 2 and np.hypot(*delta) < 1e-4:
+            break
+    dist, _ = tree.query(p - s)
+    return s, dist, cond
+
+
+#: a runner-up chamfer minimum within this ratio of the best makes the match ambiguous
+AMBIGUOUS_COST_RATIO = 0.8
+#: smallest conditioning of the shift (both directions must be pinned by edges)
+MIN_SHIFT_CONDITIONING = 0.05
 
 
 def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shift_mm: float = 1.0,
                       window_px: int | None = None) -> Misalignment:
-    """Shift of the foil against the embossing it should sit on (chamfer matching).
+    """Shift of the foil against the embossing it should sit on (chamfer matching, then sub-pixel ICP).
+
+    The foil outline and the emboss outline are both taken as sub-pixel level
+    sets (:func:`_crossings`): the pixel edges of a mask (inside / outside
+    symmetric), the 0.5 level of a coverage map, the mid-height crossing of a
+    height map. An integer chamfer search over ``+-max_shift_mm`` [2]_ finds
+    the basin; point-to-line ICP [4]_ refines it. The match is ``uncertain``
+    (with a ``reason``) when the best shift lies on the search border, when a
+    second distinct minimum costs within :data:`AMBIGUOUS_COST_RATIO` of the
+    best, or when the matched edges pin only one direction.
 
     Parameters
     ----------
-    foil_mask : (h, w) bool
-        Extracted foil (:func:`extract_foil`).
+    foil_mask : (h, w) bool or float
+        Extracted foil (:func:`extract_foil`), or its coverage in [0, 1].
     relief : (h, w) bool / float or (h, w, 3) float
         Emboss mask, height map or normal map (see :func:`emboss_edges`).
     pixel_size_mm : float or None
@@ -504,49 +641,38 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         raise ValueError(f"pixel_size_mm must be > 0 or None, got {pixel_size_mm}")
     if np.asarray(relief).shape[:2] != fm.shape:
         raise ValueError(f"relief is {np.asarray(relief).shape[:2]}, foil mask is {fm.shape}")
-    fm = fm.astype(bool)
+    if fm.dtype != bool and not (np.all(np.isfinite(fm)) and fm.min() >= 0 and fm.max() <= 1):
+        raise ValueError("foil_mask must be bool or a coverage in [0, 1]")
+    gf = fm.astype(np.float32) - np.float32(0.5)
     ps = pixel_size_mm
     smax = max(2, int(np.ceil(max_shift_mm / ps))) if ps else 20
-    edges = emboss_edges(relief, window_px=window_px or (2 * smax + 1))
-    fe = fm & (cv2.erode(fm.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
-    rows, cols = np.nonzero(fe)
-    none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0)
-    if rows.size < 5 or not edges.any():
+    ge, strong = _level_field(relief, window_px or (2 * smax + 1), None)
+    edges = _edge_pixels(ge, strong)
+    none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0, True, "nothing to match")
+    if np.count_nonzero(gf > 0) < 5 or not edges.any():
         return none
-    dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
-    dt = np.minimum(dt, np.float32(2 * smax))  # truncated chamfer: robust to missing foil or emboss parts
-    # integer search over shifts s = (sr, sc): foil point p - s should lie on an emboss edge
-    if rows.size > 4000:  # subsample the outline evenly (cost only)
-        step = rows.size // 4000 + 1
-        rows, cols = rows[::step], cols[::step]
-    shifts = np.arange(-smax, smax + 1)
-    cost = np.empty((shifts.size, shifts.size), np.float32)
-    for a, sr in enumerate(shifts):  # loop over row shifts, vectorised over points and column shifts
-        rr = np.clip(rows - sr, 0, dt.shape[0] - 1)[:, None]
-        cc = np.clip(cols[:, None] - shifts[None, :], 0, dt.shape[1] - 1)
-        cost[a] = dt[rr, cc].mean(axis=0)
-    a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    # sub-pixel: parabola through the minimum and its neighbours, on bilinear chamfer costs
-    def _cost(sr: float, sc: float) -> float:
-        return float(_bilinear(dt, (cols - sc)[None, :], (rows - sr)[None, :]).mean())
-
-    def _vertex(cm: float, c0: float, cp: float) -> float:
-        den = cm - 2 * c0 + cp
-        return 0.0 if den <= 1e-9 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
-
-    sr, sc = float(shifts[a]), float(shifts[b])
-    for _ in range(2):
-        c0 = _cost(sr, sc)
-        sr += _vertex(_cost(sr - 1, sc), c0, _cost(sr + 1, sc))
-        c0 = _cost(sr, sc)
-        sc += _vertex(_cost(sr, sc - 1), c0, _cost(sr, sc + 1))
-    resid = _bilinear(dt, (cols - sc)[None, :], (rows - sr)[None, :]).ravel()
+    s, c1, c2 = _coarse_shift(gf, edges, smax)
+    p, _ = _crossings(gf)
+    q, nq = _crossings(ge, strong)
+    if p.shape[0] < 5 or q.shape[0] < 5:
+        return none
+    sub, resid, cond = _icp_shift(p, q, nq, s)
+    reason = None
+    if np.abs(s).max() >= smax:
+        reason = f"best shift at the search limit ({max_shift_mm} mm)"
+    elif c1 > AMBIGUOUS_COST_RATIO * c2:
+        reason = f"ambiguous: a second match costs {c2:.2f} px against {c1:.2f} px"
+    elif cond < MIN_SHIFT_CONDITIONING:
+        reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
+    if np.abs(sub - s).max() > 1.5:  # ICP left the chamfer basin: keep the integer shift
+        sub = s
     conf = float((resid <= 1.5).mean())
-    dx_px, dy_px = sc, -sr  # y up
+    dx_px, dy_px = float(sub[1]), float(-sub[0])  # y up
     ang = float(np.degrees(np.arctan2(dy_px, dx_px))) if (dx_px or dy_px) else 0.0
+    unc = reason is not None
     if ps is None:
-        return Misalignment(None, None, None, ang, conf, dx_px, dy_px)
-    return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px)
+        return Misalignment(None, None, None, ang, conf, dx_px, dy_px, unc, reason)
+    return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px, unc, reason)
 
 
 # ----------------------------------------------------------------------------- overlay

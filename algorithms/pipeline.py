@@ -320,7 +320,7 @@ def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, v
     """Extract the foil with the primary normals, add its mask and overlay; return ``report["foil"]``."""
     with col.timed("foil"):
         fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
-        mis = foil.foil_misalignment(fres.mask, primary.normals, pixel_size_mm=pixel_size)
+        mis = foil.foil_misalignment(fres.mask if fres.coverage is None else fres.coverage, primary.normals, pixel_size_mm=pixel_size)
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
     col.later("foil-overlay.png",
               lambda: _png(foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)))

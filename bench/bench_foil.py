@@ -15,7 +15,8 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   foil x print x contrast x rig matrix of the scene zoo (``foil-<type>`` families,
   silver; gold and colour on ring24 text): IoU of ``auto`` (the default), ``stack``
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
-  mask against the L2 normal map (mm, None without a mask), the confidence,
+  sub-pixel outline (``FoilResult.coverage``) against the L2 normal map (mm, None
+  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
 * ``resolution_rows()``: seconds (wall and CPU) of ``auto`` at 24 x 1500 x 1500, 24 x 2048 x 2448 and
@@ -57,10 +58,11 @@ def _cell(spec: tuple) -> dict:
     seconds = time.perf_counter() - t0
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
-    err = None
+    err, unsure = None, None
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
-        mis = foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm)
+        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
+        unsure = mis.uncertain
         if mis.dx_mm is not None:
             err = round(float(np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1])), 3)
     candidate = auto.mask if auto.candidate is None else auto.candidate
@@ -68,7 +70,7 @@ def _cell(spec: tuple) -> dict:
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
-            "mis_err_mm": err, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
+            "mis_err_mm": err, "mis_uncertain": unsure, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
 
@@ -90,6 +92,7 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "cells": len(own), "cells_iou_ok": sum(r["iou"] >= IOU_BOUND[rig] for r in own),
             "cells_iou_085": sum(r["iou"] >= 0.85 for r in own),
             "cells_mis_ok": sum(r["mis_err_mm"] is not None and r["mis_err_mm"] <= 0.05 for r in own if r["iou"] >= 0.85),
+            "cells_mis_uncertain": sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85),
             "cells_area_ok": sum(r["candidate_area_ratio"] <= 2.0 for r in own),
             "worst_cell": min(own, key=lambda r: r["iou"])["family"] + " " + " ".join(
                 min(own, key=lambda r: r["iou"])[c] for c in ("print", "contrast", "metal"))}
@@ -215,7 +218,7 @@ def run(quick: bool = False) -> list[dict]:
             normals = solve(sc.stack, "l2").normals
             ours = extract_foil(sc.stack, normals=normals)
             seed = extract_foil(sc.stack, method="seed")
-            mis = foil_misalignment(ours.mask, normals, pixel_size_mm=sc.pixel_size_mm)
+            mis = foil_misalignment(ours.mask if ours.coverage is None else ours.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
             err = None if mis.dx_mm is None else float(np.hypot(mis.dx_mm - truth[0], mis.dy_mm - truth[1]))
             rows.append({"case": "accuracy", "rig": rig, "shape": shape, "size": f"{sc.stack.k}x384x384",
                          "iou": round(iou(ours.mask, sc.foil_mask), 3), "iou_seed": round(iou(seed.mask, sc.foil_mask), 3),
@@ -228,13 +231,15 @@ def markdown(doc: dict) -> str:
     """The docs/foil.md tables of a ``foil_accuracy.json`` document: bounds per rig, then every cell."""
     rows = doc["rows"]
     lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm (of IoU >= 0.85) | worst mis. err mm "
-             "| largest area / truth (candidate) | uncertain |", "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |"]
+             "| match uncertain | largest area / truth (candidate) | uncertain |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
         lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
                      f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
+                     f"{w.get('cells_mis_uncertain', '')} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "confidence", "verdict", "seconds")
+            "mis_uncertain", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":

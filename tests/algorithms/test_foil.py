@@ -94,8 +94,8 @@ def test_misalignment_end_to_end_within_005_mm(rig):
     normals = solve(sc.stack, "l2").normals
     for method in ("auto", "stack"):
         res = extract_foil(sc.stack, method=method, normals=normals)
-        mis = foil_misalignment(res.mask, normals, pixel_size_mm=sc.pixel_size_mm)
-        assert np.hypot(mis.dx_mm - OFFSET[0], mis.dy_mm - OFFSET[1]) <= 0.05
+        mis = foil_misalignment(res.coverage, normals, pixel_size_mm=sc.pixel_size_mm)  # the sub-pixel outline
+        assert np.hypot(mis.dx_mm - OFFSET[0], mis.dy_mm - OFFSET[1]) <= 0.05 and not mis.uncertain
     d = mis.to_dict()
     assert set(d) >= {"dx_mm", "dy_mm", "magnitude_mm", "angle_deg", "confidence"}
 
