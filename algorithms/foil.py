@@ -503,12 +503,15 @@ def _edge_pixels(g: np.ndarray, strong: np.ndarray) -> np.ndarray:
     return edge & strong
 
 
-def _crossings(g: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel zero crossings of ``g`` between 4-neighbours, with unit normals.
 
     Returns ``(n, 2)`` points (row, col) on the segment between two
-    neighbouring pixel centres whose ``g > 0`` differ, at the linear
-    interpolation of the zero (the pixel edge for a +-0.5 mask), and ``(n, 2)``
+    neighbouring pixel centres whose ``g > 0`` differ: at the linear
+    interpolation of the zero of a level field, or (``area``: ``g`` = coverage
+    - 0.5 of a box-sampled step, one pixel wide) where the covered areas put
+    the step (``t = c_a + c_b - 0.5`` px from the covered centre; the pixel
+    edge for a +-0.5 mask); and ``(n, 2)``
     unit normals (row, col) towards ``g > 0`` (gradient of ``g`` smoothed by
     1 px). ``keep``: only pairs with a kept pixel.
     """
@@ -522,7 +525,10 @@ def _crossings(g: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarra
             m &= keep[lo] | keep[hi]
         r, c = np.nonzero(m)
         a, b = g[lo][r, c], g[hi][r, c]
-        t = (a / (a - b)).astype(np.float32)
+        if area:  # box-filtered step: the edge sits (a + b + 1) - 0.5 px past the brighter centre, a, b = coverage - 0.5
+            t = np.where(a > b, a + b + 0.5, 0.5 - a - b).clip(0, 1).astype(np.float32)
+        else:
+            t = (a / (a - b)).astype(np.float32)
         pts.append(np.stack([r + t, c.astype(np.float32)] if axis == 0 else [r.astype(np.float32), c + t], axis=1))
     p = np.concatenate(pts).astype(np.float32)
     gs = cv2.GaussianBlur(np.sign(g).astype(np.float32) if g.dtype == bool else g, (0, 0), 1.0)
@@ -652,18 +658,18 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
         return none
     s, c1, c2 = _coarse_shift(gf, edges, smax)
-    p, _ = _crossings(gf)
+    p, _ = _crossings(gf, area=True)
     q, nq = _crossings(ge, strong)
     if p.shape[0] < 5 or q.shape[0] < 5:
         return none
     sub, resid, cond = _icp_shift(p, q, nq, s)
     reason = None
-    if np.abs(s).max() >= smax:
+    if cond < MIN_SHIFT_CONDITIONING:
+        reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
+    elif np.abs(s).max() >= smax:
         reason = f"best shift at the search limit ({max_shift_mm} mm)"
     elif c1 > AMBIGUOUS_COST_RATIO * c2:
         reason = f"ambiguous: a second match costs {c2:.2f} px against {c1:.2f} px"
-    elif cond < MIN_SHIFT_CONDITIONING:
-        reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
     if np.abs(sub - s).max() > 1.5:  # ICP left the chamfer basin: keep the integer shift
         sub = s
     conf = float((resid <= 1.5).mean())

@@ -8,10 +8,12 @@ of the 4-light rigs.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from algorithms.foil import extract_foil, foil_misalignment, iou
+from algorithms.foil_subpixel import outline_coverage
 from algorithms.normals import solve
 from algorithms.render.zoo import render_family
 
@@ -84,3 +86,57 @@ def test_coloured_satin_on_text_and_its_misalignment():
     assert iou(res.mask, sc.foil_mask) >= 0.95
     mis = foil_misalignment(res.mask, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm)
     assert np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1]) <= 0.05
+
+
+def _rect_sdf(shape, centre, half):
+    """Signed distance (px, negative inside) to an axis-aligned rectangle of half-sizes ``half`` at ``centre`` (row, col)."""
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    q = np.stack([np.abs(r - centre[0]) - half[0], np.abs(c - centre[1]) - half[1]])
+    return np.linalg.norm(np.maximum(q, 0), axis=0) + np.minimum(q.max(axis=0), 0)
+
+
+def test_outline_coverage_unmixes_partial_pixels():
+    """Two-endmember mixing: a mask one pixel too wide is brought back to the true sub-pixel coverage."""
+    rng = np.random.default_rng(3)
+    shape, k = (64, 64), 8
+    cover = np.clip(0.5 - _rect_sdf(shape, (31.7, 30.2), (12.0, 15.4)), 0, 1).astype(np.float32)
+    foil, paper = rng.uniform(0.0, 1.0, k), rng.uniform(0.2, 0.6, k)
+    frames = (cover * foil[:, None, None] + (1 - cover) * paper[:, None, None]).astype(np.float32)
+    frames += rng.normal(0, 0.002, frames.shape).astype(np.float32)
+    wide = cover > 0  # a glint-biased mask: every pixel the foil touches
+    est = outline_coverage(frames, wide)
+    band = (cover > 0) & (cover < 1)
+    assert np.abs(est[band] - cover[band]).max() < 0.05
+    assert iou(est > 0.5, cover > 0.5) == 1.0 and iou(wide, cover > 0.5) < 0.95
+    with pytest.raises(ValueError, match="mask"):
+        outline_coverage(frames, wide[:10])
+
+
+def test_misalignment_sub_pixel_and_ambiguity():
+    """A coverage map against a smooth emboss shoulder: the fractional shift to 0.05 px; flat edges: uncertain."""
+    shape, shift = (128, 128), (-1.4, 1.68)  # (row, col) px: foil up by 1.4 px, right by 1.68 px
+    sdf = _rect_sdf(shape, (64.0, 64.0), (25.0, 35.0))
+    t = np.clip(0.5 - sdf / 10.0, 0, 1)
+    height = t * t * t * (t * (6 * t - 15) + 10)  # C2 smootherstep shoulder, 10 px wide
+    cover = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1]), (25.0, 35.0)), 0, 1)
+    mis = foil_misalignment(cover, height, pixel_size_mm=0.05)
+    assert not mis.uncertain and mis.confidence > 0.95
+    assert mis.dx_px == pytest.approx(shift[1], abs=0.05) and mis.dy_px == pytest.approx(-shift[0], abs=0.05)
+    # two horizontal bars only: the shift along them is not observable
+    bars = (np.abs(np.arange(128) - 64)[:, None] < 20) & np.ones((1, 128), bool)
+    foil = np.roll(bars, 2, axis=0)
+    flat = foil_misalignment(foil, bars, pixel_size_mm=0.05)
+    assert flat.uncertain and "direction" in flat.reason
+    assert flat.dy_px == pytest.approx(-2.0, abs=0.05)
+
+
+@pytest.mark.parametrize("foil", ["satin", "sparkle"])
+def test_misalignment_bound_on_scanner4_bright(foil):
+    """Misalignment within 0.05 mm where IoU >= 0.85 (asserted 0.04 mm): scanner4 cells that read 0.07-0.08 mm
+    from the glint-widened mask before the sub-pixel outline (0.01 / 0.03 mm now)."""
+    sc = _zoo(foil, "scanner4", "halftone", "bright")
+    res = extract_foil(sc.stack)
+    assert iou(res.mask, sc.foil_mask) >= 0.85
+    mis = foil_misalignment(res.coverage, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm)
+    assert not mis.uncertain
+    assert np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1]) <= 0.04
