@@ -8,7 +8,6 @@ of the 4-light rigs.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
