@@ -253,6 +253,12 @@ def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray, n_hues: i
     return out
 
 
+#: a pixel without its own estimate takes a scale only where inliers hold at least this share of the
+#: kernel's weight, i.e. lie within ~2 kernel deviations (a half-plane of inliers at distance d holds
+#: Phi(-d / h); Phi(-2.05) = 0.02): it interpolates, it does not extrapolate. Without it a dark, noisy
+#: sphere (no own estimate) took the field of its own sharp highlight at a large scale, with the small
+#: deviation of that cluster's mean, and was removed to black (print_warm_n020, seed 2)
+MIN_SUPPORT = 0.02
 #: scales (Gaussian sigma, pixels) of the refinement
 HI_SD = 2.0
 ICI_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
@@ -283,13 +289,14 @@ def _ici_mean(ws, wt, wv, gamma: float):
     sd = np.where(own, np.sqrt(wv), np.float32(np.inf))
     lo, hi = est - gamma * sd, est + gamma * sd  # (-inf, inf) where not own
     alive = np.ones(wt.shape, bool)
+    support = np.where(own, np.float32(1e-3), np.float32(MIN_SUPPORT))  # interpolate, do not extrapolate
     for h in ICI_SCALES:
         den = _blur(wt, h)
         inv = 1.0 / np.maximum(den, 1e-6)
         e = _blur(ws, h) * inv
         d = np.sqrt(np.maximum(_blur(wv, h / np.sqrt(2.0)), 0.0) * np.float32(1.0 / (4.0 * np.pi * h * h))) * inv
-        ok = den > 1e-3
-        d[~ok] = np.inf  # no inlier within reach: no constraint, not taken
+        ok = den > support
+        d[~ok] = np.inf  # too few inliers within reach: no constraint, not taken (no extrapolation)
         nlo = np.maximum(lo, e - gamma * d)
         nhi = np.minimum(hi, e + gamma * d)
         alive &= nlo <= nhi
