@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from algorithms import encode, foil, integrate, views
+from algorithms import dents, encode, foil, integrate, views
 from algorithms.normals import available, get_params, solve
 from algorithms.errors import LightsError, SizeMismatchError, StackError
 from algorithms.lights import MAX_LIGHT_CONDITION, light_condition
@@ -302,8 +302,9 @@ def _wants_depth(options: Options) -> bool:
 
 
 def _depth_views(col: _Collector, options: Options, method: str, normals: np.ndarray, valid: np.ndarray,
-                 pixel_size: float | None) -> dict:
-    """Integrate one method's normals to depth and add its views; return the depth stats for the report."""
+                 pixel_size: float | None) -> tuple[dict, np.ndarray]:
+    """Integrate one method's normals to depth and add its views; return the depth stats for the report
+    and the depth."""
     with col.timed("depth"):
         depth = integrate.depth_from_normals(normals, mask=valid, pixel_size_mm=pixel_size)
     _add_views(col, options, method, {
@@ -312,12 +313,13 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
         "relief": lambda: _png(views.shaded_relief(depth, mask=valid, pixel_size_mm=pixel_size)),
     })
     return {"depth_range": float(np.ptp(depth[valid])) if valid.any() else 0.0,
-            "depth_unit": "mm" if pixel_size else "px"}
+            "depth_unit": "mm" if pixel_size else "px"}, depth
 
 
 def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, valid: np.ndarray,
-                pixel_size: float | None) -> dict:
-    """Extract the foil with the primary normals, add its mask and overlay; return ``report["foil"]``."""
+                pixel_size: float | None) -> tuple[dict, np.ndarray]:
+    """Extract the foil with the primary normals, add its mask and overlay; return ``report["foil"]`` and
+    the mask."""
     with col.timed("foil"):
         fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
         mis = foil.foil_misalignment(fres.mask if fres.coverage is None else fres.coverage, primary.normals, pixel_size_mm=pixel_size)
@@ -334,7 +336,7 @@ def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, v
         "uncertain": fres.uncertain,
         "reason": fres.reason,
         "stats": fres.stats,
-    }
+    }, fres.mask
 
 
 def run(
@@ -391,7 +393,10 @@ def run(
         ``report["timings"]`` has ``solve`` (normal solves only, s), the
         ``depth`` and ``foil`` stage times and ``pipeline`` (the run up to the
         verdict's inputs, s); the views' encode time comes after and is not in
-        the report (``bench resolution`` measures it).
+        the report (``bench resolution`` measures it). With depth, foil and a
+        pixel size, ``report["dent"]`` is the deepest dent of the primary
+        method's depth on the foil found (:func:`algorithms.dents.emboss_dent`,
+        its time ``timings["dent"]``).
 
     Raises
     ------
@@ -441,13 +446,19 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         col.later("albedo.png", lambda: _png(views.albedo_view(primary.albedo, mask=primary_valid)))
     if options.gif and options.wants("gif"):
         col.later("stack.gif", lambda: views.stack_gif(stack.frames))
+    depths = {}
     if _wants_depth(options):
         say("depth")
         for method, (res, valid) in results.items():
-            report["stats"][method].update(_depth_views(col, options, method, res.normals, valid, pixel_size))
+            stats, depths[method] = _depth_views(col, options, method, res.normals, valid, pixel_size)
+            report["stats"][method].update(stats)
     if options.foil and options.wants("foil"):
         say("foil")
-        report["foil"] = _foil_stage(col, stack, options, primary, primary_valid, pixel_size)
+        report["foil"], foil_mask = _foil_stage(col, stack, options, primary, primary_valid, pixel_size)
+        if options.methods[0] in depths and pixel_size:  # a dent in the embossing the foil sits on (mm)
+            with col.timed("dent"):
+                report["dent"] = dents.emboss_dent(depths[options.methods[0]], foil_mask & primary_valid,
+                                                   pixel_size).to_dict()
     say("verdict")
     if truth is not None:
         report["truth"] = truth_report(truth, mask, {m: r.normals for m, (r, _) in results.items()})

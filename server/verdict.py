@@ -18,6 +18,11 @@ Rules (``server.profiles.VerdictConfig``):
 ``min_valid_fraction``
     valid (solved, non-zero-albedo) pixels of the primary method over the
     mask pixels must reach it.
+``max_dent_depth_mm``
+    ``report["dent"]["depth_mm"]`` (:mod:`algorithms.dents`: the deepest pit
+    of the integrated height map on the embossing the foil sits on, below
+    its morphological closing) must not exceed it; skipped without depth,
+    foil or pixel size.
 
 A rule whose measurement is missing from the report (no foil requested, no
 pixel size known) is listed as ``skipped``, not failed. The verdict is
@@ -79,6 +84,7 @@ def evaluate(report: dict, rules, recipe: str | None = None) -> tuple[str | None
         "foil_dx_mm": _get(report, "foil", "misalignment", "dx_mm"),
         "foil_dy_mm": _get(report, "foil", "misalignment", "dy_mm"),
         "slope_deg_mean": _get(report, "stats", method, "slope_deg_mean"),
+        "dent_depth_mm": _get(report, "dent", "depth_mm") if _get(report, "dent", "region_px") else None,
     }
     checks, reasons = [], []
 
@@ -102,6 +108,8 @@ def evaluate(report: dict, rules, recipe: str | None = None) -> tuple[str | None
               lambda v, lim: lim[0] <= v <= lim[1], "foil covers {value:.1%} of the part, outside {limit}")
         check("min_valid_fraction", metrics["valid_fraction"], rules.min_valid_fraction,
               lambda v, lim: v >= lim, "only {value:.1%} of the part solved (minimum {limit:.0%})")
+        check("max_dent_depth_mm", metrics["dent_depth_mm"], rules.max_dent_depth_mm,
+              lambda v, lim: v <= lim, "dent {value:.3f} mm deep in the embossing (limit {limit} mm)")
     metrics["foil_confidence"] = _get(report, "foil", "confidence")
     metrics["foil_uncertain"] = _get(report, "foil", "verdict") == "foil_uncertain"
     if metrics["foil_uncertain"]:

@@ -273,6 +273,9 @@ class VerdictConfig(_Table):
         None, description="[min, max] share of the part's pixels the foil covers (scale-free; catches a "
                           "partly stamped foil)")
     min_valid_fraction: float = Field(0.9, ge=0, le=1)
+    max_dent_depth_mm: NonNegFloat | None = Field(
+        None, description="deepest dent allowed in the embossing under the foil, mm (algorithms.dents: the pit "
+                          "below the height map's closing by 6 mm segments); none: not checked")
 
     @field_validator("foil_area_mm2", "foil_coverage")
     @classmethod

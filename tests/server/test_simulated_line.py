@@ -3,7 +3,7 @@
 One daemon (128 x 128 simulated ring24, one worker, L2 + foil per request) whose profile injects
 ``[simulation.defects]`` with seed 29: its first 8 parts are, in order, foil shifted, foil missing, foil
 shifted, foil partly cut, good, skewed, skewed, dented. Each inspection's metrics carry what was injected
-(``simulated_part``), and the verdict must match it.
+(``simulated_part``), and the verdict must match it (the dent fails on ``max_dent_depth_mm``).
 """
 
 from __future__ import annotations
@@ -55,8 +55,14 @@ def test_verdicts_match_the_injected_defects(line):
         elif kind in ("good", "skew"):  # a rotated carton is still a good part
             assert job["verdict"] == "pass", (truth, reasons)
             assert m["foil_misalignment_mm"] < 0.2 and 0.085 <= m["foil_coverage"] <= 0.125
-        else:  # a dent: recorded; no verdict rule judges the relief (docs/render.md)
-            assert truth["dent"]["depth_mm"] > 0 and truth["dent"]["radius_mm"] > 0
+            assert 0 <= m["dent_depth_mm"] <= 0.05  # the embossing was measured, and is not dented
+        else:  # a 0.1-0.2 mm dent in the embossing: fails on the dent rule, found where it was pressed
+            assert 0.1 <= truth["dent"]["depth_mm"] <= 0.2 and truth["dent"]["radius_mm"] > 0
+            assert job["verdict"] == "fail" and reasons.startswith("dent ") and "deep in the embossing" in reasons
+            assert m["dent_depth_mm"] > 0.05 and m["checks"][-1]["rule"] == "max_dent_depth_mm"
+            report = line.client.get(f"/v1/inspections/{job['id']}/artifacts/report.json").json()
+            d = report["dent"]
+            assert abs(d["x_mm"] - truth["dent"]["x_mm"]) < 1.0 and abs(d["y_mm"] - truth["dent"]["y_mm"]) < 1.0
 
 
 def test_the_truth_is_in_the_report_too(line):

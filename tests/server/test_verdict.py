@@ -37,7 +37,7 @@ def test_missing_measurements_are_skipped_not_failed():
     v, m = evaluate(_report(), VerdictConfig(max_foil_misalignment_mm=0.2))
     assert v == "pass"  # valid fraction checked, foil rules skipped
     skipped = {c["rule"] for c in m["checks"] if c["skipped"]}
-    assert skipped == {"max_foil_misalignment_mm", "foil_area_mm2", "foil_coverage"}
+    assert skipped == {"max_foil_misalignment_mm", "foil_area_mm2", "foil_coverage", "max_dent_depth_mm"}
     v, m = evaluate({"method": "l2", "inputs": {}, "stats": {}}, VerdictConfig())
     assert v is None and m["reasons"] == []
     assert evaluate(_report(), None)[0] is None
@@ -58,3 +58,22 @@ def test_the_recipe_and_its_limits_are_recorded():
     v, m = evaluate(_report(mis=0.25), rules, recipe="loose")
     assert v == "pass" and m["recipe"] == "loose" and m["limits"]["max_foil_misalignment_mm"] == 0.3
     assert evaluate(_report(mis=0.25), VerdictConfig())[0] == "fail"
+
+
+def test_a_dent_deeper_than_the_limit_fails_and_an_unmeasured_one_is_skipped():
+    rules = VerdictConfig(max_foil_misalignment_mm=0.2, max_dent_depth_mm=0.05)
+    r = _report(mis=0.05, area=10.0)
+    r["dent"] = {"depth_mm": 0.021, "x_mm": 1.0, "y_mm": -2.0, "area_mm2": 9.0, "window_mm": 6.0, "edge_mm": 1.0,
+                 "region_px": 400}
+    v, m = evaluate(r, rules)
+    assert v == "pass" and m["dent_depth_mm"] == 0.021
+    assert next(c for c in m["checks"] if c["rule"] == "max_dent_depth_mm") == {
+        "rule": "max_dent_depth_mm", "value": 0.021, "limit": 0.05, "ok": True, "skipped": False}
+    r["dent"]["depth_mm"] = 0.1376
+    v, m = evaluate(r, rules)
+    assert v == "fail" and m["reasons"] == ["dent 0.138 mm deep in the embossing (limit 0.05 mm)"]
+    r["dent"]["region_px"] = 0  # no foil left to read the embossing on: not measured, never a pass by default
+    v, m = evaluate(r, rules)
+    assert m["dent_depth_mm"] is None and v == "pass"
+    assert next(c for c in m["checks"] if c["rule"] == "max_dent_depth_mm")["skipped"] is True
+    assert evaluate(_report(mis=0.05), rules)[1]["dent_depth_mm"] is None  # no depth in the report
