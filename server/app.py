@@ -68,7 +68,8 @@ class Daemon:
         self.broker = EventBroker()
         self.metrics = Metrics(self.store.counts)
         self.shift = Shift(settings.data_dir, self.broker, history=lambda: self.store.list(limit=TREND_PARTS + 50))
-        self.pool = WorkerPool(settings.workers or st.workers, st.scheduler, on_stage=self._stage)
+        self.pool = WorkerPool(settings.workers or st.workers, st.scheduler, on_stage=self._stage,
+                               on_report=self._early)
         self.metrics.workers.set(self.pool.size)
         self.rig = RigRunner(self.profile, self.broker, self.metrics, rig_factory=rig_factory,
                              calibrations=CalibrationStore(settings.data_dir, self.profile.name),
@@ -96,6 +97,12 @@ class Daemon:
         jobs = getattr(self, "jobs", None)  # reports can only come once jobs run, but keep start-up safe
         if jobs is not None:
             jobs.stage(job_id, stage)
+
+    def _early(self, job_id: str, summary: dict) -> None:
+        """A worker has the report of station capture ``job_id``, its views still to be written (reader thread)."""
+        jobs = getattr(self, "jobs", None)
+        if jobs is not None:
+            jobs.views.report(job_id, summary)
 
     def _state_changed(self) -> None:
         self.jobs.publish_state()

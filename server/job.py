@@ -34,20 +34,29 @@ class Artifact:
     name : str
         Path relative to ``out/`` (``frames/NN.png`` for the stored frames).
     media_type : str
-    bytes : int
-        File size.
-    etag : str
-        Content hash (served as the HTTP ``ETag``).
+    bytes : int or None
+        File size; ``None`` while the worker is still encoding and writing it
+        (a station capture is ``done`` at its verdict, before its views are
+        written: :meth:`server.job_runner.JobRunner.early`).
+    etag : str or None
+        Content hash (served as the HTTP ``ETag``); ``None`` while not written.
     """
 
     name: str
     media_type: str
-    bytes: int
-    etag: str
+    bytes: int | None
+    etag: str | None
+
+    @property
+    def pending(self) -> bool:
+        """Listed, but not written yet (a request for it waits: :meth:`server.job_runner.JobRunner.written`)."""
+        return self.etag is None
 
     @classmethod
     def from_dict(cls, d: dict) -> "Artifact":
-        return cls(name=d["name"], media_type=d["media_type"], bytes=int(d["bytes"]), etag=d["etag"])
+        size = d["bytes"]
+        return cls(name=d["name"], media_type=d["media_type"], bytes=None if size is None else int(size),
+                   etag=d["etag"])
 
     def to_dict(self) -> dict:
         return {"name": self.name, "media_type": self.media_type, "bytes": self.bytes, "etag": self.etag}

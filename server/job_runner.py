@@ -5,8 +5,20 @@ Lifecycle of an inspection here::
     queued --(capture thread: RigRunner.capture)--> capturing
            --(raw frames saved atomically)-------> processing  (submitted to the pool;
                                                                 the thread moves on)
-           --(pool callback: verdict)------------> done | failed
+           --(worker's early report: verdict)----> done  (views still being written)
+           --(pool callback: views written)-----> done, artifacts complete
            --(Archiver thread)-------------------> frames/ archived, raw/ removed
+
+Verdict first: a local worker processing a station capture sends its
+report on the stage queue as soon as the verdict's inputs exist
+(:meth:`JobRunner.early`), and the part is ``done`` then, with every
+artifact listed (the views with ``bytes`` null: not written yet). The
+worker meanwhile encodes and writes the views; when its future completes
+(:meth:`JobRunner._processed`) the listing gets the sizes and ETags, the
+``inspection`` event is published once more (same ``done`` state) and the
+frames are archived. A request for a view before that waits for it
+(:meth:`JobRunner.written`). Analyses and Dask jobs are ``done`` when
+their future completes, as before.
 
 The capture reaches the workers as raw float32 (``raw/frames.npy``,
 :mod:`server.archive`: no image encoding before the verdict, no decoding in
@@ -47,18 +59,31 @@ import time
 from concurrent.futures import Future
 
 from server.archive import Archiver, write_raw
+from server.early import EarlyVerdicts, UnknownRecipe, judge
 from server.events import EventBroker, InspectionDeleted, InspectionEvent, ProgressEvent, StationEvent
 from server.job import Job
 from server.metrics import Metrics
 from server.rig_runner import CaptureRequest, RigRunner, StationBusy
 from server.store import JobStore
-from server.verdict import evaluate
 from server.workers import BrokenProcessPool, WorkerPool
 
 #: Capture cycle (s) assumed for ``Retry-After`` until one has been measured.
 DEFAULT_CYCLE_S = 2.0
 
-__all__ = ["JobRunner"]
+__all__ = ["JobRunner", "save_raw"]
+
+
+def save_raw(store: JobStore, job: Job, stack) -> None:
+    """Write ``job``'s ``raw/`` atomically (``raw.tmp`` + rename): the raw float32 hand-off to the
+    workers (:func:`server.archive.write_raw`; archived losslessly after the verdict)."""
+    tmp = store.job_dir(job.id) / "raw.tmp"
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        write_raw(stack, tmp, extra_meta={"part_id": job.part_id, "inspection": job.id})
+        os.replace(tmp, store.raw_dir(job.id))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 class JobRunner:
@@ -92,6 +117,7 @@ class JobRunner:
         self._progress: dict[str, ProgressEvent] = {}
         self._progress_lock = threading.Lock()
         self._handoff_s: dict[str, float] = {}  # seconds writing raw/, until the pool callback
+        self.views = EarlyVerdicts(self)  # done at their early verdict, views being written (server.early)
         self._wake, self._stop = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="relief-jobs", daemon=True)
         self.archiver = Archiver(store)
@@ -138,8 +164,13 @@ class JobRunner:
     # -- public ----------------------------------------------------------
     def start(self, reprocess: list[str] = (), archive: list[str] = ()) -> None:
         """Archive recovered finished jobs' raw frames, resubmit recovered ``processing`` jobs,
-        then start capturing (if there is a rig)."""
-        for job_id in archive:
+        then start capturing (if there is a rig).
+
+        A finished job of ``archive`` whose views were never written (the
+        daemon stopped after its early verdict) is given to the pool again
+        first: its listing is completed, then its frames are archived.
+        """
+        for job_id in self.views.rewrite_lost(archive):
             self.archiver.submit(job_id)
         for job_id in reprocess:
             job = self.store.get(job_id)
@@ -157,6 +188,10 @@ class JobRunner:
         if self._thread.is_alive():
             self._thread.join(timeout)
         self.archiver.stop(timeout)
+
+    def written(self, job_id: str, timeout: float = 60.0) -> bool:
+        """Wait until the artifacts of ``job_id`` are written (``True`` at once when none are pending)."""
+        return self.views.wait(job_id, timeout)
 
     def archived(self, job_id: str, timeout: float = 60.0) -> bool:
         """Wait until ``job_id``'s frames are archived (queued first if the pool callback has not yet);
@@ -211,7 +246,7 @@ class JobRunner:
         if job is not None:
             if self.store.raw_dir(job_id).is_dir():  # cancelled while processing: keep the capture
                 self.archiver.submit(job_id)
-            self._announce(job)
+            self.announce(job)
             self._publish_progress(job, "cancelled", 1, 1)
         return job
 
@@ -235,7 +270,7 @@ class JobRunner:
             return
         with self._inflight_lock:
             self._inflight[job.id] = fut
-        self._announce(upd)
+        self.announce(upd)
         self._publish_progress(upd, "processing", 0, 1)
         fut.add_done_callback(lambda f, j=job.id, r=job.recipe: self._processed(j, f, r))
 
@@ -261,7 +296,7 @@ class JobRunner:
             self._capture_t0 = started[0]
             upd = self.store.transition(job.id, ("queued",), "capturing", capture_started=started[0])
             if upd is not None:
-                self._announce(upd)
+                self.announce(upd)
             return upd is not None
 
         def progress(done: int, total: int) -> None:  # rig thread, after every step
@@ -273,7 +308,7 @@ class JobRunner:
             stack = self.rig.capture(CaptureRequest(cancel, on_start, progress)).result()
             captured, t_captured = stack is not None, time.time()
             if captured and not cancel.is_set():
-                self._save_raw(job, stack)
+                save_raw(self.store, job, stack)
             del stack  # the daemon keeps no copy of the stack: the workers map raw/frames.npy
         except StationBusy:  # the rig never ran it (faulted or stopping): the job stays queued
             return
@@ -296,26 +331,23 @@ class JobRunner:
         if not self.pipelined:
             self._wait_processed(job.id)
 
-    def _save_raw(self, job: Job, stack) -> None:
-        """Write ``raw/`` atomically (``raw.tmp`` + rename): the raw float32 hand-off to the
-        workers (:func:`server.archive.write_raw`; archived losslessly after the verdict)."""
-        tmp = self.store.job_dir(job.id) / "raw.tmp"
-        try:
-            shutil.rmtree(tmp, ignore_errors=True)
-            write_raw(stack, tmp, extra_meta={"part_id": job.part_id, "inspection": job.id})
-            os.replace(tmp, self.store.raw_dir(job.id))
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-
     def _wait_processed(self, job_id: str) -> None:
         while job_id in self._inflight and not self._stop.is_set():
             time.sleep(0.01)
+
+    def track(self, job_id: str, fut: Future, recipe: str | None = None) -> None:
+        """Keep ``fut`` of ``job_id`` in flight until its pool callback."""
+        with self._inflight_lock:
+            self._inflight[job_id] = fut
+        fut.add_done_callback(lambda f: self._processed(job_id, f, recipe))
 
     # -- pool callbacks (worker-pool thread) -----------------------------
     def _processed(self, job_id: str, fut: Future, recipe: str | None = None) -> None:
         with self._inflight_lock:
             self._inflight.pop(job_id, None)
+        if job_id in self.views:  # done at its early verdict: this is the views' completion
+            self.views.complete(job_id, fut)
+            return
         handoff = self._handoff_s.pop(job_id, None)
         if fut.cancelled():
             self.publish_state()
@@ -333,33 +365,35 @@ class JobRunner:
             self._finish_failed(job_id, f"processing failed: {exc}")
             return
         res = fut.result()
-        try:
-            limits = self.profile.verdict_for(recipe)  # [recipes.NAME.verdict] over [verdict]
-        except KeyError as exc:  # a job recovered after its recipe left the profile
-            self._finish_failed(job_id, f"cannot judge the part: {exc.args[0]}")
+        judged = self.judged(job_id, res["report"], recipe, handoff)
+        if judged is None:
             return
-        verdict, metrics = evaluate(res["report"], limits, recipe=recipe)
-        metrics["timings"] = res["report"].get("timings", {})
-        if handoff is not None:  # the capture thread's raw/ write
-            metrics["timings"]["handoff"] = handoff
-        for key in ("calibration", "simulated_part"):  # versions applied; a simulated line's injected defect
-            if key in res["report"]:
-                metrics[key] = res["report"][key]
-        job = self.store.transition(job_id, ("processing",), "done", finished_at=time.time(), verdict=verdict,
-                                    metrics=metrics, artifacts=res["artifacts"], error=None)
-        if job is not None:
-            self._finished(job)
+        job, pending = self.views.finish(job_id, judged, res["artifacts"], early=False)
+        if job is None and pending:  # the early report judged the part meanwhile: complete its listing
+            self.views.complete(job_id, fut)
+        elif job is not None:
+            self.finished(job)
+
+    def judged(self, job_id: str, report: dict, recipe: str | None, handoff: float | None = None) -> tuple | None:
+        """``(verdict, metrics)`` of a worker's report (:func:`server.early.judge`; ``handoff``: the raw/ write,
+        unless the capture's record still has it); ``None`` after failing the job (its recipe left the profile)."""
+        try:
+            return judge(self.profile, report, recipe, self._handoff_s.pop(job_id, handoff))
+        except UnknownRecipe as exc:  # a job recovered after its recipe left the profile
+            self._finish_failed(job_id, f"cannot judge the part: {exc}")
+            return None
 
     def _finish_failed(self, job_id: str, reason: str, state: str = "processing") -> None:
         job = self.store.transition(job_id, (state,), "failed", error=reason, finished_at=time.time())
         if job is not None:
-            self._finished(job)
+            self.finished(job)
 
-    def _finished(self, job: Job) -> None:
+    def finished(self, job: Job, archive: bool = True) -> None:
+        """Record, announce and (``archive``) archive the frames of a job that just became final."""
         self.metrics.observe_job(job)
-        self._announce(job)
+        self.announce(job)
         self._publish_progress(job, job.state, 1, 1)
-        if self.store.raw_dir(job.id).is_dir():
+        if archive and self.store.raw_dir(job.id).is_dir():
             self.archiver.submit(job.id)
         for gone in self.store.enforce_retention(self.retention):
             self.broker.publish(InspectionDeleted(gone))
@@ -391,6 +425,6 @@ class JobRunner:
             self._progress[job_id] = event
         self.broker.publish(event)
 
-    def _announce(self, job: Job) -> None:
+    def announce(self, job: Job) -> None:
         self.broker.publish(InspectionEvent(job))
         self.publish_state()

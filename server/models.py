@@ -83,7 +83,8 @@ class InspectionAccepted(BaseModel):
 class ArtifactPublic(BaseModel):
     name: str
     media_type: str
-    bytes: int
+    bytes: int | None = Field(description="file size; null while the view is still being encoded (a station "
+                                          "capture is done at its verdict; a GET of it waits for the file)")
     href: str
 
 

@@ -226,7 +226,8 @@ def detail_fragment(job: InspectionPublic, report: dict | None, banner: str) -> 
     ) or "<p>no views yet</p>"
     files = "".join(
         f'<li><a href="{_e(a.href)}" download="{_e(a.name.replace("/", "-"))}">{_e(a.name)}</a>'
-        f' <small>{_e(a.media_type)}, {a.bytes:,} bytes</small></li>' for a in job.artifacts)
+        f' <small>{_e(a.media_type)}, {"encoding" if a.bytes is None else f"{a.bytes:,} bytes"}</small></li>'
+        for a in job.artifacts)
     numbers = _numbers(report_rows(report)) if report else "<p>no report yet</p>"
     return (f'<section class="detail"><h2>Part {_e(job.part_id)} <small>{_e(job.kind)} {_e(job.id)}</small></h2>'
             f'<p>state <span class="state {_e(job.state)}">{_e(job.state)}</span>'

@@ -81,6 +81,16 @@ def _stage_reporter(job_id: str):
     return lambda stage: queue.put((job_id, stage))
 
 
+def _report_early(job_id: str, report: dict, artifacts: list[dict]) -> None:
+    """Put ``(job_id, "verdict", {"report", "artifacts"})`` on the stage queue (none: a Dask worker, in-process).
+
+    The daemon judges the part from it at once (:meth:`server.job_runner.JobRunner.early`), while this
+    worker still encodes and writes the views; ``artifacts`` lists them with ``bytes`` and ``etag`` None.
+    """
+    if _STAGES is not None:
+        _STAGES.put((job_id, "verdict", {"report": report, "artifacts": artifacts}))
+
+
 def _watch_parent(parent_pid: int) -> None:
     """Worker initializer: exit at once when the daemon process ``parent_pid`` is gone.
 
@@ -178,6 +188,10 @@ def _process(job: Path, options: dict) -> dict:
     result.report.update({key: stack.meta[key] for key in ("calibration", "simulated_part") if key in stack.meta})
     t_write = time.perf_counter()
     frames = archive_listing(job.name, stack.k, stack.shape) if mapped else _frame_listing(job / "frames")
+    if mapped:  # a station capture: the verdict goes out before the views are encoded and written
+        _report_early(job.name, result.report, [
+            {"name": a.name, "media_type": a.media_type, "bytes": None, "etag": None}
+            for a in result.artifacts.values()] + frames)
     del stack
     listing = _write_out(job, result)
     result.report.setdefault("timings", {})["write"] = time.perf_counter() - t_write
@@ -237,6 +251,12 @@ class WorkerPool:
         ``on_stage(job_id, stage)``, called on a reader thread as a local
         worker starts each pipeline stage of job ``job_id`` (the job folder's
         name); it must not block, and what it raises is logged.
+    on_report : callable, optional
+        ``on_report(job_id, summary)``, on the same thread, when a local
+        worker has the report of a station capture (``raw/``) and starts
+        writing its artifacts: ``summary`` is ``{"report", "artifacts"}``,
+        the artifacts of ``out/`` with ``bytes`` and ``etag`` None (not yet
+        written). The job's future still completes with the full result.
 
     Raises
     ------
@@ -247,9 +267,10 @@ class WorkerPool:
     """
 
     def __init__(self, workers: int, scheduler: str | None = None, *, connect_timeout_s: float = 10.0,
-                 on_stage: Callable[[str, str], None] | None = None):
+                 on_stage: Callable[[str, str], None] | None = None,
+                 on_report: Callable[[str, dict], None] | None = None):
         self.size = workers
-        self.on_stage = on_stage
+        self.on_stage, self.on_report = on_stage, on_report
         self._stages = None
         self.scheduler = scheduler
         self._client = None
@@ -289,11 +310,12 @@ class WorkerPool:
                 continue
             if item is None:
                 return
-            if self.on_stage is not None:
+            listener = self.on_stage if len(item) == 2 else self.on_report
+            if listener is not None:
                 try:
-                    self.on_stage(*item)
+                    listener(item[0], item[-1])
                 except Exception:
-                    log.exception("stage listener failed on %r", item)
+                    log.exception("stage listener failed on %r", item[:2])
 
     def _end_stages(self) -> None:
         if self._stages is not None:

@@ -46,7 +46,13 @@ def test_every_artifact_is_served_with_its_media_type(live, carton):
     frames = sorted(n for n in names if n.startswith("frames/"))
     # captured frames are exposure-rescaled and calibrated: kept exactly, as float32 TIFF (issue #11)
     assert frames == [f"frames/{i:02d}.tif" for i in range(24)]
-    for a in carton["artifacts"]:
+    pending = [a for a in carton["artifacts"] if a["bytes"] is None]
+    assert not any(a["name"].startswith("frames/") for a in pending)  # the archive's sizes are known at done
+    if pending:  # a station capture is done at its verdict, its views listed unwritten: a GET waits for them
+        assert live.client.get(pending[0]["href"]).status_code == 200
+    job = live.client.get(carton["links"]["self"]).json()
+    assert [a["name"] for a in job["artifacts"]] == [a["name"] for a in carton["artifacts"]]  # the same list
+    for a in job["artifacts"]:
         r = live.client.get(a["href"])
         assert r.status_code == 200
         assert r.headers["content-type"].split(";")[0] == TYPES[a["name"][a["name"].rfind("."):]] == a["media_type"]

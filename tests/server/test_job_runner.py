@@ -170,3 +170,96 @@ def test_stopping_leaves_a_part_the_rig_never_started_queued(tmp_path):
         threading.Timer(0.3, release.set).start()
         st.jobs.stop()
         assert st.store.get(job.id).state == "queued" and st.store.get(job.id).capture_started is None
+
+
+class _EarlyQueue:
+    """Stands in for a local pool's stage queue: hands the worker's early report to the runner, then
+    holds the worker (before it writes the views) until ``views`` is set."""
+
+    def __init__(self, jobs):
+        self.jobs, self.views = jobs, threading.Event()
+
+    def put(self, item):
+        if len(item) == 3:
+            self.jobs.views.report(item[0], item[2])
+            assert self.views.wait(60)
+
+
+def test_a_capture_is_done_at_its_verdict_and_its_views_follow(tmp_path, monkeypatch):
+    import server.workers
+
+    opts = {**OPTIONS, "depth": True}
+    with Station(tmp_path) as st:
+        queue = _EarlyQueue(st.jobs)
+        monkeypatch.setattr(server.workers, "_STAGES", queue)
+        job = st.jobs.submit_inspection(part_id="early", options=opts, profile=st.prof.name)[0]
+        done = st.wait(job.id)
+        # judged, every artifact listed; the views not written yet, the frames not archived yet
+        assert done.verdict in ("pass", "fail") and done.metrics["checks"]
+        views = [a for a in done.artifacts if not a.name.startswith("frames/")]
+        assert {a.name for a in views} >= {"report.json", "normal-l2.png", "depth-l2.npy"}
+        assert all(a.pending and a.bytes is None for a in views)
+        assert not any(a.pending for a in done.artifacts if a.name.startswith("frames/"))
+        assert not st.jobs.written(job.id, timeout=0) and st.store.raw_dir(job.id).is_dir()
+        assert not st.store.out_dir(job.id).exists()
+        queue.views.set()
+        assert st.jobs.written(job.id, 60)
+        full = st.store.get(job.id)
+        assert full.state == "done" and full.verdict == done.verdict and full.error is None
+        assert [a.name for a in full.artifacts] == [a.name for a in done.artifacts]  # the same list
+        for a in full.artifacts:
+            if not a.name.startswith("frames/"):
+                assert (st.store.out_dir(job.id) / a.name).stat().st_size == a.bytes and a.etag
+        assert st.jobs.archived(job.id, 60) and not st.store.raw_dir(job.id).exists()
+        # done once when judged, once more (same state) with the sizes; the part finished once
+        assert st.rec.states(job.id) == ["queued", "capturing", "processing", "done", "done"]
+        assert [e.job.artifacts for e in st.rec.events if isinstance(e, InspectionEvent)
+                and e.job.id == job.id][-1] == full.artifacts
+
+
+def test_views_that_fail_after_the_early_verdict_leave_the_listing_and_the_verdict_stands(tmp_path, monkeypatch):
+    import server.workers
+
+    class Failing(_EarlyQueue):
+        def put(self, item):
+            if len(item) == 3:
+                self.jobs.views.report(item[0], item[2])
+                raise OSError("No space left on device")
+
+    with Station(tmp_path) as st:
+        monkeypatch.setattr(server.workers, "_STAGES", Failing(st.jobs))
+        job = st.inspect("full-disk")
+        done = st.wait(job.id)
+        assert st.jobs.written(job.id, 60)
+        after = st.store.get(job.id)
+        assert after.state == "done" and after.verdict == done.verdict in ("pass", "fail")
+        assert after.error == "views not written: No space left on device"
+        assert after.artifacts and all(a.name.startswith("frames/") and not a.pending for a in after.artifacts)
+        assert st.jobs.archived(job.id, 60) and (st.store.frames_dir(job.id) / "meta.json").is_file()
+
+
+def test_views_lost_after_the_early_verdict_are_written_again_at_start_up(tmp_path):
+    """A daemon that stopped between a part's early verdict and its views: the next start writes them, keeps
+    the verdict, then archives the frames."""
+    with Station(tmp_path) as st:
+        st.pool.gate.clear()
+        job = st.inspect("lost-views")
+        st.wait(job.id, "processing")
+        assert st.store.raw_dir(job.id).is_dir()
+        # what the early report left: done, judged, the views listed unwritten (then the daemon stopped)
+        st.store.transition(job.id, ("processing",), "done", verdict="pass", metrics={"checks": []},
+                            artifacts=[{"name": "report.json", "media_type": "application/json", "bytes": None,
+                                        "etag": None}])
+        st.pool.gate.set()
+    again = Station(tmp_path, rig=False)  # the restart: recovery, then the runner starts
+    try:
+        recovered = again.store.recover()
+        assert recovered["archive"] == [job.id]
+        again.jobs.start(archive=recovered["archive"])
+        assert again.jobs.written(job.id, 60)
+        done = again.store.get(job.id)
+        assert done.state == "done" and done.verdict == "pass" and done.error is None
+        assert not any(a.pending for a in done.artifacts) and done.artifact("normal-l2.png").bytes > 0
+        assert again.jobs.archived(job.id, 60) and not again.store.raw_dir(job.id).exists()
+    finally:
+        again.__exit__(None, None, None)

@@ -101,7 +101,11 @@ def get_artifact(job_id: str, name: str, daemon: DaemonDep, request: Request):
     """
     job = get_job(daemon, job_id)
     art = job.artifact(name)
-    if art is None:
+    if art is not None and art.pending:  # a station capture is done at its verdict; its views follow
+        daemon.jobs.written(job_id)
+        job = get_job(daemon, job_id)
+        art = job.artifact(name)
+    if art is None or art.pending:
         why = "" if job.state == "done" else f" (inspection is {job.state})"
         raise ApiError(404, "not_found", f"inspection {job_id} has no artifact {name!r}{why}")
     base = daemon.store.frames_dir(job_id).parent if name.startswith("frames/") else daemon.store.out_dir(job_id)

@@ -56,7 +56,7 @@ def index(daemon: DaemonDep, view: str | None = ViewQuery):
 def _report(daemon: Daemon, job: InspectionPublic) -> dict | None:
     """The ``report.json`` of a finished inspection, or ``None`` (not done, or gone meanwhile)."""
     path = daemon.store.out_dir(job.id) / "report.json"
-    if job.state != "done":
+    if job.state != "done" or not daemon.jobs.written(job.id, timeout=0):  # views still being written
         return None
     try:
         return json.loads(path.read_text())
@@ -184,6 +184,7 @@ def _view_jpeg(daemon: Daemon, job_id: str, name: str, max_side: int) -> bytes:
     job = get_job(daemon, job_id)
     if job.artifact(name) is None or not name.endswith(".png") or "/" in name:
         raise ApiError(404, "not_found", f"inspection {job_id!r} has no view {name!r}")
+    daemon.jobs.written(job_id)  # a station capture is done at its verdict, its views follow
     try:
         return ui_detail.thumbnail(daemon.store.out_dir(job_id) / name, max_side)
     except ReliefError as exc:
