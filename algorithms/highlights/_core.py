@@ -342,8 +342,10 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
     # split-half agreement: the voters of the left and right halves must tell the same colour
     half = np.zeros_like(vote)
     half[:, : vote.shape[1] // 2] = True
-    e_a, _, _ = _illuminant_fixed_point(small, vote & half)
-    e_b, _, _ = _illuminant_fixed_point(small, vote & ~half)
+    e_a = e_b = None
+    if e is not None:  # (one round each from the whole image's estimate)
+        e_a, _, _ = _illuminant_fixed_point(small, vote & half, start=e)
+        e_b, _, _ = _illuminant_fixed_point(small, vote & ~half, start=e)
     agree = None if e_a is None or e_b is None else float(np.abs(e_a / e_a.sum() - e_b / e_b.sum()).max())
     info = {"illuminant_confidence": conf, "illuminant_votes": votes, "illuminant_split_difference": agree,
             "illuminant_locus_distance": None if e is None else _estimate.locus_distance(e)}
@@ -359,11 +361,15 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
     return e, {"illuminant_source": "estimated", **info}
 
 
-def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray):
-    """``(e, confidence, votes)``: rounds of estimation, each in the image normalised by the last (e: max 1)."""
-    e = np.ones(3)
+def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray, start: np.ndarray | None = None):
+    """``(e, confidence, votes)``: rounds of estimation, each in the image normalised by the last (e: max 1).
+
+    From white, ``ILLUMINANT_ROUNDS`` rounds; from a ``start`` (the whole image's estimate, for the
+    split-half test), one round: the halves are judged in the image normalised by it.
+    """
+    e = np.ones(3) if start is None else np.asarray(start, np.float64)
     conf, votes = 0.0, int(vote.sum())
-    for _ in range(ILLUMINANT_ROUNDS):  # fixed point: the specular colour of small / e is white
+    for _ in range(ILLUMINANT_ROUNDS if start is None else 1):  # fixed point: the specular colour of small / e is white
         gamma, conf, votes = _estimate.illuminant_chromaticity(small / e.astype(np.float32), vote)
         if gamma is None:
             return None, 0.0, votes

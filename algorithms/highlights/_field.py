@@ -267,7 +267,7 @@ ICI_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 def _blur(x: np.ndarray, h: float) -> np.ndarray:
     """Gaussian blur of sigma ``h`` px; above 4 px on a ``h // 2`` times smaller image (area down, linear up)."""
     x = np.ascontiguousarray(x, np.float32)
-    if h <= 4.0:
+    if h < 4.0:
         return cv2.GaussianBlur(x, (0, 0), h, borderType=cv2.BORDER_REFLECT)
     f = int(h // 2)
     rows, cols = x.shape
