@@ -292,16 +292,19 @@ def test_never_further_from_the_truth_than_the_input(family):
 
 
 @pytest.mark.parametrize("family, bound, gain", [
-    ("print_warm_n010", 29.0, 5.0), ("print_warm_n020", 26.0, 2.0), ("print_cool_n010", 27.0, 5.0),
-    ("print_white_n010", 26.0, 5.0), ("smooth_white", 42.0, 5.0), ("smooth_warm_n005", 35.0, 5.0),
-    ("smooth_cool_n010", 36.0, 5.0),
+    ("print_warm_n005", 30.0, 10.0), ("print_warm_n010", 30.0, 10.0), ("print_warm_n020", 30.0, 10.0),
+    ("print_cool_n010", 30.0, 10.0), ("print_white_n010", 29.0, 10.0), ("smooth_white", 42.0, 5.0),
+    ("smooth_warm_n005", 35.0, 5.0), ("smooth_cool_n010", 36.0, 5.0),
 ])
 def test_zoo_accuracy_320x240(family, bound, gain):
     """Textured varnished print with noise and warm / cool / white LEDs, and the smooth families (320 x 240).
 
-    Measured 32.1, 28.4, 29.1, 27.8 dB (print) and 43.5, 37.3, 38.3 dB (smooth) on seed 2 (before
-    the field refinement: 26.2, 22.1, 24.9, 26.2); the issue's >= 30 dB on the print is reached at
-    sigma 0.01 with the warm LED only here (see docs/highlights.md for what bounds it).
+    The issue #10 bound on noisy print with a non-white LED (>= 30 dB at sigma 0.005-0.02) with its
+    margin on these renders: measured 32.0, 31.6, 31.2 (warm, sigma 0.005 / 0.01 / 0.02), 30.6 (cool),
+    30.0 (white, not in the bound) and 43.5, 37.3, 38.3 dB (smooth) on seed 2; the ceiling (the input
+    with its true specular part subtracted) is 45.8 / 40.0 / 34.0 dB. Before the ink-ratio selection
+    and support fixes: 32.1 (sigma 0.01), 28.4, 29.1, 27.8; before the field refinement 26.2, 22.1,
+    24.9, 26.2. The 640 x 480 rows are in docs/highlights.md (one, sigma 0.02 seed 2, is under 30 dB).
     """
     s = zoo_scene(family, (240, 320), seed=2)
     res = remove_highlights(s.image)
