@@ -118,40 +118,38 @@ def test_analyze_bad_input_names_the_file(tmp_path, setup, needle):
         (d / "02.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     if setup == "size":
         cv2.imwrite(str(d / "03.png"), img[:10])
-    proc = relief("analyze", str(d), "--out", str(tmp_path / "out"), check=False)
-    assert proc.returncode == 2
-    assert needle in proc.stderr
+    res = in_process("analyze", str(d), "--out", str(tmp_path / "out"))
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit)  # a clean exit, no traceback
+    assert needle in res.stderr
     named = {"empty": "data", "count": "lights.txt", "corrupt": "02.png", "size": "03.png"}[setup]
-    assert named in proc.stderr
+    assert named in res.stderr
     assert not (tmp_path / "out").exists()
 
 
 def test_analyze_rejects_bad_options(carton_dir, tmp_path):
-    proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), "-m", "nope", check=False)
-    assert proc.returncode == 2 and "unknown normal method" in proc.stderr
-    proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), "-p", "shadow=1", check=False)
-    assert proc.returncode == 2 and "METHOD.NAME=VALUE" in proc.stderr
-    for args, needle in ((["-m", "l2", "-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
+    for args, needle in ((["-m", "nope"], "unknown normal method"),
+                         (["-p", "shadow=1"], "METHOD.NAME=VALUE"),
+                         (["-m", "l2", "-p", "l2.nope=1"], "l2 takes no parameter(s) ['nope']"),
                          (["-m", "l2", "-p", "l2.min_observations=2"], "min_observations must be an integer >= 3"),
                          (["--foil", "--foil-method", "nope"], "unknown foil method 'nope'")):
-        proc = relief("analyze", str(carton_dir), "--out", str(tmp_path / "o"), *args, check=False)
-        assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        res = in_process("analyze", str(carton_dir), "--out", str(tmp_path / "o"), *args)
+        assert res.exit_code == 2 and needle in res.stderr and isinstance(res.exception, SystemExit), res.stderr
     assert not (tmp_path / "o").exists()
 
 
 def test_analyze_and_render_report_an_unwritable_output(carton_dir, tmp_path):
     (tmp_path / "file").write_text("not a folder")
     for args in (["analyze", str(carton_dir), "--no-depth", "--no-gif"], ["render", "sphere", "--size", "32"]):
-        proc = relief(*args, "--out", str(tmp_path / "file" / "out"), check=False)
-        assert proc.returncode == 2 and "cannot write to" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        res = in_process(*args, "--out", str(tmp_path / "file" / "out"))
+        assert res.exit_code == 2 and "cannot write to" in res.stderr and isinstance(res.exception, SystemExit), res.stderr
 
 
 def test_help_explains_every_command():
     proc = relief("--help")
     for cmd in ("analyze", "render"):
         assert cmd in proc.stdout
-    proc = relief("analyze", "--help")
-    assert "--foil" in proc.stdout and "--method" in proc.stdout
+    res = in_process("analyze", "--help")
+    assert res.exit_code == 0 and "--foil" in res.stdout and "--method" in res.stdout
 
 
 # --------------------------------------------------------------------------- layouts, loader warnings, --truth (issue #10)
