@@ -18,9 +18,11 @@ measures:
   navigation's start; median of :data:`REPEAT_BROWSER` loads;
 - the same with JavaScript off (what an old panel PC gets).
 
-``python -m bench.bench_ui --screenshot docs/ui-screen.png`` seeds the same
-store, takes a 1366-wide screenshot of ``/`` and draws numbered callouts on
-it (the legend is in ``docs/ui.md``).
+``python -m bench.bench_ui --screenshot docs/ui-screen.png`` seeds a store
+from a seeded mix of good and bad parts, restarts the daemon with its LED
+controller unplugged (a device fault), takes a 1366-wide screenshot of
+``/`` with every image loaded and draws numbered callouts on it (the legend
+it prints is in ``docs/ui.md``).
 """
 
 from __future__ import annotations
@@ -56,11 +58,13 @@ def _clone_folder(src: Path, dst: Path) -> None:
             os.link(Path(root) / f, dst / rel / f)
 
 
-def seed(data: Path, size: int, real: int) -> Path:
-    """A data folder with :data:`STORED` finished inspections (``real`` of them real); returns the profile."""
+def seed(data: Path, size: int, real: int, defects: dict | None = None) -> Path:
+    """A data folder with :data:`STORED` finished inspections (``real`` of them real, from the part mix
+    ``defects``; none: every part good); returns the profile. The newest stored is a copy of the last real."""
     from server.store import JobStore
 
-    profile = small_profile(data.parent, "ring24-bench-ui", size=size, workers=1, foil=True, queue_size=32)
+    profile = small_profile(data.parent, "ring24-bench-ui", size=size, workers=1, foil=True, queue_size=32,
+                            defects=defects)
     port = free_port()
     proc = start(profile, data, port, TOKEN, "--workers", "1")
     try:
@@ -76,7 +80,7 @@ def seed(data: Path, size: int, real: int) -> Path:
         models = [store.get(i) for i in ids]
         t0 = time.time() - 2.0 * STORED
         for n in range(STORED - real):
-            m = models[n % real]
+            m = models[(n - (STORED - real - 1) - 1) % real]  # the last copy is of the last real part
             job, _ = store.create(kind="inspection", part_id=f"line-{n}", options=m.options, profile=m.profile)
             _clone_folder(store.job_dir(m.id), store.job_dir(job.id))
             t = t0 + 2.0 * n
@@ -241,15 +245,35 @@ _ANNOTATE = """(callouts) => {
 }"""
 
 
+#: The screenshot's line: seed 29 of the simulated mix gives, in order, foil shifted, foil missing, foil
+#: shifted, foil partly cut, good, skewed, skewed, dented (tests/server/test_simulated_line.py): the last
+#: part shown is the dented one, a FAIL with its reason.
+SCREEN_MIX = {"seed": 29, "foil_shift": 0.15, "foil_missing": 0.12, "foil_partial": 0.15, "dent": 0.12, "skew": 0.15}
+
+#: Every image of the page loaded (lazy ones included) before the full-page screenshot.
+_ALL_IMAGES = """() => {
+  for (const img of document.images) img.loading = "eager";
+  return Array.from(document.images).every((i) => i.complete && i.naturalWidth > 0);
+}"""
+
+
 def screenshot(path: Path, size: int = 256) -> list[tuple[int, str]]:
-    """Seed a store, open ``/`` at 1366 px wide with a part in flight, draw numbered callouts, save ``path``."""
+    """The annotated screenshot of ``/`` at 1366 px wide, from a real daemon, with a device fault and a FAIL.
+
+    Seeds a store from 8 real parts of :data:`SCREEN_MIX` (the last, shown large, is dented: FAIL), then
+    restarts the daemon with its LED controller on a serial port that does not exist (the real serial
+    driver: the station is in fault, its banner says what to do), loads every image (thumbnails
+    included), draws the numbered callouts of :data:`CALLOUTS` and saves ``path``; returns the legend.
+    """
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        profile = seed(data, size, 6)
+        seed(data, size, 8, SCREEN_MIX)
+        faulted = small_profile(Path(tmp), "ring24-bench-ui", size=size, workers=1, foil=True, queue_size=32,
+                                lights_port=str(Path(tmp) / "ttyACM-unplugged"))
         port = free_port()
-        proc = start(profile, data, port, TOKEN, "--workers", "1")
+        proc = start(faulted, data, port, TOKEN, "--workers", "1")
         try:
             url = f"http://127.0.0.1:{port}"
             with sync_playwright() as pw:
@@ -258,12 +282,14 @@ def screenshot(path: Path, size: int = 256) -> list[tuple[int, str]]:
                 page = ctx.new_page()
                 page.goto(url + "/")
                 page.wait_for_selector("#live.on", timeout=30_000)
-                httpx.post(url + "/v1/inspections", json={"part_id": "in-flight"},
-                           headers={"Authorization": f"Bearer {TOKEN}"})
-                page.wait_for_selector("#progress .part-progress", timeout=60_000)
-                page.wait_for_timeout(300)
+                page.wait_for_selector("#fault .fault-banner", timeout=30_000)
+                page.wait_for_function(_ALL_IMAGES, timeout=60_000)
                 used = page.evaluate(_ANNOTATE, [list(c) for c in CALLOUTS])
-                page.screenshot(path=str(path), full_page=True)
+                rows = page.locator("#inspections tbody tr")  # the list cut after its sixth row
+                cut = rows.nth(min(5, rows.count() - 1)).bounding_box()
+                bottom = cut["y"] + cut["height"] + page.evaluate("scrollY") + 24
+                page.screenshot(path=str(path), full_page=True, clip={"x": 0, "y": 0, "width": 1366,
+                                                                      "height": bottom})
                 b.close()
         finally:
             stop(proc)

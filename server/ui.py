@@ -194,7 +194,7 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
 def _thumb(job: InspectionPublic) -> str:
     arts = {a.name: a.href for a in job.artifacts}
     method = (job.options.get("methods") or list(Options().methods))[0]
-    for name in (f"normal-{method}.png", "foil-overlay.png", "albedo.png"):
+    for name in ("foil-overlay.png", f"normal-{method}.png", "albedo.png"):  # the foil's outline says the most
         if name in arts:
             return (f'<img class="thumb" loading="lazy" width="96" height="96" alt="{_e(name)}"'
                     f' src="/ui/inspections/{_e(job.id)}/thumb/{_e(name)}">')

@@ -21,6 +21,7 @@ acknowledgement is kept in ``shift.json`` so it survives a restart.
 
 from __future__ import annotations
 
+import re
 from html import escape
 
 from server.job import Job
@@ -73,7 +74,10 @@ def _device(st: dict, retry_s: float, acked_fault: str | None) -> str:
                 f' station stopped: {_e(reason)}; retrying every {retry_s:g} s</div>')
     bad = [d for d in st["devices"] if not d.get("healthy")]
     advice = [DEVICE_ADVICE.get(d.get("kind"), f"{d.get('kind')} {d.get('name')} not answering: check its cable"
-                                                " and power") for d in bad] or ["check the devices' cables and power"]
+                                                " and power") for d in bad]
+    # a rig that could not open reports no devices; its reason names the one that failed ("open lights: ...")
+    advice = advice or [a for kind, a in DEVICE_ADVICE.items() if re.search(rf"\b{kind}\b", reason)]
+    advice = advice or ["check the devices' cables and power"]
     return (f'<div class="fault-banner" role="alert"><strong>FAULT: station stopped</strong>'
             f' <span class="what">{_e(reason)}</span>'
             f'<ul class="todo">{"".join(f"<li>{_e(a)}</li>" for a in dict.fromkeys(advice))}</ul>'

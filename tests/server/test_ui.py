@@ -204,3 +204,14 @@ def test_acknowledgements_persist_and_survive_a_shift_reset(tmp_path):
     shift.reset()
     again = Shift(tmp_path, EventBroker())
     assert (again.acked_seq, again.acked_fault) == (12, "lights: gone")
+
+
+def test_a_rig_that_cannot_open_gets_the_advice_of_the_device_its_reason_names():
+    from server.ui_faults import faults_fragment
+
+    st = {"state": "fault", "devices": [],
+          "reason": "cannot open the rig: open lights: /dev/ttyACM0: port does not exist"}
+    html = faults_fragment(st, 5.0, [])
+    assert "<li>LED controller not answering on its serial port: check its USB/serial cable" in html
+    assert "camera not answering" not in html and "check the devices&#x27; cables" not in html
+    assert "check the devices&#x27; cables and power" in faults_fragment({**st, "reason": "rig exploded"}, 5.0, [])
