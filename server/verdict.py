@@ -11,6 +11,12 @@ Rules (``server.profiles.VerdictConfig``):
     weak (``report["foil"]["verdict"] == "foil_uncertain"``), the foil rules
     cannot be checked and the verdict is ``fail`` with the detector's reason
     (never ``pass`` on a foil nobody found).
+``foil_misalignment_uncertain``
+    a guard too: a misalignment that was measured but whose match is not
+    trustworthy (``report["foil"]["misalignment"]["uncertain"]``: a second
+    match nearly as good, the best shift on the search border, edges of one
+    direction only) fails the misalignment rule with its reason instead of
+    passing on a number nobody can vouch for.
 ``foil_coverage = [min, max]``
     ``report["foil"]["area_px"]`` over the part's (mask) pixels must lie within
     (inclusive): scale-free, so one limit serves every frame size of a layout;
@@ -100,6 +106,12 @@ def evaluate(report: dict, rules, recipe: str | None = None) -> tuple[str | None
     if rules is not None:
         check("max_foil_misalignment_mm", metrics["foil_misalignment_mm"], rules.max_foil_misalignment_mm,
               lambda v, lim: v <= lim, "foil misaligned by {value:.3f} mm (tolerance {limit} mm)")
+        unsure = metrics["foil_misalignment_mm"] is not None and _get(report, "foil", "misalignment", "uncertain")
+        if unsure and rules.max_foil_misalignment_mm is not None:
+            checks.append({"rule": "foil_misalignment_uncertain", "value": metrics["foil_misalignment_mm"],
+                           "limit": rules.max_foil_misalignment_mm, "ok": False, "skipped": False})
+            reasons.append("foil misalignment uncertain: "
+                           f"{_get(report, 'foil', 'misalignment', 'reason') or 'ambiguous match'}")
         area = rules.foil_area_mm2
         check("foil_area_mm2", metrics["foil_area_mm2"], list(area) if area is not None else None,
               lambda v, lim: lim[0] <= v <= lim[1], "foil area {value:.1f} mm2 outside {limit} mm2")

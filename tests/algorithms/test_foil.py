@@ -269,3 +269,8 @@ def test_uncertain_foil_never_passes_the_verdict():
                           misalignment={"dx_mm": 0.05, "dy_mm": 0.0, "magnitude_mm": 0.05, "angle_deg": 0.0})
     verdict, m = evaluate(report, VerdictConfig(max_foil_misalignment_mm=0.2, min_valid_fraction=0.9))
     assert verdict == "pass" and not m["foil_uncertain"]
+    # a measured misalignment whose match is ambiguous does not pass either
+    report["foil"]["misalignment"].update(uncertain=True, reason="ambiguous: a second match costs 2.61 px against 2.47 px")
+    verdict, m = evaluate(report, VerdictConfig(max_foil_misalignment_mm=0.2, min_valid_fraction=0.9))
+    assert verdict == "fail" and any("misalignment uncertain: ambiguous" in r for r in m["reasons"])
+    assert any(c["rule"] == "foil_misalignment_uncertain" and c["ok"] is False for c in m["checks"])
