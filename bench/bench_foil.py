@@ -16,7 +16,8 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   silver; gold and colour on ring24 text): IoU of ``auto`` (the default), ``stack``
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
   sub-pixel outline (``FoilResult.coverage``) against the L2 normal map (mm, None
-  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``), the confidence,
+  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``), the same
+  error measured from the binary mask (``mis_err_mask_mm``, for comparison), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
 * ``resolution_rows()``: seconds (wall and CPU) of ``auto`` at 24 x 1500 x 1500, 24 x 2048 x 2448 and
@@ -48,6 +49,13 @@ from algorithms.render.zoo import render_family
 from bench._util import measure
 
 
+def _offset_error(mis, truth) -> float | None:
+    """Distance (mm) between a measured misalignment and the true foil offset (None without a pixel size)."""
+    if mis.dx_mm is None:
+        return None
+    return round(float(np.hypot(mis.dx_mm - truth[0], mis.dy_mm - truth[1])), 3)
+
+
 def _cell(spec: tuple) -> dict:
     """One cell of the accuracy matrix (see the module docstring); ``spec`` = (foil, rig, print, contrast, metal, size)."""
     foil, rig, print_name, contrast, metal, size = spec
@@ -58,20 +66,25 @@ def _cell(spec: tuple) -> dict:
     seconds = time.perf_counter() - t0
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
-    err, unsure = None, None
+    err, unsure, err_mask = None, None, None
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
-        unsure = mis.uncertain
-        if mis.dx_mm is not None:
-            err = round(float(np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1])), 3)
+        unsure = bool(mis.uncertain)
+        err = _offset_error(mis, sc.foil_offset_mm)
+        err_mask = _offset_error(foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm)
     candidate = auto.mask if auto.candidate is None else auto.candidate
     return {"family": f"foil-{foil}", "rig": rig, "print": print_name, "contrast": contrast, "metal": metal,
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
-            "mis_err_mm": err, "mis_uncertain": unsure, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
+            "mis_err_mm": err, "mis_uncertain": unsure, "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
+
+
+def _count_within(rows: list[dict], col: str, bound: float = 0.05) -> int:
+    """Cells with IoU >= 0.85 whose misalignment error ``col`` is within ``bound`` mm (issue #10)."""
+    return int(sum(r.get(col) is not None and r[col] <= bound for r in rows if r["iou"] >= 0.85))
 
 
 #: IoU bound of the auto method per rig (issue #10): ring24 0.85, the 4-light rigs 0.7
@@ -89,11 +102,12 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "mis_err_mm": max(errs) if errs else None,
             "confidence": min((r["confidence"] for r in own if r["confidence"] is not None), default=None),
             "uncertain": sum(r["verdict"] != "foil" for r in own), "seconds": max(r["seconds"] for r in own),
-            "cells": len(own), "cells_iou_ok": sum(r["iou"] >= IOU_BOUND[rig] for r in own),
-            "cells_iou_085": sum(r["iou"] >= 0.85 for r in own),
-            "cells_mis_ok": sum(r["mis_err_mm"] is not None and r["mis_err_mm"] <= 0.05 for r in own if r["iou"] >= 0.85),
-            "cells_mis_uncertain": sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85),
-            "cells_area_ok": sum(r["candidate_area_ratio"] <= 2.0 for r in own),
+            "cells": len(own), "cells_iou_ok": int(sum(r["iou"] >= IOU_BOUND[rig] for r in own)),
+            "cells_iou_085": int(sum(r["iou"] >= 0.85 for r in own)),
+            "cells_mis_ok": _count_within(own, "mis_err_mm"),
+            "cells_mis_mask_ok": _count_within(own, "mis_err_mask_mm"),
+            "cells_mis_uncertain": int(sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85)),
+            "cells_area_ok": int(sum(r["candidate_area_ratio"] <= 2.0 for r in own)),
             "worst_cell": min(own, key=lambda r: r["iou"])["family"] + " " + " ".join(
                 min(own, key=lambda r: r["iou"])[c] for c in ("print", "contrast", "metal"))}
 
@@ -231,15 +245,15 @@ def markdown(doc: dict) -> str:
     """The docs/foil.md tables of a ``foil_accuracy.json`` document: bounds per rig, then every cell."""
     rows = doc["rows"]
     lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm (of IoU >= 0.85) | worst mis. err mm "
-             "| match uncertain | largest area / truth (candidate) | uncertain |",
-             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+             "| match uncertain | from the binary mask | largest area / truth (candidate) | uncertain |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
         lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
                      f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
-                     f"{w.get('cells_mis_uncertain', '')} | "
+                     f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "confidence", "verdict", "seconds")
+            "mis_uncertain", "mis_err_mask_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":
