@@ -14,7 +14,10 @@ move the normal (:func:`lobe_shift`):
   the angle by which it tilts the Lambertian solution. A faint broad lobe
   (coated board, paint) biases ``robust`` by 1-3 deg while leaving residuals
   at the noise level, so the residuals alone do not show it; the tilt does.
-  Refit above ``shift_threshold`` (2 deg).
+  Refit above ``shift_threshold`` (2 deg). With ``refit_threshold`` above
+  it (off by default), pixels whose shift is at most that take the one-lobe
+  fit's corrected normal instead of the refit (a faster, slightly less
+  accurate trade-off: docs/solvers.md).
 * **clipping shift**: on pixels with clipped observations, the angle between
   the robust normal and the fit without them; refit above
   ``clip_threshold`` (0.5 deg).
@@ -41,7 +44,15 @@ import numpy as np
 from algorithms.normals._common import Block, default_workers, make_block, map_blocks
 from algorithms.normals._params import CHUNK_PIXELS, INLIER_THRESHOLD, MAX_ITER, WORKERS, SolverParams, param
 from algorithms.normals._registry import NormalResult, register
-from algorithms.normals._robust_common import BlockOut, PixelLights, planar_block, solve_blocks, sym3_apply, sym3_inverse
+from algorithms.normals._robust_common import (
+    BlockOut,
+    PixelLights,
+    matmul_cols,
+    planar_block,
+    solve_blocks,
+    sym3_apply,
+    sym3_inverse,
+)
 from algorithms.normals.gloss import (
     DEFAULT_EXPONENTS,
     GLOSS_BLOCK,
@@ -56,6 +67,9 @@ from algorithms.stack import ImageStack
 
 #: default refit threshold: predicted normal shift (deg) of the lobe test
 SHIFT_THRESHOLD = 2.0
+
+#: lobe shift (deg) above which a flagged pixel gets the full sum-of-lobes refit, not the one-lobe correction
+REFIT_THRESHOLD = 0.0
 
 #: default refit threshold of pixels with clipped observations: the normal's shift (deg) without them
 CLIP_THRESHOLD = 0.5
@@ -93,6 +107,34 @@ def _half_factors(lights: PixelLights, sl: slice) -> tuple[np.ndarray, np.ndarra
     return e, beta / e, beta
 
 
+def _scaled_half_vectors(lights: PixelLights) -> np.ndarray:
+    """``(k, 3)`` float32 ``e_j^(1/8) h_j`` of shared lights: ``((e^(1/8) h_j) . n)^8 = e_j (n.h_j)^8``."""
+    e, alpha, beta = _half_factors(lights, slice(None))
+    h = beta * (lights.l / e + np.float32([0, 0, 1]))
+    return np.ascontiguousarray(h * e ** np.float32(1 / 2**TEST_SQUARINGS), dtype=np.float32)
+
+
+def _lobe_image(lights: PixelLights, sl: slice, f: np.ndarray, g: np.ndarray, irho: np.ndarray, nz: np.ndarray,
+                h8: np.ndarray | None, out: np.ndarray) -> None:
+    """``out (k, m) = e_j max(n.h_j, 0)^8`` for the piece ``sl`` (``f`` its prediction ``l_j . g``).
+
+    Shared lights: one product with :func:`_scaled_half_vectors` ``h8``;
+    per-pixel lights: ``n.h_j = alpha_j f_j / |g| + beta_j n_z`` (:func:`_half_factors`).
+    """
+    if h8 is not None:
+        matmul_cols(h8, g[:, sl] * irho[sl], out)
+    else:
+        e, alpha, beta = _half_factors(lights, sl)
+        np.multiply(f, irho[sl], out=out)
+        out *= alpha
+        out += beta * nz[sl]  # n.h
+    np.maximum(out, 0, out=out)
+    for _ in range(TEST_SQUARINGS):  # (n.h)^8 by squaring
+        out *= out
+    if h8 is None:
+        out *= e
+
+
 def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_threshold: float, saturation: float,
                   band: float) -> dict:
     """One fused sweep: moments of the Lambertian + one-lobe model at ``g (3, n)``, and the residual test.
@@ -114,6 +156,7 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
     out = {name: np.empty(shape) for name, shape in (("A", (6, n)), ("b", (3, n)), ("C", (3, n)))}
     out.update({name: np.zeros(n) for name in ("d", "e", "wii", "count", "clipped", "num", "den", "above")})
     f_, w_, b_, m_ = ws.pieces(k, n)
+    h8 = _scaled_half_vectors(lights) if lights.shared else None
     clips = bool(np.isfinite(saturation))
     for c in range(0, n, PIECE):
         sl = slice(c, min(c + PIECE, n))
@@ -123,8 +166,9 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
         lc.predict(g[:, sl], out=f)
         lit = ic >= np.float32(shadow_threshold) * s[sl]
         if clips:
-            out["clipped"][sl] = np.count_nonzero(ic >= np.float32(saturation), axis=0)
-            lit &= ic < np.float32(saturation)
+            hi = ic >= np.float32(saturation)
+            out["clipped"][sl] = np.count_nonzero(hi, axis=0)
+            lit &= ~hi
         np.subtract(ic, f, out=w)
         above = w - np.float32(EVIDENCE_FLOOR) * s[sl]  # residual test: the share above the fit
         np.maximum(above, 0, out=above)
@@ -136,14 +180,7 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
         keep &= lit
         keep &= f > 0  # attached shadows of the model: no lobe either
         np.copyto(w, keep)
-        e, alpha, beta = _half_factors(lights, sl)
-        np.multiply(f, irho[sl], out=B)
-        B *= alpha
-        B += beta * nz[sl]  # n.h
-        np.maximum(B, 0, out=B)
-        for _ in range(TEST_SQUARINGS):  # (n.h)^8 by squaring
-            B *= B
-        B *= e
+        _lobe_image(lights, sl, f, g, irho, nz, h8, B)
         B *= w
         wi = w * ic
         out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, wi)
@@ -155,13 +192,15 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
 
 def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
                shadow_threshold: float, saturation: float, band: float, z_min: float,
-               min_count: int, lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               min_count: int, lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """How far (deg) a lobe the data supports, or the clipped observations, move each normal ``g (3, n)``.
 
     Returns three ``(n,)`` float32 arrays: the lobe shift, the clipping
     shift and the residual test's evidence (the share of the lit intensity
     above the fit beyond the noise floor, on pixels with at least
-    ``lobe_observations`` such observations; the previous test of ``auto``).
+    ``lobe_observations`` such observations; the previous test of ``auto``),
+    and ``g' (3, n)`` float32, the Lambertian part of the one-lobe fit (the
+    lobe-corrected scaled normal; ``g`` where the lobe is not significant).
 
     Per pixel, the least-squares fit of ``i_j = l_j . g + c B_j`` (the
     Lambertian term plus one broad lobe, :func:`_lobe_moments`) is solved
@@ -193,7 +232,8 @@ def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights,
     # clipped observations bias the robust fit (it keeps those within its band): refit where dropping them moves it
     clip = np.where(ok & (cnt >= min_count) & (mo["clipped"] > 0), _angle_deg(g.astype(np.float64), g0), 0)
     evidence = np.where(mo["above"] >= lobe_observations, mo["num"] / np.maximum(mo["den"], 1e-30), 0)
-    return lobe.astype(np.float32), clip.astype(np.float32), evidence.astype(np.float32)
+    corrected = np.where(good, g1, g).astype(np.float32)
+    return lobe.astype(np.float32), clip.astype(np.float32), evidence.astype(np.float32), corrected
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -217,6 +257,10 @@ class AutoParams(SolverParams):
         SHIFT_THRESHOLD, "Pixels where a significant lobe would move the Lambertian normal by more than this "
                          "(deg) are refitted with the sum-of-lobes model; 0 refits every pixel with a significant "
                          "lobe, 180 none.", ge=0, le=180)
+    refit_threshold: float = param(
+        REFIT_THRESHOLD, "Pixels whose lobe shift exceeds ``shift_threshold`` but not this (deg) take the one-lobe "
+                         "fit's lobe-corrected normal instead of the sum-of-lobes refit; at most "
+                         "``shift_threshold``: every flagged pixel is refitted.", ge=0, le=180)
     clip_threshold: float = param(
         CLIP_THRESHOLD, "Pixels whose robust normal moves by more than this (deg) when their clipped observations "
                         "are left out are refitted (the refit never uses clipped observations); 180: never.",
@@ -256,6 +300,7 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     nw = default_workers(p.workers)
     sat = clip_level(stack) if p.saturation is None else p.saturation
     flagged: list[np.ndarray] = []
+    mild_count: list[int] = []
     local = threading.local()
     min_count = OBSERVATIONS_PER_UNKNOWN * (len(p.exponents) + 3)  # what the refit needs (diffuse + lobes + 2)
 
@@ -264,14 +309,17 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
             local.ws = Workspace()
         i = blk.intensities
         s, fit, valid = robust_start(i, lights, local.ws, p.shadow_threshold)
-        shift, clip, ev = lobe_shift(i, s, fit.g, lights, local.ws, shadow_threshold=p.shadow_threshold,
+        shift, clip, ev, g1 = lobe_shift(i, s, fit.g, lights, local.ws, shadow_threshold=p.shadow_threshold,
                                      saturation=sat, band=p.test_band, z_min=p.lobe_z, min_count=min_count,
                                      lobe_observations=p.lobe_observations)
-        hit = (shift > np.float32(p.shift_threshold)) | (clip > np.float32(p.clip_threshold))
+        hit = (shift > np.float32(max(p.shift_threshold, p.refit_threshold))) | (clip > np.float32(p.clip_threshold))
         hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
+        mild = valid & ~hit & (shift > np.float32(p.shift_threshold))  # the one-lobe fit's correction suffices
         flagged.append(blk.index[valid & hit])
+        mild_count.append(int(mild.sum()))
         resid = np.sqrt(fit.residual_sq() / np.maximum(fit.count, 1))
-        return BlockOut(np.where(valid, fit.g, 0).T.copy(), np.where(valid, fit.count / np.float32(i.shape[0]), 0),
+        g = np.where(mild, g1, fit.g)
+        return BlockOut(np.where(valid, g, 0).T.copy(), np.where(valid, fit.count / np.float32(i.shape[0]), 0),
                         np.where(valid, resid, 0).astype(np.float32), np.full(i.shape[1], 2, np.int32), valid)
 
     block = p.chunk_pixels if stack.lights.is_distant else min(p.chunk_pixels, NEAR_FIELD_BLOCK)
@@ -284,7 +332,8 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     solved = int(res.stats.get("valid_pixels", 0))
     res.stats.update(method="auto", params={**p.as_dict(), "chunk_pixels": block, "workers": nw},
                      light_model=stack.lights.kind, saturation=None if not np.isfinite(sat) else float(sat),
-                     gloss_fraction=sel.size / solved if solved else 0.0, **summary)
+                     gloss_fraction=sel.size / solved if solved else 0.0,
+                     corrected_fraction=sum(mild_count) / solved if solved else 0.0, **summary)
     return res
 
 

@@ -63,6 +63,20 @@ def test_coated_carton_distant24():
     assert err["auto"] < 0.6 * err["robust"], err
 
 
+def test_mild_lobe_shifts_take_the_one_lobe_correction():
+    """``refit_threshold`` 4: pixels whose lobe shift is 2-4 deg take the one-lobe fit's corrected normal
+    instead of the refit (the faster trade-off, not the default): fewer refitted pixels on the coated carton,
+    and closer to ``gloss`` than ``robust``."""
+    sc = carton(96, rig="distant24", specular=True, cast_shadows=True)
+    every, fast = solve(sc.stack, "auto"), solve(sc.stack, "auto", refit_threshold=4.0)
+    assert every.stats["corrected_fraction"] == 0
+    assert fast.stats["corrected_fraction"] > 0.05, fast.stats["corrected_fraction"]
+    assert fast.stats["gloss_fraction"] < every.stats["gloss_fraction"] - 0.05
+    assert fast.stats["gloss_fraction"] + fast.stats["corrected_fraction"] == pytest.approx(every.stats["gloss_fraction"])
+    err = {m: mean_err(r, sc) for m, r in (("every", every), ("fast", fast), ("robust", solve(sc.stack, "robust")))}
+    assert err["fast"] < err["every"] + 0.1 and err["fast"] < 0.7 * err["robust"], err
+
+
 @pytest.mark.parametrize("family, rig", [("print-gradient", None), ("ggx-r0.5-sphere", None),
                                          ("camera-saturated", None), ("foil-mirror", None)])
 def test_within_a_quarter_degree_of_gloss(family, rig):
@@ -120,6 +134,6 @@ def test_bad_input():
                      ({"lobe_observations": 0}, "lobe_observations"), ({"exponents": (0.0,)}, "exponents"),
                      ({"shift_threshold": -1.0}, "shift_threshold"), ({"lobe_z": -1.0}, "lobe_z"),
                      ({"test_band": 0.0}, "test_band"), ({"clip_threshold": 181.0}, "clip_threshold"),
-                     ({"workers": 0}, "workers")]:
+                     ({"refit_threshold": -1.0}, "refit_threshold"), ({"workers": 0}, "workers")]:
         with pytest.raises(ParamError, match=name):
             solve(st, "auto", **kw)
