@@ -20,10 +20,15 @@ import cv2
 import numpy as np
 from PIL import Image
 
-__all__ = ["png", "npy", "gif", "write_atomic"]
+__all__ = ["png", "npy", "gif", "write_atomic", "PNG_FILTERS"]
 
 
-def png(img: np.ndarray, *, compression: int = 3) -> bytes:
+#: PNG row filters :func:`png` can be asked for (``None``: libpng's adaptive choice per row)
+PNG_FILTERS = {"none": cv2.IMWRITE_PNG_FILTER_NONE, "sub": cv2.IMWRITE_PNG_FILTER_SUB,
+               "up": cv2.IMWRITE_PNG_FILTER_UP, "paeth": cv2.IMWRITE_PNG_FILTER_PAETH}
+
+
+def png(img: np.ndarray, *, compression: int = 3, row_filter: str | None = None) -> bytes:
     """PNG bytes of a ``uint8`` or ``uint16`` image.
 
     Parameters
@@ -34,6 +39,12 @@ def png(img: np.ndarray, *, compression: int = 3) -> bytes:
     compression : int
         zlib level 0-9 (0 fastest, 9 smallest). The default 3 is about 3x
         faster than 9 and only a few percent larger on normal maps.
+    row_filter : {None, "none", "sub", "up", "paeth"}
+        PNG row filter (PNG spec, section 9). ``None`` lets libpng try every
+        filter on every row and keep the best; one fixed filter skips that
+        search: ``"sub"`` (predict from the left neighbour) encodes the views
+        1.5-2.5x faster at zlib level 1 for -15 to +4 % bytes (smooth to noisy
+        8-bit views, 1500 x 1500, docs/speed.md).
 
     Returns
     -------
@@ -54,11 +65,16 @@ def png(img: np.ndarray, *, compression: int = 3) -> bytes:
         raise ValueError(f"png needs a non-empty (h, w), (h, w, 3) or (h, w, 4) image, got shape {a.shape}")
     if not 0 <= int(compression) <= 9:
         raise ValueError(f"png compression must be 0-9, got {compression}")
+    if row_filter is not None and row_filter not in PNG_FILTERS:
+        raise ValueError(f"png row_filter must be None or one of {', '.join(PNG_FILTERS)}, got {row_filter!r}")
     if a.ndim == 3 and a.shape[2] == 3:
         a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
     elif a.ndim == 3 and a.shape[2] == 4:
         a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
+    if row_filter is not None:
+        params += [cv2.IMWRITE_PNG_FILTER, PNG_FILTERS[row_filter]]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), params)
     if not ok:  # pragma: no cover - libpng refuses only on out-of-memory
         raise ValueError(f"PNG encoding failed for shape {a.shape}, dtype {a.dtype}")
     return buf.tobytes()

@@ -45,6 +45,8 @@ MIN_SIDE = 2
 
 #: zlib level of the view PNGs: 1 encodes about 2x faster than 3 for a few percent more bytes
 VIEW_PNG_LEVEL = 1
+#: PNG row filter of the views: one fixed filter instead of libpng's per-row search (1.5-2.5x faster)
+VIEW_PNG_FILTER = "sub"
 #: threads that compute and encode the views once the verdict's inputs are ready
 ENCODE_THREADS = max(1, min(4, os.cpu_count() or 1))
 
@@ -274,8 +276,8 @@ def check_stack(stack: ImageStack, options: Options | None = None) -> None:
 
 
 def _png(img: np.ndarray) -> bytes:
-    """A view's PNG bytes with the fast zlib level (:data:`VIEW_PNG_LEVEL`)."""
-    return encode.png(img, compression=VIEW_PNG_LEVEL)
+    """A view's PNG bytes with the fast zlib level and row filter (:data:`VIEW_PNG_LEVEL`, :data:`VIEW_PNG_FILTER`)."""
+    return encode.png(img, compression=VIEW_PNG_LEVEL, row_filter=VIEW_PNG_FILTER)
 
 
 def _add_views(col: _Collector, options: Options, method: str, makers: dict[str, Callable[[], bytes]]) -> None:

@@ -198,10 +198,11 @@ def test_stack_gif_frames_order_and_size():
 
 @pytest.mark.parametrize("shape", [(7, 9), (7, 9, 3), (7, 9, 4)])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_png_round_trip(shape, dtype):
+@pytest.mark.parametrize("row_filter", [None, "sub", "none"])
+def test_png_round_trip(shape, dtype, row_filter):
     rng = np.random.default_rng(1)
     img = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype, endpoint=True)
-    data = encode.png(img)
+    data = encode.png(img, row_filter=row_filter)
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     back = np.asarray(Image.open(io.BytesIO(data)))
     if dtype == np.uint16 and len(shape) == 3:  # Pillow cannot open 16-bit colour; OpenCV can
@@ -270,6 +271,7 @@ _N = plane(6, 7, 0, 0)
         (lambda: encode.png(np.zeros((3, 3), np.float32)), "float32"),
         (lambda: encode.png(np.zeros((3, 3, 2), np.uint8)), r"\(3, 3, 2\)"),
         (lambda: encode.png(np.zeros((3, 3), np.uint8), compression=11), "compression"),
+        (lambda: encode.png(np.zeros((3, 3), np.uint8), row_filter="avg2"), "row_filter.*'avg2'"),
         (lambda: encode.gif(np.zeros((0, 3, 3), np.uint8)), "k >= 1"),
         (lambda: encode.gif(np.zeros((2, 3, 3), np.uint8), duration_ms=0), "duration"),
         (lambda: encode.npy(np.array([object()])), "object"),
