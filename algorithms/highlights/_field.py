@@ -140,9 +140,7 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
     b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), chromatic & ~mixed, p, deconvolve=True,
                            percentile=p.refine_percentile)
     known = chromatic & np.isfinite(b[hb])
-    s_pix, _ = _per_pixel(g, m, hb, q, b, sig, known)
-    start = _smooth_field(s_pix, known, t, p.field_radius)
-    field, sd = _refine(g, m, hb, q, b, sig, known, bright, start, p, mixed)
+    field, sd = _refine(g, m, hb, q, b, sig, known, bright, p, mixed)
     sd = np.sqrt(np.square(sd) + np.square(b_unc[hb] * m))  # noise and ratio uncertainty
     field = np.clip(np.minimum(field, t + 2.0 * sref), 0.0, None)  # diffuse >= 0, up to the noise of t
     return field, sd, int(np.isfinite(b).sum())
@@ -191,7 +189,7 @@ def _per_pixel(g, m, hb, q, b, sig, known):
     return s, var
 
 
-def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams, mixed):
+def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed):
     """``(field, sd)``: inlier means over adaptive scales, alternated with the inks' ratios.
 
     Inliers are the known pixels within ``outlier_sd`` noise deviations of the
@@ -206,14 +204,17 @@ def _refine(g, m, hb, q, b, sig, known, bright, start, p: HighlightParams, mixed
     low percentile that starts it is biased by the noise and by a specular
     glow that covers every pixel of the ink).
     """
-    field, sd = start, None
+    field = sd = None
     s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
     # spikes (1-2 px: ink-ink edge pixels) stand above the 3 x 3 opening; a highlight's profile does not
     spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
     pure = known & ~mixed & ~spikes  # (mixed: :func:`_mixtures` of the chromatic pixels)
     for k in range(p.refine_rounds):
-        dev = (s_pix - field) / np.sqrt(var_pix)
-        inl = pure if k == 0 else pure & (dev < HI_SD) & (dev > -p.outlier_sd)
+        if k == 0:  # the first pass: every pure pixel (no field yet to judge it by)
+            inl = pure
+        else:
+            dev = (s_pix - field) / np.sqrt(var_pix)
+            inl = pure & (dev < HI_SD) & (dev > -p.outlier_sd)
         field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
                               p.ici_gamma)
         if k + 1 < p.refine_rounds:
