@@ -266,7 +266,7 @@ ICI_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 
 
 def _blur(x: np.ndarray, h: float) -> np.ndarray:
-    """Gaussian blur of sigma ``h`` px; above 4 px on a ``h // 2`` times smaller image (area down, linear up)."""
+    """Gaussian blur of sigma ``h`` px; from 4 px on a ``h // 2`` times smaller image (area down, linear up)."""
     x = np.ascontiguousarray(x, np.float32)
     if h < 4.0:
         return cv2.GaussianBlur(x, (0, 0), h, borderType=cv2.BORDER_REFLECT)
@@ -304,8 +304,7 @@ def _ici_mean(ws, wt, wv, gamma: float):
         take = alive & ok
         np.copyto(est, e, where=take)
         np.copyto(sd, d, where=take)
-        np.copyto(lo, nlo, where=alive)
-        np.copyto(hi, nhi, where=alive)
+        lo, hi = nlo, nhi  # (a dead pixel's interval no longer matters: it never takes a scale again)
         own &= ~take
     # a pixel left at scale 0 is judged on its own noise: twice the deviations (a lone noisy pixel is not a highlight)
     sd[own] *= 2.0
