@@ -11,6 +11,11 @@ buffers of every thread, so the worker threads' blocks are counted).
 the sum-of-lobes refit where a lobe shows (``gloss_fraction`` in the row);
 ``gloss`` refits every pixel and is timed once per case.
 
+``python -m bench.bench_robust --budget`` times the default ``auto`` and its
+trade-offs (:data:`BUDGET_VARIANTS`) against the 1.0 s budget of issue #10
+on 24 x 1500 x 1500 (wall and CPU, ``bench/results/auto_budget.json``);
+``--scaling`` times ``l2`` / ``robust`` / ``auto`` at 2.25, 9 and 12.3 MP.
+
 Near-field rows (``ring24 ...``): the default station's light model, a
 rendered carton under the 24-LED ring (per-pixel light vectors), 512 x 512
 and 1500 x 1500 (the larger only in the full run).
@@ -101,6 +106,43 @@ def scaling_rows(methods=("l2", "robust", "auto"), sizes=SCALING_SIZES, repeat: 
     return rows
 
 
+#: (row label, method, parameters) of ``--budget``: the default and its trade-offs against the 1.0 s budget
+BUDGET_VARIANTS = (
+    ("l2", "l2", {}),
+    ("robust", "robust", {}),
+    ("auto (default)", "auto", {}),
+    ("auto refit_threshold=4", "auto", {"refit_threshold": 4.0}),
+    ("auto residual test only", "auto", {"shift_threshold": 180.0, "clip_threshold": 180.0}),
+    ("auto tests, no refit", "auto", {"shift_threshold": 180.0, "clip_threshold": 180.0, "gloss_threshold": 1.0}),
+)
+
+
+def budget_rows(side: int = 1500, repeat: int = 2) -> list[dict]:
+    """Wall and CPU seconds (best of ``repeat``) of :data:`BUDGET_VARIANTS` on the 24 x ``side`` x ``side`` carton.
+
+    The issue #10 budget of the default is 1.0 s wall at ``side`` 1500;
+    ``gloss_fraction`` / ``corrected_fraction`` are the shares of the pixels
+    refitted / given the one-lobe correction.
+    """
+    import time
+
+    st = _big_stack(side)
+    rows = []
+    for label, m, params in BUDGET_VARIANTS:
+        walls, cpus = [], []
+        for _ in range(repeat):
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = solve(st, m, **params)
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+        row = {"case": f"24x{side}x{side}", "variant": label, "params": params, "wall_s": round(min(walls), 3),
+               "cpu_s": round(min(cpus), 3), "gloss_fraction": res.stats.get("gloss_fraction"),
+               "corrected_fraction": res.stats.get("corrected_fraction")}
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
 def run(quick: bool) -> list[dict]:
     rows = []
     cases = [("256x256x50 (20k px)", _object_stack, 3 if quick else 5)]
@@ -139,13 +181,18 @@ if __name__ == "__main__":
     import json
     from pathlib import Path
 
-    ap = argparse.ArgumentParser(prog="python -m bench.bench_robust", description="robust solvers: scaling in pixels")
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_robust", description="robust solvers: scaling in pixels, auto's time budget")
     ap.add_argument("--scaling", action="store_true", help="time l2/robust/auto at 2.25, 9 and 12.3 MP (24 lights)")
     ap.add_argument("--methods", default="l2,robust,auto", help="comma-separated methods (default l2,robust,auto)")
+    ap.add_argument("--budget", action="store_true",
+                    help="time the default auto and its trade-offs on 24 x 1500 x 1500 (the 1.0 s budget of issue #10)")
     args = ap.parse_args()
-    if not args.scaling:
-        ap.error("use python -m bench robust for the timing table; --scaling for the pixel scaling")
-    out = scaling_rows(tuple(args.methods.split(",")))
-    path = Path(__file__).parent / "results" / "robust_scaling.json"
-    path.write_text(json.dumps({"benchmark": "robust --scaling", "rows": out}, indent=2))
+    if args.budget:
+        out, name = budget_rows(), "auto_budget.json"
+    elif args.scaling:
+        out, name = scaling_rows(tuple(args.methods.split(","))), "robust_scaling.json"
+    else:
+        ap.error("use python -m bench robust for the timing table; --scaling for the pixel scaling, --budget for auto")
+    path = Path(__file__).parent / "results" / name
+    path.write_text(json.dumps({"benchmark": f"robust --{'budget' if args.budget else 'scaling'}", "rows": out}, indent=2))
     print(f"wrote {path}")
