@@ -47,9 +47,11 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         second = live.client.post("/v1/inspections", json={"part_id": "page-2", "foil": True}).json()["id"]
         # no reload: the row appears and turns "done" through /v1/events
         page.wait_for_selector(f'tr[data-id="{second}"] td.state:text-is("done")', timeout=120_000)
-        page.locator(f'tr[data-id="{second}"] img.thumb').scroll_into_view_if_needed()
+        # the row may be redrawn by a later event (e.g. archived): look it up afresh at each poll, scroll it into view
+        # (the thumbnail is loading="lazy") and wait until its image has loaded
         page.wait_for_function(
-            "sel => { const i = document.querySelector(sel); return i && i.complete && i.naturalWidth > 0; }",
+            """sel => { const i = document.querySelector(sel); if (!i) return false;
+                        i.scrollIntoView({block: "center"}); return i.complete && i.naturalWidth > 0; }""",
             arg=f'tr[data-id="{second}"] img.thumb', timeout=30_000)
 
         page.click(f'tr[data-id="{second}"] a >> nth=1')
