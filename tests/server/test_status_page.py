@@ -33,9 +33,7 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         row = page.locator(f'tr[data-id="{first}"]')
         assert row.locator(".state").inner_text() == "done"
         thumb = row.locator("img.thumb")
-        thumb.wait_for()
-        thumb.scroll_into_view_if_needed()  # thumbnails are lazy: the list is below the fold
-        page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=thumb.element_handle())
+        _wait_image_loaded(page, f'tr[data-id="{first}"] img.thumb')  # thumbnails are lazy: the list is below the fold
         assert thumb.evaluate("i => i.naturalWidth") == 96  # the 96 px thumbnail, not the full view
         r = live.client.get(thumb.get_attribute("src"))
         assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
@@ -47,12 +45,7 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         second = live.client.post("/v1/inspections", json={"part_id": "page-2", "foil": True}).json()["id"]
         # no reload: the row appears and turns "done" through /v1/events
         page.wait_for_selector(f'tr[data-id="{second}"] td.state:text-is("done")', timeout=120_000)
-        # the row may be redrawn by a later event (e.g. archived): look it up afresh at each poll, scroll it into view
-        # (the thumbnail is loading="lazy") and wait until its image has loaded
-        page.wait_for_function(
-            """sel => { const i = document.querySelector(sel); if (!i) return false;
-                        i.scrollIntoView({block: "center"}); return i.complete && i.naturalWidth > 0; }""",
-            arg=f'tr[data-id="{second}"] img.thumb', timeout=30_000)
+        _wait_image_loaded(page, f'tr[data-id="{second}"] img.thumb')
 
         page.click(f'tr[data-id="{second}"] a >> nth=1')
         page.wait_for_url(f"**/inspections/{second}")
@@ -109,6 +102,17 @@ def test_page_goes_live_again_after_the_daemon_restarts_without_a_reload(tmp_pat
             assert page.evaluate("performance.getEntriesByType('navigation').length") == 1  # never reloaded
     finally:
         page.close()
+
+
+def _wait_image_loaded(page, selector: str) -> None:
+    """Scroll the image ``selector`` into view until it has loaded, looking it up afresh at each poll.
+
+    A later event (e.g. the part archived) may redraw its row, so a handle taken once can go stale.
+    """
+    page.wait_for_function(
+        """sel => { const i = document.querySelector(sel); if (!i) return false;
+                    i.scrollIntoView({block: "center"}); return i.complete && i.naturalWidth > 0; }""",
+        arg=selector, timeout=30_000)
 
 
 #: Elements sticking out of a phone's viewport (inside a horizontally scrolling box is fine), and the page's width.
