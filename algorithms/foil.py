@@ -443,8 +443,20 @@ def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **par
 # ----------------------------------------------------------------------------- misalignment
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, width: int = 4096) -> np.ndarray:
+    """``(n,)`` bilinear samples of ``img`` at points ``x`` (column), ``y`` (row), any ``n``.
+
+    The points are laid out as rows of ``width`` for ``cv2.remap`` (whose maps
+    must be narrower than 32767 px).
+    """
+    x, y = np.ravel(x).astype(np.float32), np.ravel(y).astype(np.float32)
+    n = x.size
+    pad = -n % width
+    if n == 0:
+        return np.zeros(0, np.float32)
+    mx = np.pad(x, (0, pad)).reshape(-1, width)
+    my = np.pad(y, (0, pad)).reshape(-1, width)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()[:n]
 
 
 def _level_field(relief, window_px: int, min_height: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -503,7 +515,8 @@ def _edge_pixels(g: np.ndarray, strong: np.ndarray) -> np.ndarray:
     return edge & strong
 
 
-def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False,
+               normals: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Sub-pixel zero crossings of ``g`` between 4-neighbours, with unit normals.
 
     Returns ``(n, 2)`` points (row, col) on the segment between two
@@ -513,7 +526,7 @@ def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False
     the step (``t = c_a + c_b - 0.5`` px from the covered centre; the pixel
     edge for a +-0.5 mask); and ``(n, 2)``
     unit normals (row, col) towards ``g > 0`` (gradient of ``g`` smoothed by
-    1 px). ``keep``: only pairs with a kept pixel.
+    1 px; None when ``normals`` is False). ``keep``: only pairs with a kept pixel.
     """
     pos = g > 0
     pts = []
@@ -531,9 +544,12 @@ def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False
             t = (a / (a - b)).astype(np.float32)
         pts.append(np.stack([r + t, c.astype(np.float32)] if axis == 0 else [r.astype(np.float32), c + t], axis=1))
     p = np.concatenate(pts).astype(np.float32)
-    gs = cv2.GaussianBlur(np.sign(g).astype(np.float32) if g.dtype == bool else g, (0, 0), 1.0)
-    gy, gx = np.gradient(gs)
-    n = np.stack([_bilinear(gy, p[None, :, 1], p[None, :, 0]).ravel(), _bilinear(gx, p[None, :, 1], p[None, :, 0]).ravel()], 1)
+    if not normals:
+        return p, None
+    gs = cv2.GaussianBlur(g, (0, 0), 1.0)
+    gy = cv2.Sobel(gs, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)  # central differences
+    gx = cv2.Sobel(gs, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    n = np.stack([_bilinear(gy, p[:, 1], p[:, 0]), _bilinear(gx, p[:, 1], p[:, 0])], 1)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return p, n / np.maximum(norm, 1e-12)
 
@@ -603,6 +619,9 @@ def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol:
     return s, dist, cond
 
 
+#: most foil outline points the ICP refinement uses (evenly subsampled beyond: a 12 MP frame's outline
+#: has 10^5 - 10^6 crossings; 20 000 keep the mean's sampling error far below 0.01 px)
+MAX_ICP_POINTS = 20_000
 #: a runner-up chamfer minimum within this ratio of the best makes the match ambiguous
 AMBIGUOUS_COST_RATIO = 0.8
 #: smallest conditioning of the shift (both directions must be pinned by edges)
@@ -658,10 +677,12 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
         return none
     s, c1, c2 = _coarse_shift(gf, edges, smax)
-    p, _ = _crossings(gf, area=True)
+    p, _ = _crossings(gf, area=True, normals=False)
     q, nq = _crossings(ge, strong)
     if p.shape[0] < 5 or q.shape[0] < 5:
         return none
+    if p.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
+        p = p[:: p.shape[0] // MAX_ICP_POINTS + 1]
     sub, resid, cond = _icp_shift(p, q, nq, s)
     reason = None
     if cond < MIN_SHIFT_CONDITIONING:

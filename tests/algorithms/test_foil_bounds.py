@@ -139,3 +139,18 @@ def test_misalignment_bound_on_scanner4_bright(foil):
     mis = foil_misalignment(res.coverage, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm)
     assert not mis.uncertain
     assert np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1]) <= 0.04
+
+
+def test_misalignment_with_a_long_outline():
+    """An outline of more than 32767 crossings (cv2.remap's map limit) on a 12 MP-like frame is measured."""
+    from algorithms.foil import _bilinear
+
+    img = np.arange(64 * 64, dtype=np.float32).reshape(64, 64)
+    x = np.tile(np.arange(0, 63, 0.5, dtype=np.float32), 400)[:40000]
+    y = np.full(x.size, 10.25, np.float32)
+    assert np.allclose(_bilinear(img, x, y), 10.25 * 64 + x, atol=1e-2)
+    on = np.arange(600) % 12 < 6
+    grid = on[:, None] & on[None, :]  # 2500 squares of 6 px: 60 000 outline crossings
+    foil = np.roll(grid, 1, axis=1)
+    mis = foil_misalignment(foil, grid, pixel_size_mm=0.05, max_shift_mm=0.15)
+    assert mis.dx_px == pytest.approx(1.0, abs=0.05) and mis.dy_px == pytest.approx(0.0, abs=0.05)
