@@ -354,6 +354,8 @@ class JobRunner:
             return
         exc = fut.exception()
         if isinstance(exc, BrokenProcessPool):
+            if self._stop.is_set():
+                return  # our own shutdown ended the workers: the job stays processing, recovered at the next start
             job = self.store.get(job_id)
             self.pool.restart()
             if job is not None and job.state == "processing" and job.attempts < 2:
