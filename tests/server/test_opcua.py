@@ -13,14 +13,12 @@ import shutil
 import time
 
 import pytest
+from asyncua import Client, ua  # a runtime dependency (pyproject.toml): missing means a broken install, not a skip
 
-asyncua = pytest.importorskip("asyncua", reason="asyncua is a runtime dependency (pyproject.toml)")
-from asyncua import Client, ua  # noqa: E402
-
-from bench._daemon import free_port, small_profile  # noqa: E402
-from drivers.lights.simulated import SimulatedDevice, SimulatedLightController  # noqa: E402
-from server.station_factory import build_rig  # noqa: E402
-from tests.server.conftest import LiveServer  # noqa: E402
+from bench._daemon import free_port, small_profile
+from drivers.lights.simulated import SimulatedDevice, SimulatedLightController
+from server.station_factory import build_rig
+from tests.server.conftest import LiveServer
 
 MV = "http://opcfoundation.org/UA/MachineVision"
 EVENTS = {1013: "JobStarted", 1019: "Error", 1020: "ErrorResolved", 1023: "Ready", 1024: "ResultReady",
