@@ -324,7 +324,8 @@ def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, v
     the mask."""
     with col.timed("foil"):
         fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
-        mis = foil.foil_misalignment(fres.mask if fres.coverage is None else fres.coverage, primary.normals, pixel_size_mm=pixel_size)
+        outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
+        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size)
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
     col.later("foil-overlay.png",
               lambda: _png(foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)))
