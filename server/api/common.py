@@ -12,7 +12,7 @@ from server.models import ArtifactPublic, InspectionAccepted, InspectionPublic, 
 if TYPE_CHECKING:
     from server.app import Daemon
 
-__all__ = ["links", "public", "summary", "accepted", "build_options", "check_recipes", "get_job"]
+__all__ = ["links", "public", "summary", "accepted", "build_options", "body_digest", "check_recipes", "get_job"]
 
 
 
@@ -54,6 +54,16 @@ def get_job(daemon: "Daemon", job_id: str) -> Job:
     if job is None:
         raise ApiError(404, "not_found", f"no inspection {job_id!r}")
     return job
+
+
+def body_digest(body) -> str:
+    """SHA-256 (hex) of a request body's fields, the idempotency hash: the same key with another body
+    is a conflict. ``params`` stays the client's dict (validated by the solvers' contracts, not the
+    schema), so the serializer is told not to warn about it."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(body.model_dump(warnings=False), sort_keys=True).encode()).hexdigest()
 
 
 def build_options(daemon: "Daemon", body, *, station_only: bool, frames: int) -> tuple[str, dict]:

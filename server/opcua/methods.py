@@ -23,12 +23,11 @@ idempotency key (same MeasId and body: the same job).
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import itertools
-import json
 import logging
 import time
 
+from server.opcua.parameters import body_fields
 from server.opcua.results import PlcJob, result_state
 from server.opcua.state import InvalidState
 
@@ -113,11 +112,12 @@ class PlcMethods:
 
     # -- recipes ---------------------------------------------------------
     @staticmethod
-    def body(recipe_id: str, part_id: str):
-        """The ``POST /v1/inspections`` body of a job: the part and the recipe (``[recipes.NAME]``)."""
+    def body(recipe_id: str, part_id: str, fields: dict | None = None):
+        """The ``POST /v1/inspections`` body of a job: the part, the recipe (``[recipes.NAME]``) and the
+        fields its ``Parameters`` set (:func:`server.opcua.parameters.body_fields`)."""
         from server.models import InspectionCreate
 
-        return InspectionCreate(part_id=part_id, recipe=recipe_id or None)
+        return InspectionCreate(part_id=part_id, recipe=recipe_id or None, **(fields or {}))
 
     # -- VisionStateMachine ----------------------------------------------
     async def _transition(self, fn) -> list:
@@ -155,7 +155,11 @@ class PlcMethods:
             raise bad("BadInvalidState", str(exc)) from None
         meas_id, part_id = _id(meas, "MeasId"), _id(part, "PartId", required=True)
         recipe_id, product_id = _id(recipe, "RecipeId", required=True), _id(product, "ProductId")
-        job, created = self._submit(meas_id, part_id, recipe_id)
+        try:
+            fields = body_fields(parameters)
+        except ValueError as exc:
+            raise bad("BadInvalidArgument", f"Parameters: {exc}") from None
+        job, created = self._submit(meas_id, part_id, recipe_id, fields)
         plc = PlcJob(meas_id, recipe_id, product_id)
         if job.active:
             srv.plc_jobs[job.id] = plc
@@ -166,17 +170,17 @@ class PlcMethods:
         return [ua.Variant(ua.JobIdDataType(Id=job.id), ua.VariantType.ExtensionObject),
                 ua.Variant(0, ua.VariantType.Int32)]
 
-    def _submit(self, meas_id: str, part_id: str, recipe_id: str):
+    def _submit(self, meas_id: str, part_id: str, recipe_id: str, fields: dict):
         """Queue the job exactly as ``POST /v1/inspections`` does; returns ``(job, created)``."""
         from pydantic import ValidationError
 
-        from server.api.common import build_options
+        from server.api.common import body_digest, build_options
         from server.errors import ApiError
         from server.store import IdempotencyConflict, QueueFull, Refused, StoreError
 
         daemon = self.srv.daemon
         try:
-            body = self.body(recipe_id, part_id)
+            body = self.body(recipe_id, part_id, fields)
             profile_name, options = build_options(daemon, body, station_only=True, frames=daemon.profile.geometry.k)
         except ApiError as exc:
             if exc.code == "unknown_recipe":
@@ -184,7 +188,7 @@ class PlcMethods:
             raise bad("BadInvalidArgument", f"PartId {part_id!r} / recipe {recipe_id!r}: {exc}") from None
         except ValidationError as exc:
             raise bad("BadInvalidArgument", f"PartId {part_id!r} / recipe {recipe_id!r}: {exc}") from None
-        digest = hashlib.sha256(json.dumps(body.model_dump(), sort_keys=True).encode()).hexdigest()
+        digest = body_digest(body)
         try:
             return daemon.jobs.submit_inspection(
                 part_id=part_id, options=options, profile=profile_name, idem_key=meas_id or None,

@@ -103,10 +103,11 @@ class Plc:
             await asyncio.sleep(0.05)
         return await self.wait_state("Operational", "Ready")
 
-    async def start_job(self, meas: str, part: str, recipe: str = "fast", product: str = "carton"):
+    async def start_job(self, meas: str, part: str, recipe: str = "fast", product: str = "carton",
+                        parameters: ua.Variant | None = None):
         out = await self.call(self.auto, "StartSingleJob", ua.MeasIdDataType(Id=meas), ua.PartIdDataType(Id=part),
                               ua.RecipeIdExternalDataType(Id=recipe), ua.ProductIdDataType(Id=product),
-                              ua.Variant([], ua.VariantType.ExtensionObject))
+                              parameters or ua.Variant([], ua.VariantType.ExtensionObject))
         return out[0].Id
 
     async def result(self, job_id: str, timeout_ms: int = 0):
@@ -184,6 +185,34 @@ def test_single_job_events_and_result_match_the_rest_record(station):
         with pytest.raises(ua.UaStatusCodeError) as refused:
             await plc.result("0" * 32)
         assert refused.value.code == ua.StatusCodes.BadNotFound
+
+    run(station, test)
+
+
+def test_parameters_override_the_recipe_or_are_refused(station):
+    """``Parameters`` as KeyValuePairs or ``key=value`` Strings override the recipe's processing like the
+    REST body's fields; an unknown key or solver parameter is ``BadInvalidArgument`` and queues nothing."""
+
+    def kv(key, value):
+        return ua.KeyValuePair(Key=ua.QualifiedName(key, 0), Value=ua.Variant(value))
+
+    async def test(plc: Plc):
+        await plc.automatic()
+        pairs = ua.Variant([kv("methods", "l2,robust"), kv("robust.shadow_threshold", 0.08)],
+                           ua.VariantType.ExtensionObject)
+        strings = ua.Variant(["foil=true", 'outputs=["normal"]'], ua.VariantType.String)
+        jobs = [await plc.start_job(f"meas-par-{i}", f"par-{i}", parameters=p) for i, p in enumerate((pairs, strings))]
+        for job_id in jobs:
+            await plc.wait_event("ResultReady", ResultId=job_id)
+        first, second = (station.client.get(f"/v1/inspections/{j}").json()["options"] for j in jobs)
+        assert first["methods"] == ["l2", "robust"] and first["params"]["robust"]["shadow_threshold"] == 0.08
+        assert first["foil"] is False  # the recipe's, not overridden
+        assert second["methods"] == ["l2"] and second["foil"] is True and second["outputs"] == ["normal"]
+        for bad in (["colour=red"], ["robust.no_such_knob=1"], ["methods=l2", "methods=robust"], ["foil"]):
+            with pytest.raises(ua.UaStatusCodeError) as refused:
+                await plc.start_job("", "par-bad", parameters=ua.Variant(bad, ua.VariantType.String))
+            assert refused.value.code == ua.StatusCodes.BadInvalidArgument, bad
+        assert station.client.get("/v1/inspections", params={"part_id": "par-bad"}).json()["count"] == 0
 
     run(station, test)
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse
 
-from server.api.common import accepted, build_options, get_job, public, summary
+from server.api.common import accepted, body_digest, build_options, get_job, public, summary
 from server.api.deps import DaemonDep, ReadAuth, WriteAuth
 from server.api.files import check_range
 from server.errors import ApiError
@@ -30,7 +28,7 @@ def create_inspection(body: InspectionCreate, daemon: DaemonDep, response: Respo
     inspection (no second capture); with a different body it is a 409.
     """
     profile_name, options = build_options(daemon, body, station_only=True, frames=daemon.profile.k)
-    digest = hashlib.sha256(json.dumps(body.model_dump(), sort_keys=True).encode()).hexdigest()
+    digest = body_digest(body)
     try:
         job, created = daemon.jobs.submit_inspection(
             part_id=body.part_id, options=options, profile=profile_name, idem_key=idempotency_key,
