@@ -52,6 +52,7 @@ from algorithms.errors import CountMismatchError, LightsError
 __all__ = [
     "DistantLights",
     "NearFieldLights",
+    "PlaneGeometry",
     "LightModel",
     "ring_positions",
     "quad_positions",
@@ -244,6 +245,26 @@ class NearFieldLights:
         """``(n, k, 3)`` float32 scaled light vectors (see module docstring)."""
         return np.ascontiguousarray(self.planar_vectors(rows, cols, shape).transpose(2, 1, 0))
 
+    def plane_geometry(self, shape: tuple[int, int]) -> "PlaneGeometry":
+        """The light vectors of an ``(h, w)`` frame split into per-row and per-column terms
+        (:class:`PlaneGeometry`), for solvers that evaluate them block by block without
+        :meth:`planar_vectors`' per-pixel, per-light vector arrays."""
+        h, w = shape
+        q = self.positions_mm.copy()
+        q[:, 2] += self.working_distance_mm  # LED relative to the part plane's origin (0, 0, -wd)
+        x = (np.arange(w) - (w - 1) / 2.0) * self.pixel_size_mm
+        y = ((h - 1) / 2.0 - np.arange(h)) * self.pixel_size_mm
+        dx, dy = q[:, 0, None] - x[None, :], q[:, 1, None] - y[None, :]  # (k, w), (k, h)
+        f32 = np.float32
+        if np.any(self.mu):  # -a . (q - p) = cos(axis) * d, split into its column and row terms
+            cu = (-self.axes[:, 0, None] * dx).astype(f32)
+            cv = (-self.axes[:, 1, None] * dy - (self.axes[:, 2] * q[:, 2])[:, None]).astype(f32)
+        else:
+            cu = cv = None
+        return PlaneGeometry(q, x.astype(f32), y.astype(f32), (dx * dx).astype(f32),
+                             (dy * dy + q[:, 2, None] ** 2).astype(f32), cu, cv,
+                             self.intensities * self.working_distance_mm**2, self.mu.copy())
+
     def mean_directions(self, shape: tuple[int, int]) -> np.ndarray:
         """``(k, 3)`` unit directions seen from the image centre (a distant approximation)."""
         h, w = shape
@@ -266,6 +287,75 @@ class NearFieldLights:
             "mu": self.mu.tolist(),
             "axes": self.axes.tolist(),
         }
+
+
+@dataclass(frozen=True)
+class PlaneGeometry:
+    """Near-field light vectors of one frame size, in separable form (:meth:`NearFieldLights.plane_geometry`).
+
+    On the flat part, pixel ``(row, col)`` sees the point ``p = (x[col], y[row], 0)`` (mm, relative to
+    the part plane's origin ``(0, 0, -working_distance_mm)``) and the scaled light vector of LED ``j``
+    is ``scale[j] * e[j] * (q[j] - p)``, with the geometric factor
+
+        e = |q - p|^-3 * max(0, cos_axis)^mu,   |q - p|^2 = u[j, col] + v[j, row],
+        cos_axis * |q - p| = cu[j, col] + cv[j, row]
+
+    (:meth:`factors`); this is exactly :meth:`NearFieldLights.planar_vectors`, factored so that a
+    solver needs one ``(k, n)`` array per block instead of three.
+
+    Attributes
+    ----------
+    q : (k, 3) float64
+        LED positions relative to the part plane's origin, mm.
+    x, y : (w,), (h,) float32
+        Part coordinates of the columns and rows, mm (x right, y up).
+    u, v : (k, w), (k, h) float32
+        ``(q_x - x)^2`` and ``(q_y - y)^2 + q_z^2``, mm^2.
+    cu, cv : (k, w), (k, h) float32 or None
+        Column and row terms of ``-axis . (q - p)``, mm; None when every ``mu`` is 0.
+    scale : (k,) float64
+        ``intensity * working_distance_mm^2``.
+    mu : (k,) float64
+        Anisotropy exponents.
+    """
+
+    q: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    cu: np.ndarray | None
+    cv: np.ndarray | None
+    scale: np.ndarray
+    mu: np.ndarray
+
+    def factors(self, rows, cols=None, times: np.ndarray | None = None) -> np.ndarray:
+        """The geometric factors ``e`` (float32, mm^-3) of a block of pixels, or ``e * times``.
+
+        ``factors(slice(r0, r1))``: every pixel of rows ``r0 .. r1 - 1``, as ``(k, (r1 - r0) * w)``
+        in row-major order; ``factors(rows, cols)`` with two ``(n,)`` index arrays: those
+        pixels, ``(k, n)``. ``times``: a ``(k, n)`` array (the block's intensities) the factors
+        are multiplied with on the way, at no extra pass over the block when ``mu`` is 0.
+        """
+        k = self.u.shape[0]
+        if cols is None:  # whole rows: broadcast the column and row terms
+            d2 = np.add(self.u[:, None, :], self.v[:, rows, None]).reshape(k, -1)
+            num = None if self.cu is None else np.add(self.cu[:, None, :], self.cv[:, rows, None]).reshape(k, -1)
+        else:
+            d2 = self.u[:, cols] + self.v[:, rows]
+            num = None if self.cu is None else self.cu[:, cols] + self.cv[:, rows]
+        d = np.sqrt(d2)
+        if num is not None:  # cos^mu, cos = num / d
+            num /= d
+            np.maximum(num, 0, out=num)
+            mu = self.mu.astype(np.float32)[:, None]
+            if not np.all(mu == 1):
+                num **= mu
+        d2 *= d  # d^3
+        e = np.divide(1 if times is None else times, d2, out=d2)
+        if num is not None:
+            e *= num
+        return e
 
 
 LightModel = Union[DistantLights, NearFieldLights]

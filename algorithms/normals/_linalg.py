@@ -21,6 +21,18 @@ def solve_sym3_planar(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple
     x : (3, n) array, zero where singular
     ok : (n,) bool
     """
+    (c00, c01, c02, c11, c12, c22), inv, ok = _cofactors(a, eps)
+    b0, b1, b2 = b
+    x = np.empty(b.shape, np.result_type(a, b))
+    np.multiply(c00 * b0 + c01 * b1 + c02 * b2, inv, out=x[0])
+    np.multiply(c01 * b0 + c11 * b1 + c12 * b2, inv, out=x[1])
+    np.multiply(c02 * b0 + c12 * b1 + c22 * b2, inv, out=x[2])
+    return x, ok
+
+
+def _cofactors(a, eps: float):
+    """Cofactors ``(c00, c01, c02, c11, c12, c22)`` of symmetric ``(6, n)`` systems, ``1 / det`` (0 where
+    singular: ``|det| <= eps * trace**3``) in ``a``'s dtype, and the ``ok`` mask."""
     a00, a01, a02, a11, a12, a22 = a
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
@@ -31,13 +43,41 @@ def solve_sym3_planar(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple
     det = a00 * c00 + a01 * c01 + a02 * c02
     tr = a00 + a11 + a22
     ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
-    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok).astype(a.dtype, copy=False)
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok).astype(np.result_type(*a), copy=False)
+    return (c00, c01, c02, c11, c12, c22), inv, ok
+
+
+def inv_sym3_planar(a, out: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """Invert ``n`` symmetric 3x3 matrices in closed form, component-major.
+
+    Parameters
+    ----------
+    a : sequence of 6 (n,) arrays, or (6, n) array
+        Upper triangle of each ``A`` as rows ``(a00, a01, a02, a11, a12, a22)``.
+    out : (6, n) array
+        Receives the upper triangle of ``A^-1`` in the same order; zero where singular.
+    eps : float
+        Singularity test as in :func:`solve_sym3_planar`.
+
+    Returns
+    -------
+    ok : (n,) bool
+    """
+    cof, inv, ok = _cofactors(a, eps)
+    for row, c in enumerate(cof):
+        np.multiply(c, inv, out=out[row])
+    return ok
+
+
+def apply_sym3_planar(inv: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out = A^-1 b`` for ``(6, n)`` upper triangles ``inv`` (:func:`inv_sym3_planar`) and ``(3, n)`` ``b``."""
+    i00, i01, i02, i11, i12, i22 = inv
     b0, b1, b2 = b
-    x = np.empty(b.shape, np.result_type(a, b))
-    np.multiply(c00 * b0 + c01 * b1 + c02 * b2, inv, out=x[0])
-    np.multiply(c01 * b0 + c11 * b1 + c12 * b2, inv, out=x[1])
-    np.multiply(c02 * b0 + c12 * b1 + c22 * b2, inv, out=x[2])
-    return x, ok
+    for row, (p, q, r) in enumerate(((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))):
+        np.multiply(p, b0, out=out[row])
+        out[row] += q * b1
+        out[row] += r * b2
+    return out
 
 
 _TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))

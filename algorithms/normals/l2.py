@@ -15,11 +15,22 @@ straight into the ``(h, w, 3)`` output. Blocks run on a few threads
 (numpy, BLAS and OpenCV release the GIL) with BLAS itself limited to one
 thread meanwhile.
 
-*Weighted or near-field.* Per pixel normal equations
+*Weighted, distant lights.* Per pixel normal equations
 ``A g = b`` with ``A = sum_k w l l^T``, ``b = sum_k w i l``, on
-component-major ``(3, k, n)`` light vectors, solved in closed form
+component-major blocks, solved in closed form
 (:func:`~algorithms.normals._linalg.solve_sym3_planar`); the weighted
 residual is ``sum_k w i^2 - b . g``. Blocks on threads too.
+
+*Near-field lights* (weighted or not). The same normal equations without
+building the ``(3, k, n)`` light vectors: on the flat part each is
+``s_k e_k (q_k - p)``, a per-light constant times one geometric factor
+``e`` (:class:`~algorithms.lights.PlaneGeometry`) times the LED's offset
+from the pixel's part point ``p``. So ``b`` is one ``(4, k)`` sgemm on
+``w e i`` plus a per-pixel correction in ``p``, and ``A`` one ``(10, k)``
+sgemm on ``w e^2``. Unweighted, ``A`` depends on the rig alone: its
+inverse is computed once per rig and frame size and kept (a station's
+next capture only pays for ``e i``, one sgemm and a 3 x 3 product per
+pixel). Blocks are whole rows, small enough to stay in cache.
 
 References
 ----------
@@ -29,12 +40,16 @@ References
 
 from __future__ import annotations
 
+import functools
+import json
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from algorithms.normals._common import ResultBuilder, block_spans, default_workers, map_blocks
-from algorithms.normals._linalg import interleave3, planar_normal_equations, solve_sym3_planar
+from algorithms.normals._linalg import (apply_sym3_planar, interleave3, inv_sym3_planar, planar_normal_equations,
+                                        solve_sym3_planar)
 from algorithms.normals._params import CHUNK_PIXELS, MIN_OBSERVATIONS, WORKERS, SolverParams, param
 from algorithms.normals._registry import NormalResult, register
 from algorithms.stack import ImageStack
@@ -43,7 +58,10 @@ from algorithms.stack import ImageStack
 #: stretches, so two threads overlap; with small (L2-sized) blocks the many short calls hand
 #: the GIL back and forth and the threads serialise.
 FAST_CHUNK = 1 << 16
-#: pixels per block of the weighted / near-field path (3 x k x 32768 float32 light vectors = 9.4 MB
+#: pixels per block of the near-field path, rounded down to whole rows (at least one): small enough
+#: that a block's few (k, n) float32 arrays stay in the core's cache (1.5 MB each for k = 24)
+NEAR_CHUNK = 1 << 14
+#: pixels per block of the weighted path (3 x k x 32768 float32 light vectors = 9.4 MB
 #: for k = 24): the best of 8192 ... 65536 with two threads
 WEIGHTED_CHUNK = 1 << 15
 
@@ -157,19 +175,17 @@ def _solve_distant(stack: ImageStack, chunk: int, workers: int, gather: bool) ->
 
 def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold, min_observations: int,
                     chunk: int, workers: int, gather: bool) -> NormalResult:
-    """Per-pixel normal equations (weights and/or near-field lights), component-major blocks."""
+    """Per-pixel weighted normal equations of distant lights, component-major blocks."""
     k = stack.k
     h, w = stack.shape
     flat = stack.grey().reshape(k, h * w)
-    lights = stack.lights
-    shared = lights.matrix() if lights.is_distant else None
+    l = stack.lights.matrix()
     weighted = shadow_threshold is not None or saturation_threshold is not None
     out = ResultBuilder(stack.shape)
 
     def run(span) -> None:
         idx = np.arange(span.start, span.stop) if isinstance(span, slice) else span
         i = flat[:, span]
-        l = shared if shared is not None else lights.planar_vectors(idx // w, idx % w, (h, w))
         wts = observation_weights(i, shadow_threshold=shadow_threshold, saturation_threshold=saturation_threshold) if weighted else None
         a, b = planar_normal_equations(l, wts, i)
         g, ok = solve_sym3_planar(a, b)
@@ -187,6 +203,185 @@ def _solve_weighted(stack: ImageStack, *, shadow_threshold, saturation_threshold
 
     map_blocks(run, block_spans(stack, chunk, masked=gather), workers)
     return out.finish({}, stack.mask)
+
+
+def _near_matrices(geo) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(4, k)`` and ``(10, k)`` float32 light-side matrices of the near-field kernel (:func:`_solve_near`).
+
+    With ``l_j = s_j e_j (q_j - p)`` and ``p = (x, y, 0)``: ``b = sum_j w i l = Q^T c - p c_3`` with
+    ``c = w e i`` and ``Q^T`` the first rows of ``bm = [s q_x; s q_y; s q_z; s]``, and
+    ``A = sum_j w l l^T`` follows from ``H = am @ (w e^2)``, ``am`` holding ``s^2`` times the upper
+    triangle of ``q q^T``, then ``q``, then 1 (:func:`_near_normal_equations`).
+    """
+    q, s = geo.q, geo.scale
+    bm = np.vstack([q.T * s, s]).astype(np.float32)
+    rows = [q[:, c] * q[:, d] for c, d in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    am = (np.vstack(rows + [q[:, 0], q[:, 1], q[:, 2], np.ones(len(s))]) * s**2).astype(np.float32)
+    return bm, am
+
+
+def _near_b(g4: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``b`` ``(3, ...)`` of a block from ``g4 = bm @ (w e i)`` (:func:`_near_matrices`, ``(4, ...)``) and the
+    pixels' part coordinates ``x``, ``y`` (mm, broadcasting against the block's pixel shape)."""
+    return np.stack([g4[0] - x * g4[3], g4[1] - y * g4[3], g4[2]])
+
+
+def _near_a(h: np.ndarray, x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """Upper-triangle rows ``(a00, a01, a02, a11, a12, a22)`` of ``A`` from ``h = am @ (w e^2)``
+    (``(10, ...)``, :func:`_near_matrices`) and the pixels' part coordinates (as :func:`_near_b`)."""
+    xh9, yh9 = x * h[9], y * h[9]
+    return [
+        h[0] - x * (2 * h[6] - xh9),
+        h[1] - x * h[7] - y * (h[6] - xh9),
+        h[2] - x * h[8],
+        h[3] - y * (2 * h[7] - yh9),
+        h[4] - y * h[8],
+        np.broadcast_to(h[5], (h[6] * x).shape),
+    ]
+
+
+#: the last unweighted near-field solve's inverse normal matrices: ``{(shape, lights): (inv, ok)}``
+_NEAR_CACHE: dict = {}
+_NEAR_LOCK = threading.Lock()
+
+
+def _near_inverse(lights, geo, am: np.ndarray, shape: tuple[int, int], step: int,
+                  workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """``A^-1`` of every pixel of the unweighted near-field solve, ``(6, h * w)`` float32 upper triangles,
+    and where ``A`` is regular, ``(h * w,)`` bool.
+
+    ``A = sum_k l l^T`` depends on the rig geometry and the frame size only, so it is computed once
+    and kept for the next stack of the same rig (a station's captures): one entry, 24 bytes a pixel
+    (120 MB at 5 MP).
+    """
+    key = (shape, json.dumps(lights.to_dict()))
+    with _NEAR_LOCK:
+        hit = _NEAR_CACHE.get(key)
+        if hit is not None:
+            return hit
+        _NEAR_CACHE.clear()
+        h, w = shape
+        inv, ok = np.empty((6, h * w), np.float32), np.empty(h * w, bool)
+
+        def run(r0: int) -> None:
+            r1 = min(r0 + step, h)
+            e2 = geo.factors(slice(r0, r1))
+            e2 *= e2
+            a = _near_a((am @ e2).reshape(10, r1 - r0, w), geo.x, geo.y[r0:r1, None])
+            ok[r0 * w : r1 * w] = inv_sym3_planar([r.reshape(-1) for r in a], inv[:, r0 * w : r1 * w])
+
+        map_blocks(run, range(0, h, step), workers)
+        _NEAR_CACHE[key] = hit = (inv, ok)
+        return hit
+
+
+def _solve_near(stack: ImageStack, *, shadow_threshold, saturation_threshold, min_observations: int,
+                chunk: int, workers: int, gather: bool) -> NormalResult:
+    """Near-field lights (flat-part geometry): per-pixel normal equations from small sgemms per block.
+
+    The light vectors are never built: their per-pixel, per-light geometric factor ``e``
+    (:meth:`~algorithms.lights.PlaneGeometry.factors`) times the intensities (and weights) goes
+    through one ``(4, k)`` product for ``b`` (:func:`_near_matrices`). Unweighted, ``A`` is the
+    rig's alone and its inverse comes from :func:`_near_inverse` (computed once per rig and frame
+    size); weighted, ``w e^2`` goes through a ``(10, k)`` product for ``A`` and the ``3 x 3`` systems
+    are solved in closed form. Blocks are whole rows (masked pixels gathered when ``gather``), on
+    ``workers`` threads.
+    """
+    k = stack.k
+    h, w = stack.shape
+    flat = stack.grey().reshape(k, h * w)
+    geo = stack.lights.plane_geometry((h, w))
+    bm, am = _near_matrices(geo)
+    weigh = {"shadow_threshold": shadow_threshold, "saturation_threshold": saturation_threshold}
+    weighted = shadow_threshold is not None or saturation_threshold is not None
+    step = max(1, chunk // w)
+    inv_all, ok_all = (None, None) if weighted else _near_inverse(stack.lights, geo, am, (h, w), step, workers)
+    mask = None if stack.mask is None else stack.mask.ravel()
+    alloc = np.zeros if gather else np.empty
+    normals, albedo = alloc((h * w, 3), np.float32), alloc(h * w, np.float32)
+    conf, resid = alloc(h * w, np.float32), alloc(h * w, np.float32)
+    valid: list[int] = []
+
+    def block(i, factors, x, y, shape, span, keep, outs) -> None:
+        wts = observation_weights(i, **weigh) if weighted else None
+        if wts is None:
+            c = factors(times=i)  # e i
+        else:
+            e = factors()
+            c = e * i
+            c *= wts
+            e *= e
+            e *= wts
+        b = _near_b((bm @ c).reshape(4, *shape), x, y).reshape(3, -1)
+        if wts is None:
+            g, ok = apply_sym3_planar(inv_all[:, span], b, np.empty_like(b)), ok_all[span].copy()
+        else:
+            a = _near_a((am @ e).reshape(10, *shape), x, y)
+            g, ok = solve_sym3_planar(np.stack(a).reshape(6, -1), b)
+        used = None if wts is None else wts.sum(axis=0)
+        wii = np.einsum("kn,kn->n", i if wts is None else i * wts, i)
+        valid.append(_finish_block(g, ok, b, wii, used, k, min_observations, keep, *outs))
+
+    if gather:
+        index = np.flatnonzero(mask)
+
+        def run(s: int) -> None:
+            idx = index[s : s + chunk]
+            rows, cols = idx // w, idx % w
+            n = idx.size
+            outs = np.empty((n, 3), np.float32), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+            block(flat[:, idx], functools.partial(geo.factors, rows, cols), geo.x[cols], geo.y[rows], (n,), idx,
+                  None, outs)
+            normals[idx], albedo[idx], conf[idx], resid[idx] = outs
+
+        starts = range(0, index.size, chunk)
+    else:
+
+        def run(r0: int) -> None:
+            r1 = min(r0 + step, h)
+            s, e = r0 * w, r1 * w
+            block(flat[:, s:e], functools.partial(geo.factors, slice(r0, r1)), geo.x, geo.y[r0:r1, None],
+                  (r1 - r0, w), slice(s, e), None if mask is None else mask[s:e],
+                  (normals[s:e], albedo[s:e], conf[s:e], resid[s:e]))
+
+        starts = range(0, h, step)
+    map_blocks(run, starts, workers)
+    return NormalResult(normals.reshape(h, w, 3), albedo.reshape(h, w), conf.reshape(h, w), resid.reshape(h, w),
+                        {"valid_pixels": int(sum(valid))})
+
+
+def _finish_block(g: np.ndarray, ok: np.ndarray, b: np.ndarray, wii: np.ndarray, used: np.ndarray | None, k: int,
+                  min_observations: int, keep: np.ndarray | None, normals: np.ndarray, albedo: np.ndarray,
+                  conf: np.ndarray, resid: np.ndarray) -> int:
+    """Write one block's unit ``normals`` (n, 3), ``albedo``, ``conf`` and RMS ``resid`` (n,) from its
+    solved ``(3, n)`` ``g`` (``ok``: solvable), ``b`` and ``wii = sum_k w i^2``; ``used``: observations
+    per pixel (None: all ``k``); ``keep`` zeroes pixels outside the mask. Returns the pixels with an albedo.
+
+    The weighted residual is ``sum_k w (i - l.g)^2 = wii - b.g`` (``A g = b``); the confidence is the
+    fraction of observations used times ``1 - resid / rms_intensity`` (0 where not solved).
+    """
+    if used is not None:
+        ok &= used >= min_observations
+    if keep is not None:
+        ok &= keep
+    g *= ok
+    np.subtract(wii, np.einsum("cn,cn->n", b, g), out=resid)
+    np.einsum("cn,cn->n", g, g, out=albedo)
+    np.sqrt(albedo, out=albedo)
+    g *= np.divide(1, albedo, out=np.zeros_like(albedo), where=albedo > 0)
+    interleave3(g, normals)
+    n_used = np.float32(k) if used is None else np.maximum(used, 1)
+    np.maximum(resid, 0, out=resid)
+    resid /= n_used
+    np.sqrt(resid, out=resid)
+    rms = np.sqrt(wii / n_used)
+    fit = 1 - np.minimum(resid / np.maximum(rms, np.float32(1e-30)), 1)
+    frac = np.float32(1) if used is None else used / np.float32(k)
+    np.multiply(fit, frac, out=conf)
+    good = albedo > 0
+    conf *= good
+    resid *= good
+    return int(np.count_nonzero(good))
 
 
 @dataclass(frozen=True)
@@ -210,8 +405,11 @@ def solve_l2(stack: ImageStack, p: L2Params) -> NormalResult:
 
     Grey or colour stack (colour is averaged to grey) with a light model.
     Without weights and with distant lights the pseudo-inverse path runs
-    (blocks of 65536 pixels unless ``chunk_pixels``), otherwise per-pixel
-    normal equations (blocks of 32768).
+    (blocks of 65536 pixels unless ``chunk_pixels``); near-field lights take
+    the factored near-field path (whole rows, about 16384 pixels; the
+    unweighted normal matrices' inverse is kept for the next stack of the
+    same rig and frame size, 24 bytes a pixel); otherwise per-pixel normal
+    equations (blocks of 32768).
 
     Returns
     -------
@@ -239,7 +437,13 @@ def solve_l2(stack: ImageStack, p: L2Params) -> NormalResult:
     weighted = p.shadow_threshold is not None or p.saturation_threshold is not None or not lights.is_distant
     # a nearly-full mask is cheaper to solve whole and cut afterwards than to gather
     gather = stack.mask is not None and stack.mask.mean() < 0.6
-    if weighted:
+    if not lights.is_distant:
+        res = _solve_near(
+            stack, shadow_threshold=p.shadow_threshold, saturation_threshold=p.saturation_threshold,
+            min_observations=p.min_observations, chunk=p.chunk_pixels or NEAR_CHUNK, workers=workers,
+            gather=gather,
+        )
+    elif weighted:
         res = _solve_weighted(
             stack, shadow_threshold=p.shadow_threshold, saturation_threshold=p.saturation_threshold,
             min_observations=p.min_observations, chunk=p.chunk_pixels or WEIGHTED_CHUNK, workers=workers,
@@ -251,7 +455,7 @@ def solve_l2(stack: ImageStack, p: L2Params) -> NormalResult:
         "method": "l2",
         "params": {**p.as_dict(), "workers": workers},
         "light_model": lights.kind,
-        "path": "weighted" if weighted else "distant-pinv",
+        "path": "near" if not lights.is_distant else "weighted" if weighted else "distant-pinv",
         "iterations": 1,
         "converged_fraction": 1.0,
     })

@@ -91,6 +91,55 @@ def test_near_field_analytic_exact():
     assert mean_error(res, n, mask) < 0.01
 
 
+def _near_reference(frames: np.ndarray, lights, mask: np.ndarray | None, wts: np.ndarray | None):
+    """Float64 per-pixel least squares on the explicit light vectors (``pixel_vectors``): g (n, 3), residual (n,)."""
+    k, h, w = frames.shape
+    rr, cc = np.mgrid[0:h, 0:w]
+    lv = lights.pixel_vectors(rr.ravel(), cc.ravel(), (h, w)).astype(np.float64)  # (n, k, 3)
+    i = frames.reshape(k, -1).T.astype(np.float64)  # (n, k)
+    wt = np.ones_like(i) if wts is None else wts
+    a = np.einsum("nk,nkc,nkd->ncd", wt, lv, lv)
+    g = np.linalg.solve(a, np.einsum("nk,nkc,nk->nc", wt, lv, i)[..., None])[..., 0]
+    res = np.sqrt((wt * (i - np.einsum("nkc,nc->nk", lv, g)) ** 2).sum(1) / wt.sum(1))
+    return g, res
+
+
+@pytest.mark.parametrize("mu, weighted, masked", [(0.0, False, None), (1.0, False, "dense"), (2.5, True, None),
+                                                  (0.0, True, "sparse"), (0.0, False, "sparse")])
+def test_near_field_factored_path_matches_explicit_light_vectors(mu, weighted, masked):
+    """The factored near-field path (no per-pixel light vectors) is the least-squares solve on them."""
+    rng = np.random.default_rng(5)
+    h, w = 37, 52
+    lights = NearFieldLights(ring_positions(12, 50.0, 5.0, 10.0), working_distance_mm=90.0, pixel_size_mm=0.9,
+                             intensities=rng.uniform(0.8, 1.2, 12), mu=mu)
+    frames = rng.uniform(0.05, 1.0, (12, h, w)).astype(np.float32)
+    mask = None if masked is None else rng.uniform(size=(h, w)) < (0.9 if masked == "dense" else 0.3)
+    params = {"shadow_threshold": 0.3} if weighted else {}
+    for chunk in (None, 100):  # one row per block; the unweighted inverse is reused on the second pass
+        res = solve(ImageStack(frames, lights, mask=mask), "l2", chunk_pixels=chunk, **params)
+        wts = (frames > 0.3 * frames.max(axis=0)).reshape(12, -1).T.astype(float) if weighted else None
+        g, resid = _near_reference(frames, lights, mask, wts)
+        keep = np.ones(h * w, bool) if mask is None else mask.ravel()
+        got = res.normals.reshape(-1, 3)[keep] * res.albedo.ravel()[keep, None]
+        np.testing.assert_allclose(got, g[keep], rtol=0, atol=2e-5 * np.abs(g).max())
+        np.testing.assert_allclose(res.residual.ravel()[keep], resid[keep], atol=2e-5)
+        assert res.stats["path"] == "near" and res.stats["valid_pixels"] == keep.sum()
+        assert not res.albedo.ravel()[~keep].any() and not res.confidence.ravel()[~keep].any()
+
+
+def test_near_field_kept_inverse_follows_the_rig():
+    """A second stack with other LED positions or another frame size is not solved with the first one's matrices."""
+    rng = np.random.default_rng(6)
+    frames = rng.uniform(0.1, 1.0, (8, 30, 40)).astype(np.float32)
+    first = NearFieldLights(ring_positions(8, 40.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
+    moved = NearFieldLights(ring_positions(8, 45.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
+    for lights, fr in [(first, frames), (moved, frames), (first, frames[:, :, :35]), (first, frames)]:
+        res = solve(ImageStack(fr, lights), "l2")
+        g, _ = _near_reference(fr, lights, None, None)
+        np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g,
+                                   atol=2e-5 * np.abs(g).max())
+
+
 def test_noise_residual_matches_sigma():
     rng = np.random.default_rng(0)
     lights = spiral_lights(24)
