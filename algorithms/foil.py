@@ -150,7 +150,7 @@ class Misalignment:
         Direction of the shift, counter-clockwise from +x (y up), in (-180, 180].
     confidence : float
         Share of foil outline points within 1.5 px of an emboss edge after the
-        shift, in [0, 1] (0: nothing to measure).
+        shift and the uniform offset, in [0, 1] (0: nothing to measure).
     dx_px, dy_px : float
         The same shift in pixels (x right, y up).
     uncertain : bool
@@ -158,6 +158,11 @@ class Misalignment:
         on the search border, a second match nearly as good, or edges of one
         direction only); ``reason`` says which.
     reason : str or None
+    offset_px : float
+        Uniform offset of the foil outline outside the emboss outline (px; < 0:
+        inside) that the match removed before the shift: what moves every
+        outline point alike (a glint-widened mask, the relief of integrated
+        normals 2-3 px inside a shoulder) and is no misalignment.
     """
 
     dx_mm: float | None
@@ -169,6 +174,7 @@ class Misalignment:
     dy_px: float
     uncertain: bool = False
     reason: str | None = None
+    offset_px: float = 0.0
 
     def to_dict(self) -> dict:
         r = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
@@ -176,7 +182,7 @@ class Misalignment:
             "dx_mm": r(self.dx_mm), "dy_mm": r(self.dy_mm), "magnitude_mm": r(self.magnitude_mm),
             "angle_deg": round(float(self.angle_deg), 2), "confidence": round(float(self.confidence), 3),
             "dx_px": round(float(self.dx_px), 3), "dy_px": round(float(self.dy_px), 3),
-            "uncertain": bool(self.uncertain), "reason": self.reason,
+            "uncertain": bool(self.uncertain), "reason": self.reason, "offset_px": round(float(self.offset_px), 3),
         }
 
 
@@ -583,40 +589,55 @@ def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndar
 
 
 def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol: float = 3.0,
-               iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
-    """Point-to-line ICP for a translation (Chen & Medioni 1992), from the integer shift ``s``.
+               iters: int = 30) -> tuple[np.ndarray, float, np.ndarray, float]:
+    """Point-to-line ICP for a translation and a uniform outline offset (Chen & Medioni 1992), from ``s``.
 
-    Minimises ``sum (n_j . (p_i - s - q_j))^2`` over the foil outline points
-    ``p_i`` whose nearest emboss point ``q_j`` (unit normal ``n_j``) is within
-    ``tol`` px (3: the outline's and the edge's localisation errors of about a
-    pixel each, plus a pixel of residual integer-search error; farther
-    points belong to another edge or to a missed part). Returns the shift (row, col), the residual distances of every
-    foil point (point-to-point, px) and the conditioning of the normal
-    equations (smallest / largest eigenvalue: near 0 when every matched edge
-    has one direction and the shift along it is not observable).
+    Minimises ``sum (n_j . (p_i - s - q_j) + b)^2`` over the shift ``s`` and
+    the offset ``b`` (px; > 0: the foil outline lies ``b`` outside the emboss
+    outline all round) for the foil outline points ``p_i`` whose nearest emboss
+    point ``q_j`` (unit normal ``n_j``, towards the raised side) is within
+    ``tol + |b|`` px (3: the outline's and the edge's localisation errors of
+    about a pixel each, plus a pixel of residual integer-search error; farther
+    points belong to another edge or to a missed part). The offset absorbs what
+    moves every outline point along its normal alike and is no misalignment:
+    the relief integrated from L2 normals puts a shoulder's mid-height 2-3 px
+    inside the true outline on ring24, a glint-widened mask sits outwards. On
+    a closed outline (normals in every direction) ``b`` and ``s`` are
+    independent; the conditioning is that of ``s`` with ``b`` eliminated (the
+    Schur complement of the normal equations: smallest / largest eigenvalue,
+    near 0 when every matched edge has one direction, or one side only, and
+    the shift along it is not observable).
+
+    Returns the shift (row, col), the offset ``b``, the residual of every foil
+    point (px: along the normal after ``s`` and ``b`` when matched, ``inf``
+    otherwise) and the conditioning.
     """
     from scipy.spatial import cKDTree
 
     tree = cKDTree(q)
-    cond = 0.0
+    b, cond = 0.0, 0.0
     for it in range(iters):
-        dist, j = tree.query(p - s, distance_upper_bound=tol)
+        dist, j = tree.query(p - s, distance_upper_bound=tol + abs(b))
         ok = np.isfinite(dist)
         if ok.sum() < 5:
             break
         n = nq[j[ok]].astype(np.float64)
-        r = np.einsum("ij,ij->i", n, p[ok] - s - q[j[ok]])
-        a = n.T @ n
-        ev = np.linalg.eigvalsh(a)
+        design = np.concatenate([n, -np.ones((n.shape[0], 1))], axis=1)
+        a = design.T @ design
+        schur = a[:2, :2] - np.outer(a[:2, 2], a[2, :2]) / a[2, 2]
+        ev = np.linalg.eigvalsh(schur)
         cond = float(ev[0] / max(ev[1], 1e-12))
         if cond < 1e-3:
             break
-        delta = np.linalg.solve(a, n.T @ r)
-        s = s + delta
+        x = np.linalg.solve(a, design.T @ np.einsum("ij,ij->i", n, p[ok] - q[j[ok]]))
+        delta, s, b = x[:2] - s, x[:2], float(x[2])
         if it >= 2 and np.hypot(*delta) < 1e-4:
             break
-    dist, _ = tree.query(p - s)
-    return s, dist, cond
+    dist, j = tree.query(p - s, distance_upper_bound=tol + abs(b))
+    resid = np.full(p.shape[0], np.inf)
+    ok = np.isfinite(dist)
+    resid[ok] = np.abs(np.einsum("ij,ij->i", nq[j[ok]], p[ok] - s - q[j[ok]]) + b)
+    return s, b, resid, cond
 
 
 #: most foil outline points the ICP refinement uses (evenly subsampled beyond: a 12 MP frame's outline
@@ -636,7 +657,9 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     sets (:func:`_crossings`): the pixel edges of a mask (inside / outside
     symmetric), the 0.5 level of a coverage map, the mid-height crossing of a
     height map. An integer chamfer search over ``+-max_shift_mm`` [2]_ finds
-    the basin; point-to-line ICP [4]_ refines it. The match is ``uncertain``
+    the basin; point-to-line ICP [4]_ refines it, for the shift and a uniform
+    offset of the outline along its normal (``offset_px``: no misalignment,
+    see :func:`_icp_shift`). The match is ``uncertain``
     (with a ``reason``) when the best shift lies on the search border, when a
     second distinct minimum costs within :data:`AMBIGUOUS_COST_RATIO` of the
     best, or when the matched edges pin only one direction.
@@ -683,7 +706,7 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         return none
     if p.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
         p = p[:: p.shape[0] // MAX_ICP_POINTS + 1]
-    sub, resid, cond = _icp_shift(p, q, nq, s)
+    sub, offset, resid, cond = _icp_shift(p, q, nq, s)
     reason = None
     if cond < MIN_SHIFT_CONDITIONING:
         reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
@@ -691,15 +714,16 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         reason = f"best shift at the search limit ({max_shift_mm} mm)"
     elif c1 > AMBIGUOUS_COST_RATIO * c2:
         reason = f"ambiguous: a second match costs {c2:.2f} px against {c1:.2f} px"
-    if np.abs(sub - s).max() > 1.5:  # ICP left the chamfer basin: keep the integer shift
+    if np.abs(sub - s).max() > 1.5 + abs(offset):  # ICP left the chamfer basin (as wide as the offset): keep s
         sub = s
     conf = float((resid <= 1.5).mean())
     dx_px, dy_px = float(sub[1]), float(-sub[0])  # y up
     ang = float(np.degrees(np.arctan2(dy_px, dx_px))) if (dx_px or dy_px) else 0.0
     unc = reason is not None
     if ps is None:
-        return Misalignment(None, None, None, ang, conf, dx_px, dy_px, unc, reason)
-    return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px, unc, reason)
+        return Misalignment(None, None, None, ang, conf, dx_px, dy_px, unc, reason, offset)
+    return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px, unc, reason,
+                        offset)
 
 
 # ----------------------------------------------------------------------------- overlay

@@ -66,11 +66,11 @@ def _cell(spec: tuple) -> dict:
     seconds = time.perf_counter() - t0
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
-    err, unsure, err_mask = None, None, None
+    err, unsure, err_mask, mis_conf, offset = None, None, None, None, None
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
-        unsure = bool(mis.uncertain)
+        unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
         err = _offset_error(mis, sc.foil_offset_mm)
         err_mask = _offset_error(foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm)
     candidate = auto.mask if auto.candidate is None else auto.candidate
@@ -78,7 +78,8 @@ def _cell(spec: tuple) -> dict:
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
-            "mis_err_mm": err, "mis_uncertain": unsure, "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
+            "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
+            "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
 

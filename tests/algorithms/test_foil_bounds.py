@@ -154,3 +154,18 @@ def test_misalignment_with_a_long_outline():
     foil = np.roll(grid, 1, axis=1)
     mis = foil_misalignment(foil, grid, pixel_size_mm=0.05, max_shift_mm=0.15)
     assert mis.dx_px == pytest.approx(1.0, abs=0.05) and mis.dy_px == pytest.approx(0.0, abs=0.05)
+
+
+def test_misalignment_removes_a_uniform_outline_offset():
+    """A foil outline 3 px outside the emboss outline all round (the L2 relief sits 2-3 px inside a shoulder
+    on ring24) and shifted by (1.68, 1.4) px: the shift to 0.05 px, the offset reported, not uncertain.
+    Matching the translation alone (before) lost the sides beyond its 3 px reach: (2.0, 2.0) px, confidence 0.46."""
+    shape, shift = (128, 128), (-1.4, 1.68)  # (row, col) px
+    sdf = _rect_sdf(shape, (64.0, 64.0), (25.0, 35.0))
+    t = np.clip(0.5 - sdf / 10.0, 0, 1)
+    height = t * t * t * (t * (6 * t - 15) + 10)
+    cover = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1]), (28.0, 38.0)), 0, 1)
+    mis = foil_misalignment(cover.astype(np.float32), height, pixel_size_mm=0.05)
+    assert not mis.uncertain and mis.confidence > 0.9
+    assert mis.offset_px == pytest.approx(3.0, abs=0.1)
+    assert mis.dx_px == pytest.approx(shift[1], abs=0.05) and mis.dy_px == pytest.approx(-shift[0], abs=0.05)
