@@ -101,8 +101,8 @@ def _html(url: str) -> dict:
             r = c.get(url + "/")
             times.append(time.perf_counter() - t0)
             size = len(r.content)
-    return {"case": "GET / (HTML)", "requests": 1, "bytes": size, "median_s": round(statistics.median(times), 4),
-            "max_s": round(max(times), 4)}
+    return {"case": "GET / (HTML)", "requests": 1, "bytes": size, "best_s": round(min(times), 4),
+            "median_s": round(statistics.median(times), 4), "max_s": round(max(times), 4)}
 
 
 _RESOURCES = """() => {
@@ -145,6 +145,7 @@ def _browser_loads(url: str, viewport: tuple[int, int], js: bool) -> dict:
               file=sys.stderr)
     return {"case": f"first load {viewport[0]}x{viewport[1]}{'' if js else ', JavaScript off'}",
             "requests": runs[-1]["requests"], "bytes": runs[-1]["bytes"],
+            "best_s": round(min(r["load_s"] for r in runs), 4),
             "median_s": round(statistics.median(r["load_s"] for r in runs), 4),
             "max_s": round(max(r["load_s"] for r in runs), 4),
             "dcl_median_s": round(statistics.median(r["dcl_s"] for r in runs), 4)}

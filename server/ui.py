@@ -18,10 +18,10 @@ from pathlib import Path
 from string import Template
 
 from algorithms.pipeline import Options
-from server import ui_overlay
+from server import ui_overlay, ui_style, ui_thumbs
 from server.models import InspectionPublic
 
-__all__ = ["page", "station_fragment", "inspections_fragment", "progress_fragment",
+__all__ = ["page", "station_fragment", "inspections_fragment", "thumb_view", "progress_fragment",
            "progress_text", "last_fragment", "banner"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
@@ -49,7 +49,7 @@ def _secs(v: float | None) -> str:
 def page(title: str, body: str, *, watch: str = "", event_id: int | None = None) -> str:
     """A whole HTML page; ``watch`` is the inspection id a detail page follows, ``event_id`` the last
     event id before ``body`` was rendered (the page's stream resumes after it)."""
-    return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch),
+    return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch), style=ui_style.STYLE,
                                              event_id="" if event_id is None else int(event_id))
 
 
@@ -191,21 +191,32 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
             f'<div class="large-views">{figures}</div></section>')
 
 
-def _thumb(job: InspectionPublic) -> str:
-    arts = {a.name: a.href for a in job.artifacts}
+def thumb_view(job: InspectionPublic) -> str | None:
+    """The PNG view a list row shows: the foil overlay (its outline says the most), else the first method's
+    normal map, else the albedo; ``None`` when the inspection has none of them."""
+    names = {a.name for a in job.artifacts}
     method = (job.options.get("methods") or list(Options().methods))[0]
-    for name in ("foil-overlay.png", f"normal-{method}.png", "albedo.png"):  # the foil's outline says the most
-        if name in arts:
-            return (f'<img class="thumb" loading="lazy" width="96" height="96" alt="{_e(name)}"'
-                    f' src="/ui/inspections/{_e(job.id)}/thumb/{_e(name)}">')
-    return '<span class="nothumb"></span>'
+    return next((n for n in ("foil-overlay.png", f"normal-{method}.png", "albedo.png") if n in names), None)
 
 
-def inspections_fragment(jobs: list[InspectionPublic]) -> str:
-    """Table of recent inspections."""
+def _thumb(job: InspectionPublic, data: bytes | None) -> str:
+    """A row's 96 px thumbnail: inline (``data:`` URI, no request) when ``data`` (the made JPEG) is given,
+    else a lazy link to ``/ui/inspections/{id}/thumb/NAME`` (which makes it)."""
+    name = thumb_view(job)
+    if name is None:
+        return '<span class="nothumb"></span>'
+    if data:
+        return (f'<img class="thumb" width="96" height="96" alt="{_e(name)}"'
+                f' src="{ui_thumbs.data_uri(data)}">')
+    return (f'<img class="thumb" loading="lazy" width="96" height="96" alt="{_e(name)}"'
+            f' src="/ui/inspections/{_e(job.id)}/thumb/{_e(name)}">')
+
+
+def inspections_fragment(jobs: list[InspectionPublic], thumbs: dict[str, bytes] | None = None) -> str:
+    """Table of recent inspections; ``thumbs``: the made thumbnail JPEGs by inspection id (shown inline)."""
     rows = "".join(
         f'<tr class="job {_e(j.state)}" data-id="{_e(j.id)}">'
-        f'<td><a href="/inspections/{_e(j.id)}">{_thumb(j)}</a></td>'
+        f'<td><a href="/inspections/{_e(j.id)}">{_thumb(j, (thumbs or {}).get(j.id))}</a></td>'
         f'<td><a href="/inspections/{_e(j.id)}">{_e(j.part_id)}</a><br><small>{_e(j.kind)}</small></td>'
         f'<td class="state">{_e(j.state)}</td>'
         f'<td class="verdict {_e(j.verdict or "none")}">{_e(j.verdict or "–")}</td>'

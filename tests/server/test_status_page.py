@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+
 import pytest
 
 from tests.system import require_executable
@@ -35,10 +37,15 @@ def test_page_shows_station_thumbnail_and_goes_live(live, browser, tmp_path):
         thumb = row.locator("img.thumb")
         _wait_image_loaded(page, f'tr[data-id="{first}"] img.thumb')  # thumbnails are lazy: the list is below the fold
         assert thumb.evaluate("i => i.naturalWidth") == 96  # the 96 px thumbnail, not the full view
-        r = live.client.get(thumb.get_attribute("src"))
+        # linked while not made yet, inline (data: URI, no request) once made (server.ui_thumbs): the same JPEG
+        url = f"/ui/inspections/{first}/thumb/{thumb.get_attribute('alt')}"
+        r = live.client.get(url)
         assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
-        again = live.client.get(thumb.get_attribute("src"), headers={"If-None-Match": r.headers["etag"]})
+        assert thumb.get_attribute("src") in (url, "data:image/jpeg;base64," + base64.b64encode(r.content).decode())
+        again = live.client.get(url, headers={"If-None-Match": r.headers["etag"]})
         assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == r.headers["etag"]
+        listed = live.client.get("/ui/inspections").text  # made now: the list carries it inline
+        assert "data:image/jpeg;base64," + base64.b64encode(r.content).decode() in listed
         assert live.client.get(f"/ui/inspections/{first}/view/nothing.png").status_code == 404
         assert page.locator("#live.on").count() == 1 or page.wait_for_selector("#live.on", timeout=10_000)
 

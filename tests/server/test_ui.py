@@ -215,3 +215,77 @@ def test_a_rig_that_cannot_open_gets_the_advice_of_the_device_its_reason_names()
     assert "<li>LED controller not answering on its serial port: check its USB/serial cable" in html
     assert "camera not answering" not in html and "check the devices&#x27; cables" not in html
     assert "check the devices&#x27; cables and power" in faults_fragment({**st, "reason": "rig exploded"}, 5.0, [])
+
+
+def test_thumbnails_are_made_once_stored_by_the_inspection_and_made_again_when_the_view_is_newer(tmp_path):
+    import os
+
+    import cv2
+    import numpy as np
+
+    from algorithms.encode import png
+    from algorithms.errors import MissingFileError
+    from server import ui_thumbs
+
+    job = tmp_path / "job"
+    (job / "out").mkdir(parents=True)
+    view = job / "out" / "foil-overlay.png"
+    red = np.zeros((200, 300, 3), np.uint8)
+    red[..., 0] = 255
+    view.write_bytes(png(red))
+    assert ui_thumbs.stored(job, view, 96) is None  # nothing made yet, and stored() makes nothing
+    assert not (job / "ui").exists()
+    first = ui_thumbs.jpeg(job, view, 96)
+    img = cv2.imdecode(np.frombuffer(first, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (64, 96, 3) and img[..., 2].min() > 240 and img[..., 0].max() < 15  # red, long side 96
+    assert (job / "ui" / "foil-overlay-96.jpg").read_bytes() == first  # kept next to the inspection
+    assert ui_thumbs.stored(job, view, 96) == first and ui_thumbs.stored(job, view, 640) is None
+    assert ui_thumbs.data_uri(first).startswith("data:image/jpeg;base64,/9j/")
+    blue = red[..., ::-1].copy()
+    view.write_bytes(png(blue))  # the part reprocessed: its view rewritten after the JPEG was made
+    made = (job / "ui" / "foil-overlay-96.jpg").stat().st_mtime_ns
+    os.utime(view, ns=(made + 10**9, made + 10**9))
+    assert ui_thumbs.stored(job, view, 96) is None  # older than its view: not served
+    again = cv2.imdecode(np.frombuffer(ui_thumbs.jpeg(job, view, 96), np.uint8), cv2.IMREAD_COLOR)
+    assert again[..., 0].min() > 240 and again[..., 2].max() < 15  # blue now
+    assert sorted(p.name for p in (job / "ui").iterdir()) == ["foil-overlay-96.jpg"]  # no temporary left
+    gone = tmp_path / "deleted"
+    import pytest
+
+    with pytest.raises(MissingFileError):
+        ui_thumbs.jpeg(gone, gone / "out" / "foil-overlay.png", 96)
+    assert not gone.exists()  # a deleted inspection's folder is not made again
+
+
+def test_the_list_shows_made_thumbnails_inline_and_links_the_others():
+    from server.job import Artifact
+    from server.ui import inspections_fragment
+
+    made, linked, none = (_inspection(id=i, options={"methods": ["l2"]},
+                                      artifacts=tuple(Artifact(n, "image/png", 9, "e") for n in arts)) for i, arts in (
+        ("a" * 32, ["foil-overlay.png", "normal-l2.png"]), ("b" * 32, ["normal-l2.png"]), ("c" * 32, [])))
+    html = inspections_fragment([made, linked, none], {"a" * 32: b"\xff\xd8jpeg"})
+    assert '<img class="thumb" width="96" height="96" alt="foil-overlay.png" src="data:image/jpeg;base64,/9hqcGVn">' \
+        in html  # inline: no request, so no lazy loading either
+    assert (f'<img class="thumb" loading="lazy" width="96" height="96" alt="normal-l2.png"'
+            f' src="/ui/inspections/{"b" * 32}/thumb/normal-l2.png">') in html
+    assert html.count('<span class="nothumb"></span>') == 1
+
+
+def test_every_page_inlines_the_style_sheet_the_csp_allows_by_its_hash_and_nothing_else():
+    import base64
+    import hashlib
+    import re
+    from pathlib import Path
+
+    from server.api.middleware import CSP
+    from server.ui import page
+
+    html = page("Station", "<p>x</p>")
+    styles = re.findall(r"<style>(.*?)</style>", html, flags=re.S)
+    css = (Path(__file__).parents[2] / "server" / "static" / "relief.css").read_text()
+    assert styles == [css] and 'rel="stylesheet"' not in html  # no round trip before the first layout
+    digest = base64.b64encode(hashlib.sha256(css.encode()).digest()).decode()
+    style_src = next(d for d in CSP.split("; ") if d.startswith("style-src "))
+    assert style_src == f"style-src 'self' 'sha256-{digest}'"  # that text only: no 'unsafe-inline'
+    assert next(d for d in CSP.split("; ") if d.startswith("script-src ")) == "script-src 'self'"

@@ -14,7 +14,7 @@ from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from algorithms.errors import ReliefError
-from server import ui, ui_detail, ui_faults, ui_overlay, ui_shift
+from server import ui, ui_detail, ui_faults, ui_overlay, ui_shift, ui_thumbs
 from server.api.common import get_job, public
 from server.api.deps import COOKIE, DaemonDep, ReadAuth, token_ok
 from server.api.routes.station import station_public
@@ -26,9 +26,23 @@ router = APIRouter(include_in_schema=False)
 
 _RECENT = 20
 
+#: Side (px) of a thumbnail in the list of last inspections.
+_THUMB_PX = 96
+
 
 def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return [public(j) for j in daemon.store.list(limit=_RECENT)]
+
+
+def _inspections(daemon: Daemon, recent: list[InspectionPublic]) -> str:
+    """The list of last inspections, with the thumbnails already made inline (``server.ui_thumbs``)."""
+    thumbs = {}
+    for j in recent:
+        name = ui.thumb_view(j)
+        data = name and ui_thumbs.stored(daemon.store.job_dir(j.id), daemon.store.out_dir(j.id) / name, _THUMB_PX)
+        if data:
+            thumbs[j.id] = data
+    return ui.inspections_fragment(recent, thumbs)
 
 
 def _shift(daemon: Daemon) -> str:
@@ -49,7 +63,7 @@ def index(daemon: DaemonDep, view: str | None = ViewQuery):
             f'<div id="last">{_last_html(daemon, _last(recent), view)}</div>'
             f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
-            f'<div id="inspections">{ui.inspections_fragment(recent)}</div>')
+            f'<div id="inspections">{_inspections(daemon, recent)}</div>')
     return ui.page("Station", body, event_id=event_id)
 
 
@@ -146,7 +160,7 @@ def station_fragment(daemon: DaemonDep):
 
 @router.get("/ui/inspections", response_class=HTMLResponse, dependencies=[ReadAuth])
 def inspections_fragment(daemon: DaemonDep):
-    return ui.inspections_fragment(_recent(daemon))
+    return _inspections(daemon, _recent(daemon))
 
 
 @router.get("/ui/inspections/{job_id}", response_class=HTMLResponse, dependencies=[ReadAuth])
@@ -180,13 +194,14 @@ def frame_preview(job_id: str, index: int, daemon: DaemonDep, request: Request):
 
 
 def _view_jpeg(daemon: Daemon, job_id: str, name: str, max_side: int) -> bytes:
-    """One of the inspection's PNG views as a JPEG of at most ``max_side`` px (404 naming what is missing)."""
+    """One of the inspection's PNG views as a JPEG of at most ``max_side`` px, made once and stored
+    (``server.ui_thumbs``; 404 naming what is missing)."""
     job = get_job(daemon, job_id)
     if job.artifact(name) is None or not name.endswith(".png") or "/" in name:
         raise ApiError(404, "not_found", f"inspection {job_id!r} has no view {name!r}")
     daemon.jobs.written(job_id)  # a station capture is done at its verdict, its views follow
     try:
-        return ui_detail.thumbnail(daemon.store.out_dir(job_id) / name, max_side)
+        return ui_thumbs.jpeg(daemon.store.job_dir(job_id), daemon.store.out_dir(job_id) / name, max_side)
     except ReliefError as exc:
         raise ApiError(404, "not_found", f"view {name!r} of inspection {job_id!r} cannot be read: {exc}") from exc
 
@@ -194,7 +209,7 @@ def _view_jpeg(daemon: Daemon, job_id: str, name: str, max_side: int) -> bytes:
 @router.get("/ui/inspections/{job_id}/thumb/{name}", dependencies=[ReadAuth])
 def thumbnail(job_id: str, name: str, daemon: DaemonDep, request: Request):
     """A 96 px JPEG of the PNG view ``name``, for the list of last inspections."""
-    return _image(request, _view_jpeg(daemon, job_id, name, 96), "image/jpeg")
+    return _image(request, _view_jpeg(daemon, job_id, name, _THUMB_PX), "image/jpeg")
 
 
 @router.get("/ui/inspections/{job_id}/view/{name}", dependencies=[ReadAuth])
