@@ -318,12 +318,31 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
             "depth_unit": "mm" if pixel_size else "px"}, depth
 
 
-def _foil_stage(col: _Collector, stack: ImageStack, options: Options, primary, valid: np.ndarray,
-                pixel_size: float | None) -> tuple[dict, np.ndarray]:
-    """Extract the foil with the primary normals, add its mask and overlay; return ``report["foil"]`` and
-    the mask."""
+def _start_foil(col: _Collector, stack: ImageStack, options: Options) -> "Future[foil.FoilResult]":
+    """Start the foil extraction on a thread of its own, to run while the normals are solved.
+
+    None of the foil methods reads a normal map with the parameters the pipeline calls them with
+    (``stack``'s default light-geometry check refits each glint's normal from its own frames;
+    ``auto`` and ``seed`` take none), so the extraction does not wait for the solve. Its time is
+    ``timings["foil_extract"]``.
+    """
+    def extract() -> foil.FoilResult:
+        with col.timed("foil_extract"):
+            return foil.extract_foil(stack, method=options.foil_method)
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="relief-foil")
+    try:
+        return pool.submit(extract)
+    finally:
+        pool.shutdown(wait=False)
+
+
+def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Options, primary,
+                valid: np.ndarray, pixel_size: float | None) -> tuple[dict, np.ndarray]:
+    """Wait for the foil extraction (:func:`_start_foil`), measure its misalignment with the primary
+    normals, add its mask and overlay; return ``report["foil"]`` and the mask."""
     with col.timed("foil"):
-        fres = foil.extract_foil(stack, method=options.foil_method, normals=primary.normals)
+        fres = pending.result()
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
         mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size)
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
@@ -354,7 +373,9 @@ def run(
 
     The stages run in :data:`STAGES` order: the normal solves, depth, the
     foil and the report (the verdict's inputs: ``server.verdict.evaluate``
-    reads it) come first; the views (normal maps, Sobel, curvature, albedo,
+    reads it) come first (the foil extraction itself, which needs no
+    normals, runs on a thread beside the solve; its misalignment follows
+    the solve); the views (normal maps, Sobel, curvature, albedo,
     depth images, foil mask and overlay, GIF) are queued meanwhile and are
     computed and PNG-encoded (zlib level :data:`VIEW_PNG_LEVEL`) by
     :data:`ENCODE_THREADS` background threads once ``run`` returns. The
@@ -394,7 +415,9 @@ def run(
     -------
     PipelineResult
         ``report["timings"]`` has ``solve`` (normal solves only, s), the
-        ``depth`` and ``foil`` stage times and ``pipeline`` (the run up to the
+        ``depth`` and ``foil`` stage times (``foil``: the wait for the
+        extraction plus the misalignment; ``foil_extract``: the extraction's
+        own time, on its thread) and ``pipeline`` (the run up to the
         verdict's inputs, s); the views' encode time comes after and is not in
         the report (``bench resolution`` measures it). With depth, foil and a
         pixel size, ``report["dent"]`` is the deepest dent of the primary
@@ -430,6 +453,8 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         say("dehighlight")
         with col.timed("dehighlight"):
             stack = dehighlight_stack(stack)
+    wants_foil = options.foil and options.wants("foil")
+    foil_job = _start_foil(col, stack, options) if wants_foil else None  # runs beside the solve
     grey = stack.as_grey()
     mask = grey.solve_mask()
     pixel_size = grey.pixel_size_mm
@@ -455,9 +480,9 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         for method, (res, valid) in results.items():
             stats, depths[method] = _depth_views(col, options, method, res.normals, valid, pixel_size)
             report["stats"][method].update(stats)
-    if options.foil and options.wants("foil"):
+    if wants_foil:
         say("foil")
-        report["foil"], foil_mask = _foil_stage(col, stack, options, primary, primary_valid, pixel_size)
+        report["foil"], foil_mask = _foil_stage(col, foil_job, options, primary, primary_valid, pixel_size)
         if options.methods[0] in depths and pixel_size:  # a dent in the embossing the foil sits on (mm)
             with col.timed("dent"):
                 report["dent"] = dents.emboss_dent(depths[options.methods[0]], foil_mask & primary_valid,
