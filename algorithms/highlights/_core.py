@@ -364,17 +364,35 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
 def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray, start: np.ndarray | None = None):
     """``(e, confidence, votes)``: rounds of estimation, each in the image normalised by the last (e: max 1).
 
-    From white, ``ILLUMINANT_ROUNDS`` rounds; from a ``start`` (the whole image's estimate, for the
-    split-half test), one round: the halves are judged in the image normalised by it.
+    From white, ``ILLUMINANT_ROUNDS`` rounds of a safeguarded fixed point: each round's estimate
+    ``gamma`` (the specular colour of ``small / e``, white at the solution) proposes
+    ``e (3 gamma)^step``; the step is accepted when the voters agree at least as well there (the
+    confidence of :func:`algorithms.highlights._estimate.illuminant_chromaticity`, which falls
+    with the spread of their estimates) and halved otherwise (at most ``ILLUMINANT_HALVINGS``
+    times; the last halving is taken). The plain iteration (``step`` 1) diverged on a
+    print whose first estimate from white was poor (``print_warm_n010`` seed 3: green 0.52
+    instead of 0.78, then 0.67 / 1 / 0.50, rejected by the locus test and white used: 22.5 dB
+    instead of 35). From a ``start`` (the whole image's estimate, for the split-half test), one
+    plain round: the halves are judged in the image normalised by it.
     """
+    ic = _estimate.illuminant_chromaticity
     e = np.ones(3) if start is None else np.asarray(start, np.float64)
-    conf, votes = 0.0, int(vote.sum())
-    for _ in range(ILLUMINANT_ROUNDS if start is None else 1):  # fixed point: the specular colour of small / e is white
-        gamma, conf, votes = _estimate.illuminant_chromaticity(small / e.astype(np.float32), vote)
-        if gamma is None:
-            return None, 0.0, votes
+    gamma, conf, votes = ic(small / e.astype(np.float32), vote)
+    if gamma is None:
+        return None, 0.0, votes
+    if start is not None:
         e = e * gamma
-        e = e / e.max()
+        return e / e.max(), conf, votes
+    for _ in range(ILLUMINANT_ROUNDS):
+        for halving in range(ILLUMINANT_HALVINGS + 1):
+            cand = e * (3.0 * gamma) ** (0.5**halving)
+            cand = cand / cand.max()
+            g_c, conf_c, _ = ic(small / cand.astype(np.float32), vote)
+            if g_c is not None and conf_c >= conf:
+                break
+        if g_c is None:  # (too few usable votes in the candidate's normalisation: keep the last estimate)
+            break
+        e, gamma, conf = cand, g_c, conf_c
     return e, conf, votes
 
 
@@ -388,6 +406,8 @@ ILLUMINANT_MIN_CONFIDENCE = 0.0
 
 #: rounds of the illuminant fixed point (each re-estimates in the image normalised by the last estimate)
 ILLUMINANT_ROUNDS = 3
+#: step halvings per round of the fixed point when the voters agree less at the proposed estimate
+ILLUMINANT_HALVINGS = 2
 
 
 def _remove_field(raw: np.ndarray, p: HighlightParams, illuminant):

@@ -350,3 +350,19 @@ def test_field_refinement_beats_the_opening_on_noisy_print(family, margin):
     opening = psnr(remove_highlights(s.image, refine_rounds=0).diffuse, s.diffuse)
     assert refined > opening + margin
 
+
+
+def test_illuminant_fixed_point_is_safeguarded():
+    """Warm LED, noise-free print, seed 3, 640 x 480 (the size where the plain iteration failed; ~2 s).
+
+    The first estimate from white is poor here (green 0.52 instead of 0.78); the plain fixed point
+    then oscillated (0.67 / 1 / 0.50), the locus test rejected it, white was used: 22.3 dB. With the
+    step halved whenever the voters agree less, the estimate is within 0.013 of the truth and the
+    result 33.0 dB.
+    """
+    s = zoo_scene("print_warm_n000", (480, 640), seed=3)
+    res = remove_highlights(s.image)
+    assert res.stats["illuminant_source"] == "estimated"
+    est = np.asarray(res.stats["illuminant"]) / np.sum(res.stats["illuminant"])
+    np.testing.assert_allclose(est, s.illuminant / s.illuminant.sum(), atol=0.025)
+    assert psnr(res.diffuse, s.diffuse) >= 31.0
