@@ -329,21 +329,40 @@ def sym3_inverse(a: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndar
     ok : (n,) bool
     """
     a00, a01, a02, a11, a12, a22 = a
-    c = np.empty_like(a)  # cofactors, in place: few temporaries
+    c = np.empty_like(a)  # cofactors, in place into preallocated rows: few temporaries
+    tmp = np.empty_like(a00)
     for row, (p, q, r, t) in enumerate(((a11, a22, a12, a12), (a02, a12, a01, a22), (a01, a12, a02, a11),
                                         (a00, a22, a02, a02), (a01, a02, a00, a12), (a00, a11, a01, a01))):
         np.multiply(p, q, out=c[row])
-        c[row] -= r * t
-    det = np.einsum("cn,cn->n", a[:3], c[:3])
-    tr = a00 + a11 + a22
-    ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
+        np.multiply(r, t, out=tmp)
+        c[row] -= tmp
+    det = np.multiply(a00, c[0])  # a[:3] . c[:3], summed in this order
+    for row in (1, 2):
+        np.multiply(a[row], c[row], out=tmp)
+        det += tmp
+    np.add(a00, a11, out=tmp)
+    tmp += a22  # the trace
+    np.maximum(tmp, 1e-30, out=tmp)
+    ok = np.abs(det) > eps * tmp**3
     c *= np.divide(1, det, out=np.zeros_like(det), where=ok)
     return c, ok
 
 
 def sym3_apply(m: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(3, n)`` products ``M b`` of symmetric ``m (6, n)`` (upper triangles) and ``b (3, n)``."""
-    return np.einsum("ijn,jn->in", m[_FULL].reshape(3, 3, -1), b)
+    """``(3, n)`` products ``M b`` of symmetric ``m (6, n)`` (upper triangles) and ``b (3, n)``.
+
+    Nine multiply-adds over the pixels (as ``einsum("ijn,jn->in")`` on the
+    full matrices, same order of the sums, without its copy and its slow
+    generic loop).
+    """
+    out = np.empty((3, b.shape[1]), np.result_type(m, b))
+    tmp = np.empty_like(out[0])
+    for i in range(3):
+        np.multiply(m[_FULL[3 * i]], b[0], out=out[i])
+        for j in (1, 2):
+            np.multiply(m[_FULL[3 * i + j]], b[j], out=tmp)
+            out[i] += tmp
+    return out
 
 
 def leverage(lights: PixelLights, inv6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

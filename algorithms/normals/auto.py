@@ -156,37 +156,40 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
     out = {name: np.empty(shape) for name, shape in (("A", (6, n)), ("b", (3, n)), ("C", (3, n)))}
     out.update({name: np.zeros(n) for name in ("d", "e", "wii", "count", "clipped", "num", "den", "above")})
     f_, w_, b_, m_ = ws.pieces(k, n)
+    t_, lit_ = ws.extra(k, n)
     h8 = _scaled_half_vectors(lights) if lights.shared else None
     clips = bool(np.isfinite(saturation))
-    for c in range(0, n, PIECE):
+    for c in range(0, n, PIECE):  # every (k, m) temporary is a reused scratch plane: no page faults per piece
         sl = slice(c, min(c + PIECE, n))
         m = sl.stop - c
-        ic, f, w, B, keep = i[:, sl], f_[:, :m], w_[:, :m], b_[:, :m], m_[:, :m]
+        ic, f, w, B, keep, t, lit = i[:, sl], f_[:, :m], w_[:, :m], b_[:, :m], m_[:, :m], t_[:, :m], lit_[:, :m]
+        sc = s[sl]
         lc = lights.take(sl)
         lc.predict(g[:, sl], out=f)
-        lit = ic >= np.float32(shadow_threshold) * s[sl]
+        np.greater_equal(ic, np.float32(shadow_threshold) * sc, out=lit)
         if clips:
-            hi = ic >= np.float32(saturation)
-            out["clipped"][sl] = np.count_nonzero(hi, axis=0)
-            lit &= ~hi
+            np.greater_equal(ic, np.float32(saturation), out=keep)
+            out["clipped"][sl] = np.count_nonzero(keep, axis=0)
+            np.greater(lit, keep, out=lit)  # lit and not clipped
         np.subtract(ic, f, out=w)
-        above = w - np.float32(EVIDENCE_FLOOR) * s[sl]  # residual test: the share above the fit
-        np.maximum(above, 0, out=above)
-        above *= lit
-        out["num"][sl], out["above"][sl] = above.sum(axis=0), np.count_nonzero(above, axis=0)
-        out["den"][sl] = np.einsum("kn,kn->n", ic, lit.astype(np.float32))
+        np.subtract(w, np.float32(EVIDENCE_FLOOR) * sc, out=t)  # residual test: the share above the fit
+        np.maximum(t, 0, out=t)
+        t *= lit
+        out["num"][sl], out["above"][sl] = t.sum(axis=0), np.count_nonzero(t, axis=0)
+        np.multiply(ic, lit, out=t)
+        out["den"][sl] = t.sum(axis=0)
         np.abs(w, out=w)
-        np.less_equal(w, np.float32(band) * s[sl], out=keep)
+        np.less_equal(w, np.float32(band) * sc, out=keep)
         keep &= lit
-        keep &= f > 0  # attached shadows of the model: no lobe either
-        np.copyto(w, keep)
+        np.greater(f, 0, out=lit)  # attached shadows of the model: no lobe either
+        np.multiply(keep, lit, out=w, dtype=np.float32)
         _lobe_image(lights, sl, f, g, irho, nz, h8, B)
         B *= w
-        wi = w * ic
-        out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, wi)
+        np.multiply(w, ic, out=t)  # w i
+        out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, t)
         out["C"][:, sl] = lc.weighted_sum(B)
         out["d"][sl], out["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
-        out["wii"][sl] = np.einsum("kn,kn->n", wi, ic)
+        out["wii"][sl] = np.einsum("kn,kn->n", t, ic)
     return out
 
 

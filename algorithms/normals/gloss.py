@@ -216,8 +216,10 @@ def solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def masked_system(G: np.ndarray, act: np.ndarray) -> np.ndarray:
     """``G (a, a, n)`` restricted to the support ``act (a, n)``: other rows and columns become the identity."""
-    a = G.shape[0]
-    return np.where(act[:, None] & act[None, :], G, 0.0) + np.where(~act, 1.0, 0.0)[:, None] * np.eye(a)[:, :, None]
+    M = G * (act[:, None] & act[None, :])
+    for q in range(G.shape[0]):
+        M[q, q] += ~act[q]
+    return M
 
 
 def lobe_terms(exponents, cosine_exponents=()) -> np.ndarray:
@@ -290,11 +292,14 @@ def nnls(G: np.ndarray, c: np.ndarray, x: np.ndarray, sweeps: int) -> np.ndarray
     z = solve_spd(masked_system(G, act), np.where(act, c, 0.0)[:, None])[:, 0]
     ok = np.all(z >= 0, axis=0) & np.all(np.isfinite(z), axis=0)
     np.copyto(x, z, where=ok)
-    diag = np.maximum(np.einsum("aan->an", G), 1e-30)
+    inv = 1.0 / np.maximum(np.einsum("aan->an", G), 1e-30)
+    Gs, cs = G * inv[:, None], c * inv  # row q divided by G_qq: x_q <- max(x_q - (Gs_q . x - cs_q), 0)
     for _ in range(sweeps):
         for q in range(a):
-            grad = np.einsum("an,an->n", G[q], x) - c[q]
-            x[q] = np.maximum(x[q] - grad / diag[q], 0.0)
+            grad = np.einsum("an,an->n", Gs[q], x)
+            grad -= cs[q]
+            np.subtract(x[q], grad, out=x[q])
+            np.maximum(x[q], 0.0, out=x[q])
     return x
 
 
@@ -316,10 +321,15 @@ class _State:
             setattr(self, name, kw[name])
 
     def keep(self, cols: np.ndarray, other: "_State") -> None:
-        """Put ``other``'s values at the pixels ``cols`` (index array) into this state."""
-        if cols.size:
+        """Put ``other``'s values at the pixels ``cols`` (bool mask over the pixels) into this state.
+
+        A masked copy (``copyto ... where``) streams every plane once; a
+        scatter along the pixel axis costs an indexed access per element,
+        and after the first iterations most steps may be rejected.
+        """
+        if cols.any():
             for name in self.__slots__:
-                getattr(self, name)[..., cols] = getattr(other, name)[..., cols]
+                np.copyto(getattr(self, name), getattr(other, name), where=cols)
 
     def subset(self, keep: np.ndarray) -> "_State":
         """The state of the pixels ``keep`` (index array)."""
@@ -416,7 +426,7 @@ def gloss_fit(
         cand = _evaluate(gw, yw, ww, _normal_step(gw, st, ww, terms, lam), st.theta.copy(), terms, NNLS_SWEEPS)
         better = (cand.cost < st.cost) & live
         step = np.sqrt(np.maximum(1 - np.einsum("cn,cn->n", cand.n, st.n) ** 2, 0))
-        cand.keep(np.flatnonzero(live & ~better), st)  # rejected steps (usually few) keep their state
+        cand.keep(live & ~better, st)  # rejected steps keep their state
         st = cand  # (the columns of stopped pixels are stale: their results were written back)
         lam = np.where(better, np.maximum(lam * 0.3, 1e-7), np.minimum(lam * 10, 1e7))
         iters[idx[live]] += 1

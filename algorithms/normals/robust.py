@@ -117,6 +117,14 @@ class Workspace:
             self._pieces = tuple(np.empty((k, width), np.float32) for _ in range(3)) + (np.empty((k, width), bool),)
         return self._pieces
 
+    def extra(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """One more ``(k, min(n, PIECE))`` (at least) float32 and bool scratch pair (``auto``'s test sweep)."""
+        width = min(n, PIECE)
+        have = getattr(self, "_extra", None)
+        if have is None or have[0].shape[0] != k or have[0].shape[1] < width:
+            self._extra = (np.empty((k, width), np.float32), np.empty((k, width), bool))
+        return self._extra
+
     def block(self, k: int, n: int) -> np.ndarray:
         """A contiguous ``(k, n)`` float32 array."""
         if self._block.size < k * n:
