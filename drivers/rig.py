@@ -172,12 +172,15 @@ class _Step:
     index: int | None = None
 
 
-def _into_stack(buf: list[np.ndarray], f: Frame, i: int, n: int) -> Frame:
+def _into_stack(buf: list[np.ndarray], f: Frame, i: int, n: int,
+                stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> Frame:
     """``f`` with its pixels moved into slot ``i`` of the ``(n, h, w)`` float32 stack ``buf[0]``
-    (allocated at the first frame), so a capture holds the stack once, not its frames and then their stack.
-    A frame of another shape is kept as it is (:meth:`Rig._assemble` reports the mismatch)."""
+    (allocated at the first frame, by ``stack_buffer(shape)`` when given), so a capture holds the stack
+    once, not its frames and then their stack. A frame of another shape is kept as it is
+    (:meth:`Rig._assemble` reports the mismatch)."""
     if not buf:
-        buf.append(np.empty((n,) + f.data.shape, np.float32))
+        shape = (n,) + f.data.shape
+        buf.append(np.empty(shape, np.float32) if stack_buffer is None else stack_buffer(shape))
     if f.data.shape != buf[0].shape[1:]:
         return f
     buf[0][i] = f.data
@@ -428,7 +431,8 @@ class Rig:
         raise AssertionError("unreachable: the grab phase returns or raises")
 
     def capture(self, *, cancel: threading.Event | None = None,
-                progress: Callable[[int, int], None] | None = None, target: str | None = None) -> ImageStack:
+                progress: Callable[[int, int], None] | None = None, target: str | None = None,
+                stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> ImageStack:
         """Run the sequence; return the stack (see the module docstring).
 
         Parameters
@@ -445,6 +449,11 @@ class Rig:
             ``meta["target"]``. Without a target, an imager with
             ``next_part`` (a simulated line of parts) is shown its next part
             first, and that part's ground truth is ``meta["simulated_part"]``.
+        stack_buffer : callable, optional
+            ``stack_buffer((k, h, w))`` returns the C-contiguous float32 array the lit frames are
+            written into as they arrive (and dark-corrected in, in place): the returned stack's
+            ``frames`` is that array (e.g. a mapped file, so nothing is copied afterwards). Default:
+            a new array.
 
         Raises
         ------
@@ -458,7 +467,7 @@ class Rig:
             if show is not None:
                 show(target)
             try:
-                stack = self._capture(cancel, progress)
+                stack = self._capture(cancel, progress, stack_buffer)
             finally:
                 if show is not None:
                     show("part")
@@ -468,7 +477,8 @@ class Rig:
             stack.meta["simulated_part"] = truth
         return stack
 
-    def _capture(self, cancel: threading.Event | None, progress: Callable[[int, int], None] | None) -> ImageStack:
+    def _capture(self, cancel: threading.Event | None, progress: Callable[[int, int], None] | None,
+                 stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> ImageStack:
         with self._lock:
             self._ensure_open()
             self._state = "capturing"
@@ -483,7 +493,7 @@ class Rig:
                 for n, step in enumerate(steps, 1):
                     f = self._run_step(step, deadline, cancel)
                     if step.kind == "light":
-                        lit.append(_into_stack(buf, f, len(lit), n_lit))
+                        lit.append(_into_stack(buf, f, len(lit), n_lit, stack_buffer))
                     else:
                         frames[step.kind] = f
                     if progress is not None:

@@ -4,8 +4,11 @@ A station capture reaches the worker pool without any image encoding:
 
 ``<job>/raw/``
     ``frames.npy``: the calibrated ``(k, h, w)`` float32 stack exactly as
-    the rig handed it over (one ``.npy`` header + the buffer, written with
-    :func:`numpy.save`); ``mask.npy`` when the stack has a mask;
+    the rig handed it over (one ``.npy`` header + the buffer). A station
+    capture is written into it by the rig as the frames arrive
+    (:func:`raw_buffer`, a mapping of the file), so nothing is copied after
+    the capture; any other stack is written with :func:`numpy.save`'s
+    layout. ``mask.npy`` when the stack has a mask;
     ``meta.json``: the stack's ``meta`` with the light model as a dict
     (``lights``). The worker maps ``frames.npy``
     (``numpy.load(mmap_mode="c")``: the page cache's pages, never decoded,
@@ -51,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RAW_FRAMES", "write_raw", "read_raw", "raw_readable", "write_archive", "archive_listing", "Archiver"]
+__all__ = ["RAW_FRAMES", "raw_buffer", "write_raw", "read_raw", "raw_readable", "write_archive", "archive_listing", "Archiver"]
 
 log = logging.getLogger("relief.archive")
 
@@ -59,12 +62,54 @@ log = logging.getLogger("relief.archive")
 RAW_FRAMES = "frames.npy"
 
 
+def raw_buffer(folder: Path, shape: tuple[int, ...]) -> np.ndarray:
+    """Create the folder ``folder`` with a ``frames.npy`` of ``shape`` float32, mapped for writing.
+
+    The rig writes the capture's frames straight into it
+    (:meth:`drivers.rig.Rig.capture`'s ``stack_buffer``), so :func:`write_raw`
+    has no frames to copy afterwards: the pages are in the page cache already,
+    where the worker maps them. The file's blocks are allocated first
+    (``posix_fallocate``), so a full disk is an ``OSError`` (ENOSPC) here, not
+    a ``SIGBUS`` in the middle of the capture.
+    """
+    folder.mkdir(parents=True)
+    path = folder / RAW_FRAMES
+    fmt = np.lib.format
+    header = {"descr": fmt.dtype_to_descr(np.dtype(np.float32)), "fortran_order": False, "shape": tuple(shape)}
+    with open(path, "wb") as fh:
+        fmt.write_array_header_1_0(fh, header)
+        offset = fh.tell()
+        size = offset + int(np.prod(shape)) * 4
+        os.posix_fallocate(fh.fileno(), 0, size)
+    return np.memmap(path, dtype=np.float32, mode="r+", offset=offset, shape=tuple(shape))
+
+
+def _mapped_from(frames: np.ndarray, path: Path) -> bool:
+    """Whether ``frames`` is (a view of the whole of) the :func:`raw_buffer` mapping of ``path``."""
+    base = frames
+    while base is not None and not isinstance(base, np.memmap):
+        base = base.base
+    while isinstance(base, np.memmap) and isinstance(base.base, np.memmap):
+        base = base.base
+    return (isinstance(base, np.memmap) and base.filename is not None and Path(base.filename).resolve() == path.resolve()
+            and frames.dtype == np.float32 and frames.flags.c_contiguous and frames.shape == base.shape)
+
+
 def write_raw(stack, folder: Path, extra_meta: dict | None = None) -> None:
-    """Write ``stack`` into the new folder ``folder`` as the raw hand-off (see the module docstring)."""
+    """Write ``stack`` into ``folder`` as the raw hand-off (see the module docstring).
+
+    ``folder`` is new, or was made by :func:`raw_buffer` and its ``frames.npy``
+    holds the stack's frames already (the rig captured into it): then only the
+    mask and ``meta.json`` are written.
+    """
     from algorithms.stack import write_meta
 
-    folder.mkdir(parents=True)
-    _save_npy(folder / RAW_FRAMES, stack.frames.astype(np.float32, order="C", copy=False))
+    path = folder / RAW_FRAMES
+    if not (path.is_file() and _mapped_from(stack.frames, path)):
+        if path.is_file():  # the capture's buffer, but the stack's frames are another array (a flat field)
+            path.unlink()  # a new file: a mapping of the old one never sees it truncated
+        folder.mkdir(parents=True, exist_ok=True)
+        _save_npy(path, stack.frames.astype(np.float32, order="C", copy=False))
     if stack.mask is not None:
         _save_npy(folder / "mask.npy", np.ascontiguousarray(stack.mask))
     meta = {**stack.meta, **(extra_meta or {})}

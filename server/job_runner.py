@@ -58,7 +58,9 @@ import threading
 import time
 from concurrent.futures import Future
 
-from server.archive import Archiver, write_raw
+import numpy as np
+
+from server.archive import RAW_FRAMES, Archiver, raw_buffer, write_raw
 from server.early import EarlyVerdicts, UnknownRecipe, judge
 from server.events import EventBroker, InspectionDeleted, InspectionEvent, ProgressEvent, StationEvent
 from server.job import Job
@@ -75,15 +77,34 @@ __all__ = ["JobRunner", "save_raw"]
 
 def save_raw(store: JobStore, job: Job, stack) -> None:
     """Write ``job``'s ``raw/`` atomically (``raw.tmp`` + rename): the raw float32 hand-off to the
-    workers (:func:`server.archive.write_raw`; archived losslessly after the verdict)."""
+    workers (:func:`server.archive.write_raw`; archived losslessly after the verdict). When the rig
+    captured into ``raw.tmp/frames.npy`` (:func:`raw_tmp_buffer`), only the meta data is left to write."""
     tmp = store.job_dir(job.id) / "raw.tmp"
     try:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not (tmp / RAW_FRAMES).is_file():
+            shutil.rmtree(tmp, ignore_errors=True)
         write_raw(stack, tmp, extra_meta={"part_id": job.part_id, "inspection": job.id})
         os.replace(tmp, store.raw_dir(job.id))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def raw_tmp_buffer(store: JobStore, job: Job):
+    """``stack_buffer`` of ``job``'s capture (:class:`server.rig_runner.CaptureRequest`): the rig writes the
+    frames into a fresh ``raw.tmp/frames.npy`` mapping (:func:`server.archive.raw_buffer`), which
+    :func:`save_raw` then renames to ``raw/`` without copying them."""
+    tmp = store.job_dir(job.id) / "raw.tmp"
+
+    def make(shape: tuple[int, ...]):
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            return raw_buffer(tmp, shape)
+        except OSError:  # no room for it (a full disk): capture into memory, and let save_raw fail the part
+            shutil.rmtree(tmp, ignore_errors=True)
+            return np.empty(shape, np.float32)
+
+    return make
 
 
 class JobRunner:
@@ -305,7 +326,8 @@ class JobRunner:
 
         self._capturing = (job.id, cancel)
         try:
-            stack = self.rig.capture(CaptureRequest(cancel, on_start, progress)).result()
+            request = CaptureRequest(cancel, on_start, progress, raw_tmp_buffer(self.store, job))
+            stack = self.rig.capture(request).result()
             captured, t_captured = stack is not None, time.time()
             if captured and not cancel.is_set():
                 save_raw(self.store, job, stack)
@@ -318,6 +340,7 @@ class JobRunner:
             return
         finally:
             self._capturing = self._capture_t0 = None
+            shutil.rmtree(self.store.job_dir(job.id) / "raw.tmp", ignore_errors=True)  # a capture not handed off
         if not captured or cancel.is_set():
             return
         t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool

@@ -59,11 +59,16 @@ class CaptureRequest:
     progress : callable, optional
         ``progress(done, total)`` on the rig thread after every step of the
         sequence (:meth:`drivers.rig.Rig.capture`): the hook for progress events.
+    stack_buffer : callable, optional
+        ``stack_buffer((k, h, w))``: the float32 array the rig writes the
+        lit frames into (:meth:`drivers.rig.Rig.capture`), e.g. the mapped
+        raw hand-off file (:func:`server.archive.raw_buffer`).
     """
 
     cancel: threading.Event
     on_start: Callable[[], bool] = lambda: True
     progress: Callable[[int, int], None] | None = None
+    stack_buffer: Callable[[tuple[int, ...]], object] | None = None
 
 
 def _device_dict(d) -> dict:
@@ -194,7 +199,7 @@ class RigRunner:
             return None
         self._set_activity("capturing")
         try:
-            stack = rig.capture(cancel=request.cancel, progress=request.progress)
+            stack = rig.capture(cancel=request.cancel, progress=request.progress, stack_buffer=request.stack_buffer)
         except Exception as exc:  # a failed capture fails the part, and may fault the rig
             if request.cancel.is_set():  # stopped on request (drivers.rig.CaptureCancelled ...)
                 return None

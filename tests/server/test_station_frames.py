@@ -69,6 +69,46 @@ def test_frames_reach_the_worker_raw_and_are_archived_exactly_after_the_verdict(
         assert archived.lights.k == 24 and archived.meta["inspection"] == job.id
 
 
+def test_the_rig_captures_into_the_mapped_hand_off_and_nothing_is_copied_after(tmp_path, monkeypatch):
+    """The job runner hands the rig ``raw.tmp/frames.npy`` mapped (``raw_buffer``): the capture's
+    frames are written there as they arrive, so the hand-off writes no frames, only the meta data."""
+    copies = []
+    real_save = server.archive._save_npy
+    monkeypatch.setattr(server.archive, "_save_npy", lambda path, arr: (copies.append(path.name), real_save(path, arr)))
+    with Station(tmp_path) as st:
+        job = st.wait(st.inspect("mapped-1").id)
+        assert job.state == "done", job.error
+        assert RAW_FRAMES not in copies
+        raw_dir = st.store.raw_dir(job.id)
+        captured = np.load(raw_dir / RAW_FRAMES)
+        assert captured.shape == (24, 32, 32) and captured.dtype == np.float32 and captured.max() > 0
+        assert not (st.store.job_dir(job.id) / "raw.tmp").exists()
+        assert st.jobs.archived(job.id, 60)
+        assert np.array_equal(load_stack(st.store.frames_dir(job.id)).frames, captured)
+
+
+def test_write_raw_into_a_raw_buffer_keeps_the_frames_or_replaces_another_array(tmp_path):
+    """``write_raw`` on a ``raw_buffer`` folder: the mapped frames stay as written; a stack whose frames are
+    another array (a flat-fielded copy) replaces the file; a full disk shows at ``raw_buffer``, not as SIGBUS."""
+    from algorithms.lights import NearFieldLights, ring_positions
+    from algorithms.stack import ImageStack
+    from server.archive import raw_buffer, read_raw
+
+    lights = NearFieldLights(ring_positions(4, 50.0, 0.0), working_distance_mm=90.0, pixel_size_mm=0.5)
+    rng = np.random.default_rng(0)
+    for other in (False, True):
+        folder = tmp_path / f"raw-{other}"
+        buf = raw_buffer(folder, (4, 6, 7))
+        buf[:] = rng.uniform(size=buf.shape)
+        frames = buf * np.float32(0.5) if other else buf
+        write_raw(ImageStack(frames, lights), folder, extra_meta={"inspection": "x"})
+        back = read_raw(folder)
+        assert np.array_equal(back.frames, frames) and back.meta["inspection"] == "x" and back.lights.k == 4
+        del buf, back
+    with pytest.raises(OSError):
+        raw_buffer(tmp_path / "huge", (1 << 20, 1 << 20, 1 << 10))  # 4 PB: no such disk
+
+
 def test_a_frame_asked_for_before_its_archive_waits_for_it(live):
     job = live.wait(live.client.post("/v1/inspections", json={"part_id": "early-frame"}).json()["id"])
     assert job["state"] == "done", job["error"]
