@@ -15,7 +15,7 @@ from typing import Callable
 
 from fastapi import FastAPI
 
-from server import VERSION, errors  # VERSION re-exported: the one version, from pyproject.toml
+from server import VERSION, errors, ui, ui_thumbs  # VERSION re-exported: the one version, from pyproject.toml
 from server.calibration import CalibrationStore
 from server.config import Settings
 from server.events import EventBroker
@@ -51,6 +51,8 @@ class Daemon:
         Submit, cancel and delete jobs; the station state.
     shift : Shift
         Pass / fail counters since the start of the shift (``server.shift``).
+    jpegs : server.ui_thumbs.Maker
+        Makes the status page's thumbnails of each part as its views are written.
     """
 
     def __init__(self, settings: Settings, rig_factory: Callable | None = None):
@@ -76,6 +78,7 @@ class Daemon:
                              on_state=self._state_changed)
         self.jobs = JobRunner(self.profile, self.store, self.pool, self.broker, self.metrics, rig=self.rig,
                               pipelined=settings.pipelined, retention=self.retention)
+        self.jpegs = ui_thumbs.Maker(self.store, self.broker, ui.jpegs_ahead)  # the page's thumbnails, made ahead
         self.recovered: dict[str, list[str]] = {}
         self.opcua = None
         if self.profile.opcua is not None:  # OPC UA Machine Vision server (server/opcua, docs/opcua.md)
@@ -112,6 +115,7 @@ class Daemon:
             self.opcua.stop()
         self.broker.close()
         self.shift.close()
+        self.jpegs.close()
         self.jobs.stop()
         self.rig.stop()
         self.pool.close()

@@ -22,7 +22,7 @@ from server import ui_overlay, ui_style, ui_thumbs
 from server.models import InspectionPublic
 
 __all__ = ["page", "station_fragment", "inspections_fragment", "thumb_view", "progress_fragment",
-           "progress_text", "last_fragment", "banner"]
+           "progress_text", "last_fragment", "shown_image", "banner", "jpegs_ahead", "THUMB_PX"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
 
@@ -106,15 +106,32 @@ _VIEWS = (("foil-overlay", "foil overlay"), ("sobel-", "Sobel"), ("normal-", "no
           ("curvature-", "curvature"), ("albedo", "albedo"), ("depth-", "depth"), ("stack", "stack GIF"))
 
 
-def _views(job: InspectionPublic) -> list[tuple[str, str, str]]:
-    """``(key, label, href)`` of the last part's PNG views, in :data:`_VIEWS` order."""
+def _view_artifacts(artifacts) -> list[tuple[str, object]]:
+    """``(button label, artifact)`` of the switcher's views among ``artifacts``, in :data:`_VIEWS` order."""
     out = []
     for prefix, label in _VIEWS:
-        for a in job.artifacts:
+        for a in artifacts:
             if a.name.startswith(prefix) and a.name.endswith((".png", ".gif")) and "/" not in a.name:
                 method = a.name[len(prefix):-4] if prefix.endswith("-") else ""
-                out.append((a.name[:-4], f"{label} ({method})" if method else label, a.href))
+                out.append((f"{label} ({method})" if method else label, a))
     return out
+
+
+def _views(job: InspectionPublic) -> list[tuple[str, str, str]]:
+    """``(key, label, href)`` of the last part's PNG views, in :data:`_VIEWS` order."""
+    return [(a.name[:-4], label, a.href) for label, a in _view_artifacts(job.artifacts)]
+
+
+def jpegs_ahead(job) -> list[tuple[str, int]]:
+    """``(PNG view, px)`` of the JPEGs a finished part's page shows first, worth making as soon as its views are
+    written (``server.ui_thumbs.Maker``): its 96 px list thumbnail and the preview of the switcher's first view
+    (:data:`server.ui_detail.VIEW_PREVIEW_PX`; none when that view is the stack GIF, shown as itself).
+    ``job``: a ``server.job.Job`` or an ``InspectionPublic``."""
+    from server.ui_detail import VIEW_PREVIEW_PX
+
+    out = [(name, THUMB_PX)] if (name := thumb_view(job)) else []
+    first = next((a.name for _, a in _view_artifacts(job.artifacts)), None)
+    return out + ([(first, VIEW_PREVIEW_PX)] if first and first.endswith(".png") else [])
 
 
 def banner(job: InspectionPublic) -> str:
@@ -148,13 +165,32 @@ def _foil_line(job: InspectionPublic) -> str:
 def _figure(job: InspectionPublic, key: str, label: str, href: str, geometry: dict | None) -> str:
     """One large view: the display-size preview (the stack GIF itself), linked to the full image (``data-full``:
     what a zoom loads), with the SVG layer of :mod:`server.ui_overlay` over it."""
-    src = _e(href) if key == "stack" else f"/ui/inspections/{_e(job.id)}/view/{_e(key)}.png"
+    src = _e(_view_src(job, key, href))
     limit = next((c.get("limit") for c in job.metrics.get("checks", [])
                   if c.get("rule") == "max_foil_misalignment_mm"), None)
     layer = ui_overlay.overlay_svg(geometry, job.metrics, limit, arrow=key == "foil-overlay") if geometry else ""
     return (f'<figure data-view="{_e(key)}"><div class="frame"><div class="canvas"><a href="{_e(href)}">'
             f'<img alt="{_e(label)} of part {_e(job.part_id)}" src="{src}" data-full="{_e(href)}"></a>{layer}'
             f'</div></div><figcaption>{_e(label)}</figcaption></figure>')
+
+
+def _view_src(job: InspectionPublic, key: str, href: str) -> str:
+    """What a large view's ``<img>`` loads: the display-size preview (the stack GIF itself)."""
+    return href if key == "stack" else f"/ui/inspections/{job.id}/view/{key}.png"
+
+
+def _shown(views: list[tuple[str, str, str]], view: str | None) -> str | None:
+    """The switcher key shown: ``view`` when the part has it, else the first (the foil overlay)."""
+    keys = [k for k, _, _ in views]
+    return view if view in keys else (keys[0] if keys else None)
+
+
+def shown_image(job: InspectionPublic | None, view: str | None = None) -> str | None:
+    """The URL of the one image :func:`last_fragment` puts in the page for ``job`` and ``view`` (``None``:
+    no image), for a ``Link: rel=preload`` header that lets the browser ask for it before it parses the page."""
+    views = _views(job) if job is not None else []
+    shown = _shown(views, view)
+    return next((_view_src(job, k, h) for k, _, h in views if k == shown), None)
 
 
 def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, view: str | None = None) -> str:
@@ -175,8 +211,7 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
     if job is None:
         return '<section class="last"><h2>Last part</h2><p>no finished inspection yet</p></section>'
     views = _views(job)
-    keys = [k for k, _, _ in views]
-    shown = view if view in keys else (keys[0] if keys else None)
+    shown = _shown(views, view)
     buttons = "".join(
         f'<button type="submit" name="view" value="{_e(k)}" data-view="{_e(k)}"'
         f' aria-pressed="{"true" if k == shown else "false"}">{_e(lab)}</button>' for k, lab, _ in views)
@@ -189,6 +224,10 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
             f' <small>{_e(_ago(job.created_at))}</small></h2>{banner(job)}{_foil_line(job)}{switcher}'
             f'<p class="zoom-hint" hidden>click a view to zoom in (3x) where you click; click again to zoom out</p>'
             f'<div class="large-views">{figures}</div></section>')
+
+
+#: Side (px) of a thumbnail in the list of last inspections.
+THUMB_PX = 96
 
 
 def thumb_view(job: InspectionPublic) -> str | None:

@@ -14,19 +14,33 @@ folder goes with the inspection (``JobStore.delete`` removes the job folder).
 renders a made thumbnail inline as a ``data:`` URI (no request, so the list
 costs no round trip with or without JavaScript) and links the others to
 ``/ui/inspections/{id}/thumb/NAME``, which makes and stores them.
+
+:class:`Maker` makes them ahead: as soon as a part's views are written
+(its ``inspection`` event in state ``done`` with every artifact's ETag), one
+background thread of the daemon makes the part's list thumbnail and the
+preview of its first large view, so the first page load after a part
+decodes no PNG (OpenCV releases the GIL while it decodes and encodes).
 """
 
 from __future__ import annotations
 
 import base64
+import logging
 import os
+import queue
 import tempfile
+import threading
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
+from algorithms.errors import ReliefError
 from server import ui_detail
+from server.events import InspectionEvent
 
-__all__ = ["jpeg", "stored", "data_uri"]
+__all__ = ["jpeg", "stored", "data_uri", "Maker"]
+
+log = logging.getLogger("relief.ui")
 
 
 def _target(job_dir: Path, view: Path, max_side: int) -> Path:
@@ -89,3 +103,51 @@ def _write(target: Path, data: bytes) -> None:
 def data_uri(data: bytes) -> str:
     """``data:image/jpeg;base64,...`` of a JPEG (the page's CSP allows ``img-src data:``)."""
     return "data:image/jpeg;base64," + base64.b64encode(data).decode("ascii")
+
+
+class Maker:
+    """Make the page's JPEGs of every part whose views are written, in one background thread.
+
+    Parameters
+    ----------
+    store : server.store.JobStore
+        Where the parts' folders are (``job_dir``, ``out_dir``).
+    broker : server.events.EventBroker
+        Followed for ``inspection`` events.
+    ahead : callable
+        ``job -> [(PNG view name, px), ...]``: what to make for a finished
+        part (``server.ui.jpegs_ahead``).
+    """
+
+    def __init__(self, store, broker, ahead: Callable):
+        self.store, self.ahead = store, ahead
+        self._todo: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="relief-ui-jpegs", daemon=True)
+        self._thread.start()
+        self._stop = broker.listen(self._on_event)
+
+    def _on_event(self, event) -> None:
+        job = getattr(event, "job", None)
+        if isinstance(event, InspectionEvent) and job.state == "done" and job.artifacts \
+                and not any(a.pending for a in job.artifacts):
+            self._todo.put(job)
+
+    def _run(self) -> None:
+        while (job := self._todo.get()) is not None:
+            try:
+                for name, px in self.ahead(job):
+                    jpeg(self.store.job_dir(job.id), self.store.out_dir(job.id) / name, px)
+            except (ReliefError, OSError) as exc:  # deleted meanwhile, or a view that cannot be read: made on request
+                log.info("page JPEGs of %s not made ahead: %s", job.id, exc)
+            finally:
+                self._todo.task_done()
+
+    def wait(self) -> None:
+        """Return once everything asked for so far is made (tests)."""
+        self._todo.join()
+
+    def close(self) -> None:
+        """Stop following events and end the thread after what it is making."""
+        self._stop()
+        self._todo.put(None)
+        self._thread.join(timeout=10)

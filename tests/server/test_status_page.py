@@ -249,6 +249,8 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert page.locator("#last figure:visible img").get_attribute("alt").startswith("foil overlay")
         views = [u for u in fetched if "/artifacts/" in u or "/view/" in u]
         assert views == [f"{live.url}/ui/inspections/{job}/view/foil-overlay.png"]  # nothing else, no GIF
+        link = live.client.get("/").headers["link"]  # asked for as the headers arrive, before the page is parsed
+        assert link == f"</static/relief.js>; rel=preload; as=script, <{views[0][len(live.url):]}>; rel=preload; as=image"
         page.locator(f'#last .switcher button:text-is("{sobel}")').click()
         page.wait_for_url("**/?view=sobel-*")
         shown = page.locator("#last figure:visible img")

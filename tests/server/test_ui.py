@@ -289,3 +289,67 @@ def test_every_page_inlines_the_style_sheet_the_csp_allows_by_its_hash_and_nothi
     style_src = next(d for d in CSP.split("; ") if d.startswith("style-src "))
     assert style_src == f"style-src 'self' 'sha256-{digest}'"  # that text only: no 'unsafe-inline'
     assert next(d for d in CSP.split("; ") if d.startswith("script-src ")) == "script-src 'self'"
+
+
+def test_the_list_thumbnail_and_first_preview_are_made_as_soon_as_the_views_are_written(tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from algorithms.encode import png
+    from server import ui_thumbs
+    from server.events import EventBroker, InspectionEvent
+    from server.job import Artifact, Job
+    from server.ui import jpegs_ahead
+
+    class Store:
+        def job_dir(self, job_id):
+            return tmp_path / job_id
+
+        def out_dir(self, job_id):
+            return tmp_path / job_id / "out"
+
+    (tmp_path / "j1" / "out").mkdir(parents=True)
+    for name in ("foil-overlay.png", "sobel-l2.png"):
+        (tmp_path / "j1" / "out" / name).write_bytes(png(np.full((700, 800, 3), 90, np.uint8)))
+    written = tuple(Artifact(n, "image/png", 9, "e") for n in ("stack.gif", "sobel-l2.png", "foil-overlay.png"))
+    job = Job(seq=1, id="j1", kind="inspection", part_id="p", profile="r", options={}, state="done", error=None,
+              created_at=1.0, capture_started=None, capture_ended=None, process_started=None, finished_at=2.0,
+              verdict="pass", artifacts=tuple(dataclasses.replace(a, etag=None) for a in written), metrics={})
+    assert jpegs_ahead(job) == [("foil-overlay.png", 96), ("foil-overlay.png", 640)]
+    broker = EventBroker()
+    maker = ui_thumbs.Maker(Store(), broker, jpegs_ahead)
+    try:
+        broker.publish(InspectionEvent(job))  # the verdict: views listed, not written yet
+        maker.wait()
+        assert not (tmp_path / "j1" / "ui").exists()
+        broker.publish(InspectionEvent(dataclasses.replace(job, state="processing", artifacts=written)))
+        maker.wait()
+        assert not (tmp_path / "j1" / "ui").exists()
+        broker.publish(InspectionEvent(dataclasses.replace(job, artifacts=written)))  # written: made now
+        maker.wait()
+        assert sorted(p.name for p in (tmp_path / "j1" / "ui").iterdir()) == ["foil-overlay-640.jpg",
+                                                                            "foil-overlay-96.jpg"]
+        broker.publish(InspectionEvent(dataclasses.replace(job, id="gone", artifacts=written)))  # deleted meanwhile
+        maker.wait()
+        assert not (tmp_path / "gone").exists()
+    finally:
+        maker.close()
+        broker.close()
+
+
+def test_the_image_preloaded_is_the_one_the_last_part_shows():
+    import re
+
+    from server.job import Artifact
+    from server.ui import last_fragment, shown_image
+
+    arts = tuple(Artifact(n, "image/png", 9, "e") for n in ("stack.gif", "sobel-l2.png", "foil-overlay.png"))
+    job = _inspection(artifacts=arts)
+    assert shown_image(job) == f"/ui/inspections/{job.id}/view/foil-overlay.png"
+    assert shown_image(job, "sobel-l2") == f"/ui/inspections/{job.id}/view/sobel-l2.png"
+    assert shown_image(job, "stack") == f"/v1/inspections/{job.id}/artifacts/stack.gif"  # the GIF is itself
+    assert shown_image(job, "nothing") == shown_image(job) and shown_image(None) is None
+    for view in (None, "sobel-l2", "stack"):
+        html = re.sub(r"(?s)<template.*?</template>", "", last_fragment(job, None, view))  # what is fetched
+        assert html.count("<img ") == 1 and f'src="{shown_image(job, view)}"' in html

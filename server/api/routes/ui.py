@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from urllib.parse import quote
 
 from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
@@ -26,9 +27,6 @@ router = APIRouter(include_in_schema=False)
 
 _RECENT = 20
 
-#: Side (px) of a thumbnail in the list of last inspections.
-_THUMB_PX = 96
-
 
 def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return [public(j) for j in daemon.store.list(limit=_RECENT)]
@@ -39,7 +37,7 @@ def _inspections(daemon: Daemon, recent: list[InspectionPublic]) -> str:
     thumbs = {}
     for j in recent:
         name = ui.thumb_view(j)
-        data = name and ui_thumbs.stored(daemon.store.job_dir(j.id), daemon.store.out_dir(j.id) / name, _THUMB_PX)
+        data = name and ui_thumbs.stored(daemon.store.job_dir(j.id), daemon.store.out_dir(j.id) / name, ui.THUMB_PX)
         if data:
             thumbs[j.id] = data
     return ui.inspections_fragment(recent, thumbs)
@@ -58,13 +56,23 @@ ViewQuery = Query(None, max_length=64, description="the last part's view to show
 def index(daemon: DaemonDep, view: str | None = ViewQuery):
     event_id = daemon.broker.last_id
     recent = _recent(daemon)
+    last = _last(recent)
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
-            f'<div id="last">{_last_html(daemon, _last(recent), view)}</div>'
+            f'<div id="last">{_last_html(daemon, last, view)}</div>'
             f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{_inspections(daemon, recent)}</div>')
-    return ui.page("Station", body, event_id=event_id)
+    return HTMLResponse(ui.page("Station", body, event_id=event_id), headers={"Link": _preload(last, view)})
+
+
+def _preload(last: InspectionPublic | None, view: str | None) -> str:
+    """``Link: rel=preload`` of ``/``'s script and the last part's image: a browser acts on it as the answer's
+    headers arrive, before it has made the page's parser (tens of ms on a cold tab), so both are asked for
+    while the page is still being parsed rather than after."""
+    image = ui.shown_image(last, view)
+    return "</static/relief.js>; rel=preload; as=script" + (
+        f", <{quote(image, safe='/:.-_~')}>; rel=preload; as=image" if image else "")
 
 
 def _report(daemon: Daemon, job: InspectionPublic) -> dict | None:
@@ -209,7 +217,7 @@ def _view_jpeg(daemon: Daemon, job_id: str, name: str, max_side: int) -> bytes:
 @router.get("/ui/inspections/{job_id}/thumb/{name}", dependencies=[ReadAuth])
 def thumbnail(job_id: str, name: str, daemon: DaemonDep, request: Request):
     """A 96 px JPEG of the PNG view ``name``, for the list of last inspections."""
-    return _image(request, _view_jpeg(daemon, job_id, name, _THUMB_PX), "image/jpeg")
+    return _image(request, _view_jpeg(daemon, job_id, name, ui.THUMB_PX), "image/jpeg")
 
 
 @router.get("/ui/inspections/{job_id}/view/{name}", dependencies=[ReadAuth])
