@@ -15,11 +15,19 @@ import os
 
 import schemathesis
 from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from tests.server.conftest import TOKEN
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))
+
+# Build the strategy schemathesis draws first for a negative case now, before the daemon's threads run:
+# building it imports and parses source (ast), and CPython 3.11's AST constructor keeps its recursion
+# depth per interpreter, so a parse racing one in a daemon thread (e.g. numpy reading an .npy header with
+# ast.literal_eval) fails with "SystemError: AST constructor recursion depth mismatch" (cpython
+# gh-106905), which Hypothesis then reports as a flaky test.
+st.randoms().validate()
 CALLS: list[str] = []
 
 
