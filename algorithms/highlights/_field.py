@@ -101,8 +101,7 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma, p: HighlightParams,
     C = J - t[..., None]
     r = np.maximum(np.maximum(C[..., 0], C[..., 1]), C[..., 2])
     # hue of the specular-free colour (an angle in the chromatic plane)
-    hue = np.arctan2(np.sqrt(3.0) * (C[..., 1] - C[..., 2]), 2 * C[..., 0] - C[..., 1] - C[..., 2])
-    hb = np.clip(((hue + np.pi) / (2 * np.pi) * p.n_hues).astype(np.int32), 0, p.n_hues - 1)
+    hb = _hue_bins(C, p.n_hues)
     # near-neutral pixels (paper) are left to the interpolation: their ratio amplifies any illuminant error
     chromatic = usable & (r > 8.0 * sref) & (r > p.min_saturation * t)
     bright = chromatic & (r > 12.0 * sref)  # ratio statistics from well-exposed pixels: little noise
@@ -119,14 +118,24 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma, p: HighlightParams,
         sd = cv2.GaussianBlur(sd_pix.astype(np.float32), (0, 0), 1.0) / SD_AVERAGING + 1e-6
         stats["ink_ratios"] = int(np.isfinite(a).sum())
     else:
-        field, sd, stats["ink_ratios"] = _refined_field(J, t, hb, chromatic, bright, sig, p)
+        field, sd, stats["ink_ratios"] = _refined_field(J, t, hb, chromatic, bright, sig, p, usable)
     conf = np.clip((field / np.maximum(sd, 1e-6) - p.confidence_low) / (p.confidence_high - p.confidence_low), 0.0, 1.0)
     conf = np.where(np.isfinite(sd), conf, 0.0)
     return (field * (conf > 0)).astype(np.float32), conf.astype(np.float32), stats
 
 
-def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
-    """``(field, sd, n_inks)`` of the refinement (``refine_rounds > 0``): linear per-pixel estimates, ICI means."""
+def _hue_bins(C: np.ndarray, n_hues: int) -> np.ndarray:
+    """Hue bin (``0 .. n_hues - 1``) of each colour: its angle in the chromatic plane (adding white leaves it)."""
+    hue = np.arctan2(np.sqrt(3.0) * (C[..., 1] - C[..., 2]), 2 * C[..., 0] - C[..., 1] - C[..., 2])
+    return np.clip(((hue + np.pi) / (2 * np.pi) * n_hues).astype(np.int32), 0, n_hues - 1)
+
+
+def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams, usable):
+    """``(field, sd, n_inks)`` of the refinement (``refine_rounds > 0``): linear per-pixel estimates, ICI means.
+
+    Pixels of inks too faint for an estimate of their own (``usable`` but not chromatic) bound the
+    field from above (:func:`_faint_ink_caps`).
+    """
     sref = float(sig.max())
     q = _ink_directions(J, hb, bright, p.n_hues)
     g = (J[..., 0] + J[..., 1] + J[..., 2]) / 3.0
@@ -140,10 +149,65 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams):
     b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), chromatic & ~mixed, p, deconvolve=True,
                            percentile=p.refine_percentile)
     known = chromatic & np.isfinite(b[hb])
-    field, sd = _refine(g, m, hb, q, b, sig, known, bright, p, mixed)
+    cap = _faint_ink_caps(J, usable & ~chromatic, b, sig, p)
+    field, sd = _refine(g, m, hb, q, b, sig, known, bright, p, mixed, cap)
     sd = np.sqrt(np.square(sd) + np.square(b_unc[hb] * m))  # noise and ratio uncertainty
     field = np.clip(np.minimum(field, t + 2.0 * sref), 0.0, None)  # diffuse >= 0, up to the noise of t
     return field, sd, int(np.isfinite(b).sum())
+
+
+def _faint_ink_caps(J, candidates, b, sig, p: HighlightParams) -> np.ndarray:
+    """``(h, w)`` upper bound of the field at the pixels of inks too faint to be seen pixel by pixel (inf elsewhere).
+
+    An ink whose chroma is under the per-pixel threshold (8 noise deviations: at sigma 0.02 under a
+    warm LED a violet or green ink, whose blue channel in ``J`` is twice as noisy) has no estimate
+    of its own and used to take the field of its neighbours. On the board that is right (the
+    varnish glow is smooth); on a glossy sphere of that ink it is not: its body took the board's
+    glow (0.18) and was removed to near black (``print_warm_n020`` seed 2, the dark violet spheres:
+    half of the image's error). The mean colour over ``FAINT_SMOOTH`` px has 1 / (2 sqrt(pi) h) of
+    the noise, enough to tell such an ink's hue; its hue bins (those without a ratio of their own)
+    get a unit chroma direction and a ratio ``b_f`` from these means as for the chromatic inks
+    (:func:`_ink_directions`, :func:`_ink_ratios` with the noise deconvolved, mixtures left out),
+    and each such pixel the estimate ``e = mean - b_f (q . mean)`` with its noise ``v``. The
+    ratio's own uncertainty is the bin's spread ``u = median - b_f`` (a glow of varied strength
+    spreads it), so ``cap = e + ici_gamma sqrt(v + (u m)^2)``: a field above it would leave the
+    pixel more saturated than its ink is seen anywhere in the image, beyond that spread. Only the
+    upper side is a constraint: on a board-only ink ``b_f`` is biased high by the weakest glow
+    over it (the ambiguity of the section "What bounds the PSNR" of docs/highlights.md), so ``e``
+    is biased low, and a lower bound would keep the right glow from being removed.
+    """
+    h = FAINT_SMOOTH
+    ks = 1.0 / (2.0 * np.sqrt(np.pi) * h)  # noise deviation of a Gaussian mean of sigma h px (relative)
+    cap = np.full(J.shape[:2], np.inf, np.float32)
+    sref = float(np.max(sig)) * ks
+    Js = cv2.GaussianBlur(np.ascontiguousarray(J, np.float32), (0, 0), h)
+    ts = np.minimum(np.minimum(Js[..., 0], Js[..., 1]), Js[..., 2])
+    rs = np.maximum(np.maximum(Js[..., 0], Js[..., 1]), Js[..., 2]) - ts
+    hs = _hue_bins(Js, p.n_hues)
+    faint = candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts) & ~np.isfinite(b[hs])
+    if int(faint.sum()) < 20:
+        return cap
+    sig_s = np.asarray(sig, np.float64) * ks
+    q = _ink_directions(Js, hs, faint, p.n_hues)
+    gs = (Js[..., 0] + Js[..., 1] + Js[..., 2]) / 3.0
+    ms = q[hs, 0] * Js[..., 0] + q[hs, 1] * Js[..., 1] + q[hs, 2] * Js[..., 2]
+    faint &= ms > 4.0 * sref
+    faint &= ~_mixtures(ms, faint, sig_s, p.field_radius)
+    ratio = gs / np.maximum(ms, 1e-6)
+    bf, _ = _ink_ratios(hs, ratio, _ratio_sd(ratio, ms, hs, q, sig_s), faint, p, deconvolve=True,
+                        percentile=p.refine_percentile)
+    med = _bin_medians(hs, ratio, faint, p.n_hues, fallback=np.full(p.n_hues, np.inf))
+    have = np.isfinite(bf) & np.isfinite(med)
+    u = np.where(have, np.maximum(np.where(have, med, 0.0) - np.where(have, bf, 0.0), 0.0), 0.0)
+    ok = faint & have[hs]
+    est, var = _per_pixel(gs, ms, hs, q, bf, sig_s, ok)
+    spread = np.sqrt(var + np.square(u[hs] * ms))
+    cap[ok] = (est + p.ici_gamma * spread)[ok]
+    return cap
+
+
+#: Gaussian (sigma, px) of the mean colour that tells a faint ink's hue (:func:`_faint_ink_caps`)
+FAINT_SMOOTH = 1.5
 
 
 def _ink_directions(J: np.ndarray, hb: np.ndarray, bright: np.ndarray, n_hues: int) -> np.ndarray:
@@ -189,7 +253,7 @@ def _per_pixel(g, m, hb, q, b, sig, known):
     return s, var
 
 
-def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed):
+def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=None):
     """``(field, sd)``: inlier means over adaptive scales, alternated with the inks' ratios.
 
     Inliers are the known pixels within ``outlier_sd`` noise deviations of the
@@ -202,7 +266,8 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed):
     scale. Between passes (``refine_rounds``) each ink's ratio ``b`` is
     re-estimated as the median of ``(g - field) / m`` over its inliers (the
     low percentile that starts it is biased by the noise and by a specular
-    glow that covers every pixel of the ink).
+    glow that covers every pixel of the ink). ``cap`` (optional, ``(h, w)``, inf: none) bounds the
+    interval of pixels without an estimate of their own from above (:func:`_faint_ink_caps`).
     """
     field = sd = None
     s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
@@ -216,7 +281,7 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed):
             dev = (s_pix - field) / np.sqrt(var_pix)
             inl = pure & (dev < HI_SD) & (dev > -p.outlier_sd)
         field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
-                              p.ici_gamma)
+                              p.ici_gamma, cap)
         if k + 1 < p.refine_rounds:
             b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
                                                       p.n_hues, fallback=b), b)
@@ -277,18 +342,22 @@ def _blur(x: np.ndarray, h: float) -> np.ndarray:
     return cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
 
 
-def _ici_mean(ws, wt, wv, gamma: float):
+def _ici_mean(ws, wt, wv, gamma: float, cap=None):
     """Per-pixel ICI choice among the normalised Gaussian means of ``ws / wt`` (``wv``: weighted variances).
 
     The variance of a normalised mean with kernel ``g`` is ``sum g^2 v / (sum g w)^2``,
     and ``g_h^2 = g_{h / sqrt 2} / (4 pi h^2)`` for a unit-sum Gaussian ``g_h``.
-    Pixels without any inlier at any scale get ``sd = inf`` (not changed).
+    Pixels without any inlier at any scale get ``sd = inf`` (not changed). ``cap``: an upper
+    bound of the interval of pixels without their own estimate (a scale whose interval lies
+    wholly above it is not taken, nor any larger one).
     """
     ws, wv = (wt * ws).astype(np.float32), (wt * wv).astype(np.float32)
     own = wt > 0  # scale 0: the pixel's own estimate
     est = np.where(own, ws, np.float32(0.0))
     sd = np.where(own, np.sqrt(wv), np.float32(np.inf))
     lo, hi = est - gamma * sd, est + gamma * sd  # (-inf, inf) where not own
+    if cap is not None:
+        hi = np.where(own, hi, np.minimum(hi, cap))
     alive = np.ones(wt.shape, bool)
     support = np.where(own, np.float32(1e-3), np.float32(MIN_SUPPORT))  # interpolate, do not extrapolate
     for h in ICI_SCALES:

@@ -366,3 +366,24 @@ def test_illuminant_fixed_point_is_safeguarded():
     est = np.asarray(res.stats["illuminant"]) / np.sum(res.stats["illuminant"])
     np.testing.assert_allclose(est, s.illuminant / s.illuminant.sum(), atol=0.025)
     assert psnr(res.diffuse, s.diffuse) >= 31.0
+
+
+def test_faint_ink_sphere_keeps_its_body():
+    """Warm LED, sigma 0.02, seed 2, 640 x 480 (issue #10's last row under 30 dB; ~2 s).
+
+    Two dark violet spheres have a chroma under the per-pixel threshold (no estimate of their own);
+    they took the varnished board's glow (about 0.18) and were removed to near black (rms 0.13 on
+    their pixels, 29.5 dB overall). The faint-ink caps (the hue of a 1.5 px mean colour) bound the
+    field there: measured 31.0 dB and rms 0.072 on those spheres (0.136 before; the input's own
+    rms there, highlights and noise, is 0.078).
+    """
+    s = zoo_scene("print_warm_n020", (480, 640), seed=2)
+    res = remove_highlights(s.image)
+    assert psnr(res.diffuse, s.diffuse) >= 30.5
+    # the violet spheres: sphere pixels whose true reflectance is violet (red > green < blue, not blue ink)
+    sphere = s.normals[..., 2] < 0.9999
+    d = s.diffuse
+    violet = sphere & (d[..., 0] > 1.5 * d[..., 1]) & (d[..., 2] > 1.2 * d[..., 1])
+    assert violet.sum() > 3000
+    rms = float(np.sqrt(np.mean(np.square(res.diffuse[violet] - d[violet]))))
+    assert rms < 0.09
