@@ -81,6 +81,15 @@ LOBE_Z = 3.0
 #: enough to see every lobe of the zoo's paints, boards and foils on its flank
 TEST_SQUARINGS = 3
 
+#: Levenberg-Marquardt damping of the refit (start, growth after a rejected step, shrink after an accepted one).
+#: ``gloss``'s (1e-3, 10, 0.3) takes one long Gauss-Newton step, then spends about four iterations rejecting
+#: steps while the damping climbs back to ~1; starting at 0.3 and growing 4x saves those iterations
+REFIT_DAMPING = (0.3, 4.0, 0.3)
+
+#: a refitted pixel stops once an accepted step moves its normal by less than this (radians: 0.05 deg;
+#: ``gloss`` goes on to 0.01 deg, which changes the zoo's errors by <= 0.03 deg but costs 2-3 more iterations)
+REFIT_STABLE_STEP = 8.7e-4
+
 #: largest near-field block (its (9, k, n) light planes), as for ``robust``
 NEAR_FIELD_BLOCK = 1 << 14
 
@@ -182,7 +191,8 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
         np.less_equal(w, np.float32(band) * sc, out=keep)
         keep &= lit
         np.greater(f, 0, out=lit)  # attached shadows of the model: no lobe either
-        np.multiply(keep, lit, out=w, dtype=np.float32)
+        keep &= lit
+        np.copyto(w, keep)
         _lobe_image(lights, sl, f, g, irho, nz, h8, B)
         B *= w
         np.multiply(w, ic, out=t)  # w i
@@ -349,7 +359,8 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     pixels', not the numpy calls'); ``summary`` gets the refit iterations.
     """
     opts = dict(terms=lobe_terms(p.exponents), max_iter=p.max_iter, outlier_band=p.outlier_band,
-                shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold)
+                shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
+                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING)
     grey = stack.grey()
     normals, albedo = res.normals.reshape(-1, 3), res.albedo.reshape(-1)
     conf, resid = res.confidence.reshape(-1), res.residual.reshape(-1)

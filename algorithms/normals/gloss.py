@@ -99,6 +99,12 @@ STABLE_STEP = 1.7e-4
 #: projected coordinate-descent sweeps per coefficient update (warm-started: few are needed)
 NNLS_SWEEPS = 6
 
+#: Levenberg-Marquardt damping of ``gloss``: start, growth after a rejected step, shrink after an accepted one
+DAMPING = (1e-3, 10.0, 0.3)
+
+#: a state copy of fewer than 1 / SCATTER_BELOW of the columns scatters them instead of a masked copy of every plane
+SCATTER_BELOW = 8
+
 #: Tikhonov weight of the lobe coefficients, relative to the diffuse basis' energy
 RIDGE = 1e-6
 
@@ -323,13 +329,35 @@ class _State:
     def keep(self, cols: np.ndarray, other: "_State") -> None:
         """Put ``other``'s values at the pixels ``cols`` (bool mask over the pixels) into this state.
 
-        A masked copy (``copyto ... where``) streams every plane once; a
-        scatter along the pixel axis costs an indexed access per element,
-        and after the first iterations most steps may be rejected.
+        A few columns are scattered; many are one masked copy per plane
+        (``copyto ... where`` streams the plane once, a scatter costs an
+        indexed access per element).
         """
-        if cols.any():
+        count = int(np.count_nonzero(cols))
+        if count == 0:
+            return
+        if count * SCATTER_BELOW < cols.size:
+            idx = np.flatnonzero(cols)
             for name in self.__slots__:
-                np.copyto(getattr(self, name), getattr(other, name), where=cols)
+                getattr(self, name)[..., idx] = getattr(other, name)[..., idx]
+            return
+        for name in self.__slots__:
+            np.copyto(getattr(self, name), getattr(other, name), where=cols)
+
+    @staticmethod
+    def merge(st: "_State", cand: "_State", better: np.ndarray, live: np.ndarray) -> "_State":
+        """The state after one step: ``cand`` where ``better``, ``st`` at the other ``live`` pixels.
+
+        Copies into whichever of the two states needs fewer columns
+        (early steps are mostly rejected, later ones mostly accepted); the
+        columns of pixels no longer live are stale either way.
+        """
+        rejected = live & ~better
+        if np.count_nonzero(better) < np.count_nonzero(rejected):
+            st.keep(better, cand)
+            return st
+        cand.keep(rejected, st)
+        return cand
 
     def subset(self, keep: np.ndarray) -> "_State":
         """The state of the pixels ``keep`` (index array)."""
@@ -398,12 +426,16 @@ def gloss_fit(
     max_iter: int,
     outlier_band: float,
     tol: float = STABLE_STEP,
+    damping: tuple[float, float, float] = DAMPING,
 ) -> tuple[_State, np.ndarray, np.ndarray, np.ndarray]:
     """Fit the sum-of-lobes model to normalised intensities ``y (k, n)`` from unit normals ``n0 (3, n)``.
 
     ``usable (k, n)`` marks the observations allowed in the fit (not
-    shadows). Pixels stop when their accepted step is below ``tol``
-    (radians) or the damping saturates; the iterated columns are compacted
+    shadows). ``damping = (start, grow, shrink)``: the Levenberg-Marquardt
+    damping starts at ``start`` (relative to the mean eigenvalue of the
+    normal step's system), is multiplied by ``grow`` after a rejected step
+    and by ``shrink`` after an accepted one. Pixels stop when their accepted
+    step is below ``tol`` (radians) or the damping saturates; the iterated columns are compacted
     once half of them have stopped. Returns the final state (all pixels),
     the weights used, the iterations per pixel and ``converged (n,)``.
     """
@@ -417,7 +449,8 @@ def gloss_fit(
     idx = np.arange(npx)
     yw, gw, ww, uw = y, geom, W, usable
     st = _evaluate(gw, yw, ww, N.copy(), theta, terms, 4 * NNLS_SWEEPS)
-    lam = np.full(npx, 1e-3)
+    start, grow, shrink = damping
+    lam = np.full(npx, start)
     live = np.ones(npx, bool)
     for it in range(max_iter):
         if it == 2 and outlier_band > 0:  # from here on, gross outliers of the model leave the fit
@@ -426,9 +459,8 @@ def gloss_fit(
         cand = _evaluate(gw, yw, ww, _normal_step(gw, st, ww, terms, lam), st.theta.copy(), terms, NNLS_SWEEPS)
         better = (cand.cost < st.cost) & live
         step = np.sqrt(np.maximum(1 - np.einsum("cn,cn->n", cand.n, st.n) ** 2, 0))
-        cand.keep(live & ~better, st)  # rejected steps keep their state
-        st = cand  # (the columns of stopped pixels are stale: their results were written back)
-        lam = np.where(better, np.maximum(lam * 0.3, 1e-7), np.minimum(lam * 10, 1e7))
+        st = _State.merge(st, cand, better, live)  # rejected steps keep their state
+        lam = np.where(better, np.maximum(lam * shrink, 1e-7), np.minimum(lam * grow, 1e7))
         iters[idx[live]] += 1
         done = live & ((better & (step < tol)) | (lam >= 1e7))
         fin = np.flatnonzero(done)
@@ -576,8 +608,13 @@ def refine(
     outlier_band: float,
     saturation: float,
     inlier_threshold: float,
+    tol: float = STABLE_STEP,
+    damping: tuple[float, float, float] = DAMPING,
 ) -> tuple[BlockOut, np.ndarray, np.ndarray]:
     """The sum-of-lobes fit of intensities ``i (k, n)`` (RMS ``s``) from scaled normals ``g0 (3, n)``.
+
+    ``tol`` and ``damping`` are the Levenberg-Marquardt stop and damping
+    rule of :func:`gloss_fit` (``auto`` passes its own).
 
     Pixels with fewer usable observations than :data:`OBSERVATIONS_PER_UNKNOWN`
     x the unknowns (2 for the normal + one per basis function: 14 for the
@@ -605,7 +642,7 @@ def refine(
         sub = lights.take(cols)
         st, w, it, cv = gloss_fit(np.ascontiguousarray(y[:, cols]), LobeGeometry(sub), n0[:, cols],
                                   np.ascontiguousarray(usable[:, cols]), terms=terms, max_iter=max_iter,
-                                  outlier_band=outlier_band)
+                                  outlier_band=outlier_band, tol=tol, damping=damping)
         inl = (np.abs(st.r) <= np.float32(inlier_threshold)) & usable[:, cols]
         conf[cols] = inl.sum(axis=0) / np.float32(k)
         resid[cols] = np.sqrt(st.cost / np.maximum(w.sum(axis=0), 1)) * s[cols]
