@@ -559,14 +559,14 @@ def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return p, n / np.maximum(norm, 1e-12)
 
-def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndarray, float, float]:
-    """Integer chamfer search (Barrow et al. 1977): the best shift (row, col), its cost and the runner-up's.
+def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndarray, float, np.ndarray | None, float]:
+    """Integer chamfer search (Barrow et al. 1977): the best shift (row, col), its cost, the runner-up and its cost.
 
     Cost of a shift ``s``: mean truncated distance (at ``2 smax`` px) from each
     foil outline pixel ``p - s`` (``gf > 0`` inside) to the nearest emboss edge pixel. The
     runner-up is the lowest other local minimum of the cost surface farther
-    than 2 px from the best (``inf`` without one): a second edge that fits
-    almost as well makes the match ambiguous.
+    than 2 px from the best (None and ``inf`` without one): a second edge that
+    fits almost as well may make the match ambiguous (:func:`_second_match`).
     """
     rows, cols = np.nonzero(_edge_pixels(gf, np.ones(gf.shape, bool)))
     dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
@@ -584,8 +584,12 @@ def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndar
     local = cost <= cv2.erode(cost, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     ia, ib = np.nonzero(local)
     far = np.maximum(np.abs(ia - a), np.abs(ib - b)) > 2
-    second = float(cost[ia[far], ib[far]].min()) if far.any() else float("inf")
-    return np.array([shifts[a], shifts[b]], np.float64), float(cost[a, b]), second
+    best = np.array([shifts[a], shifts[b]], np.float64)
+    if not far.any():
+        return best, float(cost[a, b]), None, float("inf")
+    k = int(np.argmin(cost[ia[far], ib[far]]))
+    alt = np.array([shifts[ia[far][k]], shifts[ib[far][k]]], np.float64)
+    return best, float(cost[a, b]), alt, float(cost[ia[far][k], ib[far][k]])
 
 
 def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol: float = 3.0,
@@ -640,6 +644,33 @@ def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol:
     return s, b, resid, cond
 
 
+def _fit_cost(resid: np.ndarray, tol: float = 3.0) -> float:
+    """Mean residual (px) of the foil outline points after a match, truncated at ``tol`` (unmatched: ``tol``)."""
+    return float(np.minimum(resid, tol).mean())
+
+
+def _second_match(p, q, nq, first: tuple, start: np.ndarray, alt: np.ndarray) -> tuple[tuple, np.ndarray, str | None]:
+    """Refine the chamfer runner-up ``alt`` as the best, keep the better fit, and say whether the two compete.
+
+    ``first`` = ``(shift, offset, resid, cond)`` of :func:`_icp_shift` from the
+    best integer shift. The runner-up is refined alike; when both converge to
+    the same shift (within 1 px) there is one match. Otherwise the one with the
+    lower :func:`_fit_cost` is kept, and the match is ambiguous when the other
+    fits within :data:`AMBIGUOUS_COST_RATIO` of it (both costs plus 0.1 px, so that two
+    near-perfect fits compete) (after the sub-pixel shift and
+    the offset, which the integer chamfer cost does not see). Returns the kept
+    result, its integer start (``start`` or ``alt``) and the reason (None: not ambiguous).
+    """
+    second = _icp_shift(p, q, nq, alt)
+    if np.abs(second[0] - first[0]).max() <= 1.0:
+        return first, start, None
+    f1, f2 = _fit_cost(first[2]) + 0.1, _fit_cost(second[2]) + 0.1  # + 0.1 px: fits that close are equal
+    best, s, fb, fo = (first, start, f1, f2) if f1 <= f2 else (second, alt, f2, f1)
+    if fb > AMBIGUOUS_COST_RATIO * fo:
+        return best, s, f"ambiguous: a second match fits with {fo - 0.1:.2f} px against {fb - 0.1:.2f} px"
+    return best, s, None
+
+
 #: most foil outline points the ICP refinement uses (evenly subsampled beyond: a 12 MP frame's outline
 #: has 10^5 - 10^6 crossings; 20 000 keep the mean's sampling error far below 0.01 px)
 MAX_ICP_POINTS = 20_000
@@ -647,6 +678,9 @@ MAX_ICP_POINTS = 20_000
 AMBIGUOUS_COST_RATIO = 0.8
 #: smallest conditioning of the shift (both directions must be pinned by edges)
 MIN_SHIFT_CONDITIONING = 0.05
+#: smallest share of the foil outline within 1.5 px of the emboss outline after the match (``confidence``):
+#: a shift that a minority of the outline supports is not trusted
+MIN_MATCHED_SHARE = 0.5
 
 
 def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shift_mm: float = 1.0,
@@ -661,8 +695,9 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     offset of the outline along its normal (``offset_px``: no misalignment,
     see :func:`_icp_shift`). The match is ``uncertain``
     (with a ``reason``) when the best shift lies on the search border, when a
-    second distinct minimum costs within :data:`AMBIGUOUS_COST_RATIO` of the
-    best, or when the matched edges pin only one direction.
+    second distinct minimum, refined alike, fits within :data:`AMBIGUOUS_COST_RATIO` of
+    the best, when the matched edges pin only one direction, or when less than
+    :data:`MIN_MATCHED_SHARE` of the outline supports the match.
 
     Parameters
     ----------
@@ -699,24 +734,26 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0, True, "nothing to match")
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
         return none
-    s, c1, c2 = _coarse_shift(gf, edges, smax)
+    s, c1, s2, c2 = _coarse_shift(gf, edges, smax)
     p, _ = _crossings(gf, area=True, normals=False)
     q, nq = _crossings(ge, strong)
     if p.shape[0] < 5 or q.shape[0] < 5:
         return none
     if p.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
         p = p[:: p.shape[0] // MAX_ICP_POINTS + 1]
-    sub, offset, resid, cond = _icp_shift(p, q, nq, s)
-    reason = None
+    fit, reason = _icp_shift(p, q, nq, s), None
+    if s2 is not None and c1 >= AMBIGUOUS_COST_RATIO * c2:  # a second chamfer basin nearly as good: refine it too
+        fit, s, reason = _second_match(p, q, nq, fit, s, s2)
+    sub, offset, resid, cond = fit
     if cond < MIN_SHIFT_CONDITIONING:
         reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
     elif np.abs(s).max() >= smax:
         reason = f"best shift at the search limit ({max_shift_mm} mm)"
-    elif c1 > AMBIGUOUS_COST_RATIO * c2:
-        reason = f"ambiguous: a second match costs {c2:.2f} px against {c1:.2f} px"
     if np.abs(sub - s).max() > 1.5 + abs(offset):  # ICP left the chamfer basin (as wide as the offset): keep s
         sub = s
     conf = float((resid <= 1.5).mean())
+    if reason is None and conf < MIN_MATCHED_SHARE:
+        reason = f"only {conf:.0%} of the foil outline lies within 1.5 px of the emboss outline"
     dx_px, dy_px = float(sub[1]), float(-sub[0])  # y up
     ang = float(np.degrees(np.arctan2(dy_px, dx_px))) if (dx_px or dy_px) else 0.0
     unc = reason is not None

@@ -7,11 +7,25 @@ other, and a metal foil that glints over a third of a pixel looks more like
 foil than print: the outline of a glint-driven mask sits up to a pixel
 outwards wherever the shoulder glints, which biases a misalignment measured
 from it. :func:`outline_coverage` estimates ``c`` per outline pixel by least
-squares over all frames (and colour channels), with ``F`` and ``P`` the pixels
-two and three pixels inside and outside along the outline normal, the
-spectral-unmixing estimate of a two-endmember mixture [1]_:
+squares over all frames (and colour channels), with ``F`` and ``P`` the means
+of the pixels two and three pixels inside and outside along the outline
+normal, the spectral-unmixing estimate of a two-endmember mixture [1]_:
 
-``c = <I - P, F - P> / |F - P|^2``, clipped to [0, 1].
+``c = sum_k w_k (I_k - P_k)(F_k - P_k) / sum_k w_k (F_k - P_k)^2``, clipped to [0, 1],
+
+a weighted least-squares estimate over the values ``k`` (frames x channels)
+with ``w_k = 1 / (var F_k + var P_k + noise^2)``, the variances of each
+endmember over its three samples 2, 3 and 4 px from the outline. The
+endmembers are only known a few pixels away, and on an emboss shoulder the
+outline pixel's normal is not theirs: in the frames where a reference changes
+along the normal (a glint on the shoulder, a shadow, the Lambertian shading of
+bright print at a low light) the pixel's own foil and print values are not the
+references', and such a value gets little weight; the frames where both
+endmembers are constant across the outline decide (heteroscedastic least
+squares: each value weighted by the inverse of its error variance). With
+equal weights (before) the shading of bright print on the 4-light rigs' low
+lights moved the outline of dark foils by 0.3-0.8 px in the light's direction
+(scanner4 dark cells 0.06-0.10 mm misalignment error).
 
 The 0.5 level set of the result is the sub-pixel outline that
 :func:`algorithms.foil.foil_misalignment` matches (a mask's own outline is
@@ -31,10 +45,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["REFERENCE_PX", "outline_coverage"]
+__all__ = ["REFERENCE_PX", "SPREAD_PX", "outline_coverage"]
 
-#: distances (px) along the outline normal of the pure foil / print references
+#: distances (px) along the outline normal of the pure foil / print references (their mean is the endmember)
 REFERENCE_PX = (2.0, 3.0)
+#: distances (px) of the samples whose variance weights each value (2 degrees of freedom per endmember)
+SPREAD_PX = (2.0, 3.0, 4.0)
 
 
 def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: int = 2) -> np.ndarray:
@@ -50,12 +66,6 @@ def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: in
     return acc / np.maximum(norm, 1e-6)
 
 
-def _gather(frames: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """``(k * channels, n)`` float32 values of the frames at pixels ``rows``, ``cols``."""
-    f = frames[:, rows, cols].astype(np.float32)
-    return np.moveaxis(f, -1, 1).reshape(-1, rows.size) if f.ndim == 3 else f
-
-
 def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None = None) -> np.ndarray:
     """``(h, w)`` float32 foil coverage: 1 inside, 0 outside, the unmixed share on the outline.
 
@@ -67,8 +77,9 @@ def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None =
         The foil mask; its outline pixels (inside or outside, 8-neighbours of
         the other side) are re-estimated.
     noise : float, optional
-        Per-value noise level below which ``|F - P|`` means no contrast (default:
-        1 % of the frames' 99th percentile at the references).
+        Per-value noise level below which ``|F - P|`` means no contrast, and the
+        floor of each value's variance in the weights (default: 1 % of the frames'
+        99th percentile at the references, from at most 200 000 of them).
 
     Returns
     -------
@@ -90,20 +101,33 @@ def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None =
     orig = np.stack([rows, cols], 1).astype(np.float32) - sd[:, None] * n
     h, w = mask.shape
 
-    def ref(sign: float) -> np.ndarray:
-        acc = 0.0
-        for t in REFERENCE_PX:
+    # one gather of the stack for the pixels and every reference (fancy indexing of the flattened frames)
+    dist = sorted(set(REFERENCE_PX) | set(SPREAD_PX))
+    at = [rows * w + cols]
+    for sign in (-1.0, 1.0):
+        for t in dist:
             p = np.rint(orig + sign * t * n).astype(np.intp)
-            acc = acc + _gather(frames, np.clip(p[:, 0], 0, h - 1), np.clip(p[:, 1], 0, w - 1))
-        return acc / len(REFERENCE_PX)
-
-    fo, pr = ref(-1.0), ref(+1.0)
-    val = _gather(frames, rows, cols)
+            at.append(np.clip(p[:, 0], 0, h - 1) * w + np.clip(p[:, 1], 0, w - 1))
+    flat = np.asarray(frames).reshape(frames.shape[0], h * w, *frames.shape[3:])
+    g = np.take(flat, np.concatenate(at), axis=1).astype(np.float32)
+    g = np.moveaxis(g, -1, 1).reshape(-1, g.shape[-2]) if g.ndim == 3 else g
+    parts = np.split(g, len(at), axis=1)
+    val = parts[0]
+    fs, ps = dict(zip(dist, parts[1:1 + len(dist)])), dict(zip(dist, parts[1 + len(dist):]))
+    fo = sum(fs[t] for t in REFERENCE_PX) / len(REFERENCE_PX)
+    pr = sum(ps[t] for t in REFERENCE_PX) / len(REFERENCE_PX)
     dfp = fo - pr
     den = np.einsum("kn,kn->n", dfp, dfp)
     if noise is None:
-        noise = 0.01 * float(np.percentile(np.abs(np.concatenate([fo, pr], axis=1)), 99))
+        ends = np.abs(np.concatenate([fo, pr], axis=1)).ravel()
+        noise = 0.01 * float(np.percentile(ends[:: ends.size // 200_000 + 1], 99))  # <= 200 000 samples
     ok = den > dfp.shape[0] * noise * noise
-    c = np.einsum("kn,kn->n", val - pr, dfp) / np.maximum(den, 1e-20)
+    var = np.full(dfp.shape, np.float32(noise * noise), np.float32)
+    for ref in (fs, ps):  # the variance of each endmember over its SPREAD_PX samples (float32, in place)
+        m = sum(ref[t] for t in SPREAD_PX) / np.float32(len(SPREAD_PX))
+        for t in SPREAD_PX:
+            var += (ref[t] - m) ** 2 / np.float32(len(SPREAD_PX))
+    wdfp = dfp / var
+    c = np.einsum("kn,kn->n", val - pr, wdfp) / np.maximum(np.einsum("kn,kn->n", dfp, wdfp), 1e-20)
     cov[rows[ok], cols[ok]] = np.clip(c[ok], 0.0, 1.0)
     return cov

@@ -16,7 +16,9 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   silver; gold and colour on ring24 text): IoU of ``auto`` (the default), ``stack``
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
   sub-pixel outline (``FoilResult.coverage``) against the L2 normal map (mm, None
-  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``), the same
+  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``, ``mis_reason``;
+  an uncertain match never counts as within 0.05 mm), its ``mis_confidence``, uniform outline
+  offset ``mis_offset_px``, the same
   error measured from the binary mask (``mis_err_mask_mm``, for comparison), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
@@ -66,11 +68,12 @@ def _cell(spec: tuple) -> dict:
     seconds = time.perf_counter() - t0
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
-    err, unsure, err_mask, mis_conf, offset = None, None, None, None, None
+    err, unsure, err_mask, mis_conf, offset, reason = (None,) * 6
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
+        reason = mis.reason
         err = _offset_error(mis, sc.foil_offset_mm)
         err_mask = _offset_error(foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm)
     candidate = auto.mask if auto.candidate is None else auto.candidate
@@ -79,13 +82,21 @@ def _cell(spec: tuple) -> dict:
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
+            "mis_reason": reason,
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
 
 def _count_within(rows: list[dict], col: str, bound: float = 0.05) -> int:
-    """Cells with IoU >= 0.85 whose misalignment error ``col`` is within ``bound`` mm (issue #10)."""
-    return int(sum(r.get(col) is not None and r[col] <= bound for r in rows if r["iou"] >= 0.85))
+    """Cells with IoU >= 0.85 whose misalignment error ``col`` is within ``bound`` mm (issue #10).
+
+    A match flagged ``uncertain`` does not count, however close it came (``mis_uncertain``: the
+    sub-pixel outline's; the binary mask's flag is not recorded, so ``mis_err_mask_mm`` counts
+    every run).
+    """
+    unsure = "mis_uncertain" if col == "mis_err_mm" else None
+    return int(sum(r.get(col) is not None and r[col] <= bound and not (unsure and r.get(unsure))
+                   for r in rows if r["iou"] >= 0.85))
 
 
 #: IoU bound of the auto method per rig (issue #10): ring24 0.85, the 4-light rigs 0.7
@@ -101,6 +112,8 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "area_ratio": max(r["area_ratio"] for r in own),
             "candidate_area_ratio": max(r["candidate_area_ratio"] for r in own),
             "mis_err_mm": max(errs) if errs else None,
+            "mis_err_confident_mm": max((r["mis_err_mm"] for r in own if r["mis_err_mm"] is not None
+                                         and r["iou"] >= 0.85 and not r.get("mis_uncertain")), default=None),
             "confidence": min((r["confidence"] for r in own if r["confidence"] is not None), default=None),
             "uncertain": sum(r["verdict"] != "foil" for r in own), "seconds": max(r["seconds"] for r in own),
             "cells": len(own), "cells_iou_ok": int(sum(r["iou"] >= IOU_BOUND[rig] for r in own)),
@@ -245,20 +258,22 @@ def run(quick: bool = False) -> list[dict]:
 def markdown(doc: dict) -> str:
     """The docs/foil.md tables of a ``foil_accuracy.json`` document: bounds per rig, then every cell."""
     rows = doc["rows"]
-    lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm (of IoU >= 0.85) | worst mis. err mm "
-             "| match uncertain | from the binary mask | largest area / truth (candidate) | uncertain |",
-             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm, not uncertain (of IoU >= 0.85) "
+             "| worst mis. err mm | worst not uncertain | match uncertain | from the binary mask "
+             "| largest area / truth (candidate) | uncertain |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
         lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
                      f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
+                     f"{w.get('mis_err_confident_mm')} | "
                      f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "mis_err_mask_mm", "confidence", "verdict", "seconds")
+            "mis_uncertain", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":
-            lines.append("| " + " | ".join(str(r[c]).removeprefix("foil-") for c in cols) + " |")
+            lines.append("| " + " | ".join(str(r.get(c)).removeprefix("foil-") for c in cols) + " |")
     return "\n".join(lines)
 
 

@@ -169,3 +169,34 @@ def test_misalignment_removes_a_uniform_outline_offset():
     assert not mis.uncertain and mis.confidence > 0.9
     assert mis.offset_px == pytest.approx(3.0, abs=0.1)
     assert mis.dx_px == pytest.approx(shift[1], abs=0.05) and mis.dy_px == pytest.approx(-shift[0], abs=0.05)
+
+
+def _shoulder(sdf: np.ndarray) -> np.ndarray:
+    """Smootherstep emboss height (0 .. 1) over 10 px across the outline of ``sdf`` (px, negative inside)."""
+    t = np.clip(0.5 - sdf / 10.0, 0, 1)
+    return t * t * t * (t * (6 * t - 15) + 10)
+
+
+def test_misalignment_uncertain_when_a_minority_of_the_outline_matches():
+    """The foil mask also claims a print block away from the embossing (its outline longer than the foil's):
+    fewer than half the outline points lie near the emboss outline, so the match is uncertain with that
+    reason; the foil alone is trusted (confidence > 0.95)."""
+    shape, shift = (128, 224), (-1.4, 1.68)
+    height = _shoulder(_rect_sdf(shape, (64.0, 50.0), (12.0, 12.0)))
+    good = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 50.0 + shift[1]), (12.0, 12.0)), 0, 1)
+    mis = foil_misalignment(good.astype(np.float32), height, pixel_size_mm=0.05)
+    assert not mis.uncertain and mis.confidence > 0.95
+    block = np.clip(0.5 - _rect_sdf(shape, (64.0, 180.0), (30.0, 20.0)), 0, 1)  # beyond the 1 mm search
+    mis = foil_misalignment(np.maximum(good, block).astype(np.float32), height, pixel_size_mm=0.05)
+    assert mis.uncertain and "of the foil outline lies within" in mis.reason and mis.confidence < 0.5
+
+
+def test_misalignment_ambiguous_between_two_equal_embossings():
+    """Two equal embossings 16 px apart (within the 1 mm search) and one foil: both matches fit alike after refinement: ambiguous."""
+    shape = (128, 160)
+    left = _rect_sdf(shape, (64.0, 50.0), (20.0, 6.0))
+    right = _rect_sdf(shape, (64.0, 50.0 + 16.0), (20.0, 6.0))
+    height = np.maximum(_shoulder(left), _shoulder(right))
+    foil = np.clip(0.5 - _rect_sdf(shape, (64.0, 51.0), (20.0, 6.0)), 0, 1).astype(np.float32)
+    mis = foil_misalignment(foil, height, pixel_size_mm=0.05)
+    assert mis.uncertain and "ambiguous" in mis.reason
