@@ -575,8 +575,13 @@ def clip_level(stack: ImageStack) -> float:
     top = float(obs.max())
     if top <= 0:
         return float("inf")
-    at_top = int(np.count_nonzero(obs >= np.float32(top * (1 - 1e-5))))
-    return top * (1 - 1e-5) if at_top >= max(stack.k, PLATEAU_FRACTION * obs.size) else float("inf")
+    level, need = np.float32(top * (1 - 1e-5)), max(stack.k, PLATEAU_FRACTION * obs.size)
+    at_top = 0
+    for frame in obs:  # frame by frame: no stack-sized temporary, and a plateau is seen after a frame or two
+        at_top += int(np.count_nonzero(frame >= level))
+        if at_top >= need:
+            return top * (1 - 1e-5)
+    return float("inf")
 
 
 def robust_start(i: np.ndarray, lights: PixelLights, ws: Workspace, shadow_threshold: float):
