@@ -15,8 +15,12 @@ measures:
   (cold cache): every request the page makes until the ``load`` event
   (HTML, CSS, JS, the images it shows; lazy images below the fold are not
   fetched), their transferred bytes and the time to ``load`` from the
-  navigation's start; median of :data:`REPEAT_BROWSER` loads;
-- the same with JavaScript off (what an old panel PC gets).
+  navigation's start; best and median of :data:`REPEAT_BROWSER` loads;
+  without Chromium's own browser UI (:data:`NO_BROWSER_UI`: its headless
+  mode preloads an omnibox WebUI in every new context, during the load);
+- the same with JavaScript off (what an old panel PC gets);
+- with ``--browser-ui``, 1366 x 768 with and without JavaScript again with
+  that browser UI preloaded (the method of the earlier figures).
 
 ``python -m bench.bench_ui --screenshot docs/ui-screen.png`` seeds a store
 from a seeded mix of good and bad parts, restarts the daemon with its LED
@@ -47,6 +51,12 @@ REPEAT_BROWSER = 5
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]
+
+#: Chromium's own browser UI that its headless mode still builds for every new window (browser context): the
+#: omnibox popup, a WebUI page of ~30 scripts in a renderer of its own, preloaded as each context opens, i.e. in
+#: the middle of every measured load (~0.1 CPU-s each on this 2-core machine, nothing to do with the page). The
+#: loads are measured without it; ``--browser-ui`` keeps it (the method of the figures before 2026-12-16 22:45).
+NO_BROWSER_UI = "--disable-features=PreloadTopChromeWebUI,WebUIOmniboxPopup,WebUIOmniboxFullPopup,WebUIOmniboxAimPopup"
 
 
 def _clone_folder(src: Path, dst: Path) -> None:
@@ -118,12 +128,13 @@ _RESOURCES = """() => {
 }"""
 
 
-def _browser_loads(url: str, viewport: tuple[int, int], js: bool) -> dict:
+def _browser_loads(url: str, viewport: tuple[int, int], js: bool, browser_ui: bool = False) -> dict:
     from playwright.sync_api import sync_playwright
 
     runs = []
     with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS + ([] if browser_ui else [NO_BROWSER_UI]),
+                               headless=True)
         try:
             for _ in range(REPEAT_BROWSER + 1):  # the first warms the daemon's caches and is not kept
                 ctx = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}, java_script_enabled=js)
@@ -143,7 +154,8 @@ def _browser_loads(url: str, viewport: tuple[int, int], js: bool) -> dict:
     if os.environ.get("BENCH_UI_VERBOSE"):
         print(viewport, "JavaScript on" if js else "JavaScript off", *runs[-1].get("names"), sep="\n  ",
               file=sys.stderr)
-    return {"case": f"first load {viewport[0]}x{viewport[1]}{'' if js else ', JavaScript off'}",
+    return {"case": f"first load {viewport[0]}x{viewport[1]}{'' if js else ', JavaScript off'}"
+                    f"{', browser UI on' if browser_ui else ''}",
             "requests": runs[-1]["requests"], "bytes": runs[-1]["bytes"],
             "best_s": round(min(r["load_s"] for r in runs), 4),
             "median_s": round(statistics.median(r["load_s"] for r in runs), 4),
@@ -165,6 +177,9 @@ def _options(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m bench ui --", description="options of bench ui")
     ap.add_argument("--data", type=Path, help="keep the seeded data folder here and reuse it when it is already "
                                               "seeded (the seeding is most of the run's time)")
+    ap.add_argument("--browser-ui", action="store_true",
+                    help="also measure 1366x768 with and without JavaScript with Chromium's own browser UI "
+                         "preloaded as each context opens (NO_BROWSER_UI: the method of the earlier figures)")
     return ap.parse_args(argv or [])
 
 
@@ -193,6 +208,8 @@ def run(quick: bool = False, argv: list[str] | None = None) -> list[dict]:
             url = f"http://127.0.0.1:{port}"
             rows = [_html(url), _browser_loads(url, (1366, 768), True), _browser_loads(url, (390, 844), True),
                     _browser_loads(url, (1366, 768), False)]
+            if opts.browser_ui:
+                rows += [_browser_loads(url, (1366, 768), True, True), _browser_loads(url, (1366, 768), False, True)]
             for r in rows:
                 r["stored"] = stored
                 r["frame_px"] = size

@@ -105,6 +105,11 @@ def data_uri(data: bytes) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(data).decode("ascii")
 
 
+def _written(job) -> bool:
+    """Every artifact of ``job`` written (none still being encoded by its worker)."""
+    return bool(job.artifacts) and not any(a.pending for a in job.artifacts)
+
+
 class Maker:
     """Make the page's JPEGs of every part whose views are written, in one background thread.
 
@@ -117,20 +122,24 @@ class Maker:
     ahead : callable
         ``job -> [(PNG view name, px), ...]``: what to make for a finished
         part (``server.ui.jpegs_ahead``).
+    recent : int
+        The newest parts already stored are made first (the first load after
+        a restart or an upgrade: what the page lists).
     """
 
-    def __init__(self, store, broker, ahead: Callable):
+    def __init__(self, store, broker, ahead: Callable, recent: int = 20):
         self.store, self.ahead = store, ahead
         self._todo: queue.Queue = queue.Queue()
+        for job in store.list(state="done", limit=recent) if recent else ():
+            if _written(job):
+                self._todo.put(job)
         self._thread = threading.Thread(target=self._run, name="relief-ui-jpegs", daemon=True)
         self._thread.start()
         self._stop = broker.listen(self._on_event)
 
     def _on_event(self, event) -> None:
-        job = getattr(event, "job", None)
-        if isinstance(event, InspectionEvent) and job.state == "done" and job.artifacts \
-                and not any(a.pending for a in job.artifacts):
-            self._todo.put(job)
+        if isinstance(event, InspectionEvent) and event.job.state == "done" and _written(event.job):
+            self._todo.put(event.job)
 
     def _run(self) -> None:
         while (job := self._todo.get()) is not None:

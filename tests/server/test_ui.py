@@ -303,6 +303,9 @@ def test_the_list_thumbnail_and_first_preview_are_made_as_soon_as_the_views_are_
     from server.ui import jpegs_ahead
 
     class Store:
+        def list(self, state, limit):
+            return []
+
         def job_dir(self, job_id):
             return tmp_path / job_id
 
@@ -333,6 +336,17 @@ def test_the_list_thumbnail_and_first_preview_are_made_as_soon_as_the_views_are_
         broker.publish(InspectionEvent(dataclasses.replace(job, id="gone", artifacts=written)))  # deleted meanwhile
         maker.wait()
         assert not (tmp_path / "gone").exists()
+    finally:
+        maker.close()
+    (tmp_path / "j2").mkdir()
+    (tmp_path / "j1" / "out").rename(tmp_path / "j2" / "out")
+    stored = [dataclasses.replace(job, id="j2", artifacts=written), dataclasses.replace(job, id="j3")]
+    Store.list = lambda self, state, limit: stored[:limit] if state == "done" else []
+    maker = ui_thumbs.Maker(Store(), broker, jpegs_ahead, recent=20)  # a restart: the newest stored are made
+    try:
+        maker.wait()
+        assert len(list((tmp_path / "j2" / "ui").iterdir())) == 2
+        assert not (tmp_path / "j3").exists()  # views still pending: left to the request that waits for them
     finally:
         maker.close()
         broker.close()
