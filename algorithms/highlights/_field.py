@@ -264,9 +264,12 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
     Katkovnik 1999): a sharp sphere highlight keeps a small scale, the broad
     glow of a varnish a large one, and the noise of the field falls with the
     scale. Between passes (``refine_rounds``) each ink's ratio ``b`` is
-    re-estimated as the median of ``(g - field) / m`` over its inliers (the
-    low percentile that starts it is biased by the noise and by a specular
-    glow that covers every pixel of the ink). ``cap`` (optional, ``(h, w)``, inf: none) bounds the
+    re-estimated (the low percentile that starts it is biased by the noise
+    and by a specular glow that covers every pixel of the ink): after the
+    first pass from the field of the *other* inks around its pixels
+    (:func:`_cross_ratios`; the next pass then takes every pure pixel again,
+    since the old field no longer judges the new estimates), after later
+    passes as the median of ``(g - field) / m`` over its own inliers. ``cap`` (optional, ``(h, w)``, inf: none) bounds the
     interval of pixels without an estimate of their own from above (:func:`_faint_ink_caps`).
     """
     field = sd = None
@@ -275,7 +278,7 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
     spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
     pure = known & ~mixed & ~spikes  # (mixed: :func:`_mixtures` of the chromatic pixels)
     for k in range(p.refine_rounds):
-        if k == 0:  # the first pass: every pure pixel (no field yet to judge it by)
+        if k <= 1:  # every pure pixel: no field yet (k = 0), or one from other ratios (k = 1: after the cross update)
             inl = pure
         else:
             dev = (s_pix - field) / np.sqrt(var_pix)
@@ -283,10 +286,65 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
         field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
                               p.ici_gamma, cap)
         if k + 1 < p.refine_rounds:
-            b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
+            if k == 0:  # the inks' ratios made consistent with the field of the other inks around them
+                b = _cross_ratios(g, m, hb, b, field, bright & inl, inl, p.n_hues)
+            else:  # then with their own inliers' field
+                b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
                                                       p.n_hues, fallback=b), b)
             s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
     return field, sd
+
+
+def _cross_ratios(g, m, hb, b, field, voters, inl, n_hues: int) -> np.ndarray:
+    """Each ink's ratio ``b`` from the field of the *other* inks' inliers around its pixels.
+
+    The ratio of an ink seen only under the varnish glow is ambiguous by itself (``b`` higher
+    and ``s`` lower by ``c m`` explain its pixels equally well), and the low percentile that
+    starts it is biased by the weakest glow over that ink, differently for each ink; the field
+    is smooth across ink boundaries, though, so the field that the other inks give at an
+    ink's pixels fixes its ratio: ``b_k`` is the median over ink ``k``'s voting inliers of
+    ``(g - f_k) / m``, with ``f_k`` the Gaussian mean (``CROSS_SCALE`` px) of the field at the
+    inliers of every hue bin but ``k`` and its two neighbours (an ink's pixels spread over
+    adjacent bins). Only pixels where those inliers hold ``CROSS_SUPPORT`` of the kernel's
+    weight vote (a sphere's body far from the board does not). The sums are per ``CROSS_GRID``
+    px block and hue bin (one ``bincount``), blurred on the block grid: one small blur per bin.
+    An ink without voters keeps its ratio.
+    """
+    rows, cols = g.shape
+    f = CROSS_GRID
+    gr, gc = -(-rows // f), -(-cols // f)
+    blk = ((np.arange(rows, dtype=np.int32)[:, None] // f) * gc + np.arange(cols, dtype=np.int32)[None, :] // f)
+    n, nb = n_hues, gr * gc
+    key = (hb * nb + blk)[inl]
+    sf = np.bincount(key, weights=field[inl], minlength=n * nb).reshape(n, gr, gc).astype(np.float32)
+    sw = np.bincount(key, minlength=n * nb).reshape(n, gr, gc).astype(np.float32)
+    for j in np.nonzero(sw.reshape(n, -1).sum(1) > 0)[0]:  # one blur per hue bin with inliers, on the block grid
+        sf[j] = cv2.GaussianBlur(sf[j], (0, 0), CROSS_SCALE / f, borderType=cv2.BORDER_REFLECT)
+        sw[j] = cv2.GaussianBlur(sw[j], (0, 0), CROSS_SCALE / f, borderType=cv2.BORDER_REFLECT)
+    bf, bw = sf.reshape(n, -1), sw.reshape(n, -1)
+    tf, tw = bf.sum(0), bw.sum(0)
+    out = np.asarray(b, np.float64).copy()
+    v = voters.ravel()
+    hv, bv, gv = hb.ravel()[v], blk.ravel()[v], g.ravel()[v]
+    inv = 1.0 / np.maximum(m.ravel()[v], 1e-6)
+    for k in np.nonzero(np.isfinite(b) & (np.bincount(hv, minlength=n) >= 20))[0]:  # loop over inks
+        near = [(k + d) % n for d in (-1, 0, 1)]
+        sel = hv == k
+        bb = bv[sel]
+        den = tw[bb] - bw[near][:, bb].sum(0)
+        ok = den > CROSS_SUPPORT * f * f  # (block sums: f^2 pixels per block)
+        if ok.sum() < 20:
+            continue
+        f_other = (tf[bb] - bf[near][:, bb].sum(0))[ok] / den[ok]
+        out[k] = float(np.median((gv[sel][ok] - f_other) * inv[sel][ok]))
+    return out
+
+
+#: block size (px) of :func:`_cross_ratios`'s sums, its Gaussian (px) and the share of the kernel's weight
+#: that the other inks' inliers must hold at a voting pixel
+CROSS_GRID = 4
+CROSS_SCALE = 8.0
+CROSS_SUPPORT = 0.2
 
 
 def _mixtures(m: np.ndarray, known: np.ndarray, sig, radius: int) -> np.ndarray:

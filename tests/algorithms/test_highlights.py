@@ -387,3 +387,16 @@ def test_faint_ink_sphere_keeps_its_body():
     assert violet.sum() > 3000
     rms = float(np.sqrt(np.mean(np.square(res.diffuse[violet] - d[violet]))))
     assert rms < 0.09
+
+
+@pytest.mark.parametrize("family, bound", [
+    ("print_warm_n005", 33.3), ("print_warm_n010", 32.5), ("print_cool_n010", 31.8), ("print_white_n010", 31.2),
+])
+def test_cross_ink_ratios_320x240(family, bound):
+    """The inks' ratios tied to the field of the other inks around them (320 x 240, seed 2).
+
+    Measured 34.2, 33.3, 32.6, 32.0 dB; with each ink's ratio from its own pixels only (before)
+    32.0, 31.6, 30.7, 30.0: the weakest glow over each ink biased its ratio differently.
+    """
+    s = zoo_scene(family, (240, 320), seed=2)
+    assert psnr(remove_highlights(s.image).diffuse, s.diffuse) >= bound
