@@ -190,3 +190,62 @@ def test_too_few_lights_keep_the_robust_normal():
     mask = sc.stack.solve_mask()
     assert angular_error_deg(res.normals, rob.normals, mask).max() < 0.1  # float32 arccos floor 0.02-0.04 deg
     assert solve(render_family("ggx-r0.2-sphere", 48, seed=1).stack, "gloss").stats["fitted_fraction"] > 0.9
+
+
+def _random_state(rng, npx: int):
+    from algorithms.normals.gloss import _State
+
+    shapes = {"n": (3, npx), "theta": (5, npx), "B": (5, 24, npx), "cl": (24, npx), "x": (24, npx),
+              "G": (5, 5, npx), "r": (24, npx), "cost": (npx,)}
+    return _State(**{name: rng.normal(size=shape).astype(np.float64 if name in ("theta", "G", "cost") else np.float32)
+                     for name, shape in shapes.items()})
+
+
+@pytest.mark.parametrize("accepted", [0.05, 0.3, 0.7, 0.95])
+def test_state_merge_keeps_the_accepted_candidates_and_the_rest_of_the_live_pixels(accepted):
+    """Whichever state it copies into (few or many accepted steps, scattered or masked copies), the merged
+    state holds the candidate at the accepted pixels and the previous state at the other live ones."""
+    import copy
+
+    from algorithms.normals.gloss import _State
+
+    rng = np.random.default_rng(4)
+    npx = 400
+    st, cand = _random_state(rng, npx), _random_state(rng, npx)
+    live = rng.random(npx) < 0.8
+    better = live & (rng.random(npx) < accepted)
+    ref_st, ref_cand = copy.deepcopy(st), copy.deepcopy(cand)
+    out = _State.merge(st, cand, better, live)
+    for name in _State.__slots__:
+        np.testing.assert_array_equal(getattr(out, name)[..., better], getattr(ref_cand, name)[..., better])
+        np.testing.assert_array_equal(getattr(out, name)[..., live & ~better], getattr(ref_st, name)[..., live & ~better])
+
+
+def test_masked_system_is_the_support_block_and_the_identity():
+    from algorithms.normals.gloss import masked_system
+
+    rng = np.random.default_rng(5)
+    G = rng.normal(size=(5, 5, 300))
+    act = rng.random((5, 300)) < 0.6
+    M = masked_system(G, act)
+    for p in range(300):
+        a = act[:, p]
+        np.testing.assert_array_equal(M[:, :, p][np.ix_(a, a)], G[:, :, p][np.ix_(a, a)])
+        np.testing.assert_array_equal(M[:, :, p][np.ix_(~a, ~a)], np.eye(int((~a).sum())))
+        assert not M[:, :, p][np.ix_(a, ~a)].any() and not M[:, :, p][np.ix_(~a, a)].any()
+
+
+def test_clip_level_needs_a_plateau_not_one_bright_value():
+    """A plateau at the maximum in a single frame counts once it reaches the threshold; one bright
+    observation, or fewer plateau observations than frames, is no clipping."""
+    rng = np.random.default_rng(6)
+    lights = DistantLights(rng.normal(size=(6, 3)) * [1, 1, 0.2] + [0, 0, 1])
+    frames = rng.random((6, 40, 40)).astype(np.float32) * 0.5
+    frames[0, 0, 0] = 0.9  # one bright observation
+    assert clip_level(ImageStack(frames.copy(), lights)) == np.inf
+    plateau = frames.copy()
+    plateau[0, 0, 0] = 0.5
+    plateau[4, :2, :3] = 0.9  # 6 observations at the top (= k), all in the fifth frame
+    assert clip_level(ImageStack(plateau.copy(), lights)) == pytest.approx(0.9, rel=1e-4)
+    plateau[4, 1, 2] = 0.5  # 5 < k
+    assert clip_level(ImageStack(plateau, lights)) == np.inf
