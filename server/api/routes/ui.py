@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import weakref
 from urllib.parse import quote
 
 from fastapi import APIRouter, Form, Query, Request
@@ -28,8 +29,32 @@ router = APIRouter(include_in_schema=False)
 _RECENT = 20
 
 
+#: Per store, the last :func:`_recent` answer's inspections by id, each with the summary it was decoded at.
+_decoded: "weakref.WeakKeyDictionary[object, dict[str, tuple[tuple, InspectionPublic]]]" = weakref.WeakKeyDictionary()
+
+
 def _recent(daemon: Daemon) -> list[InspectionPublic]:
-    return [public(j) for j in daemon.store.list(limit=_RECENT)]
+    """The :data:`_RECENT` newest inspections, fully decoded (metrics, options, artifacts).
+
+    The store is asked for the light summaries only (no JSON decoded); an inspection whose summary
+    (state, verdict, error, finish time, artifact count) is what it was at the previous call is reused
+    as decoded then, any other is read again in full. Most calls (a page load, a live refresh of the
+    list after one part) then decode one inspection, not twenty. The page shows no field that changes
+    without one of those (an artifact's size or ETag, filled in once written, is not shown on ``/``).
+    """
+    before, out, kept = _decoded.get(daemon.store, {}), [], {}
+    for job, n in daemon.store.summaries(limit=_RECENT):
+        key = (job.state, job.verdict, job.error, job.finished_at, n)
+        hit = before.get(job.id)
+        if hit is None or hit[0] != key:
+            full = daemon.store.get(job.id)
+            if full is None:  # deleted meanwhile
+                continue
+            hit = (key, public(full))
+        kept[job.id] = hit
+        out.append(hit[1])
+    _decoded[daemon.store] = kept
+    return out
 
 
 def _inspections(daemon: Daemon, recent: list[InspectionPublic]) -> str:
