@@ -367,3 +367,41 @@ def test_the_image_preloaded_is_the_one_the_last_part_shows():
     for view in (None, "sobel-l2", "stack"):
         html = re.sub(r"(?s)<template.*?</template>", "", last_fragment(job, None, view))  # what is fetched
         assert html.count("<img ") == 1 and f'src="{shown_image(job, view)}"' in html
+
+
+def test_the_recent_list_decodes_an_inspection_again_only_when_its_summary_changed():
+    import dataclasses
+
+    from server.api.routes import ui as routes
+    from server.job import Artifact
+
+    from server.job import Job
+    from server.models import InspectionPublic
+
+    job = Job(seq=1, id="j1", kind="inspection", part_id="p", profile="r", options={}, state="done", error=None,
+              created_at=1.0, capture_started=None, capture_ended=None, process_started=None, finished_at=2.0,
+              verdict="pass", artifacts=(Artifact("foil-overlay.png", "image/png", 9, "e"),),
+              metrics={"reasons": []})
+
+    class Store:
+        rows, gets = [job], []
+
+        def summaries(self, limit):
+            return [(dataclasses.replace(j, options={}, metrics={}, artifacts=()), len(j.artifacts))
+                    for j in self.rows[:limit]]
+
+        def get(self, job_id):
+            self.gets.append(job_id)
+            return next((j for j in self.rows if j.id == job_id), None)
+
+    daemon = type("D", (), {"store": Store()})()
+    first = routes._recent(daemon)
+    assert [j.id for j in first] == ["j1"] and first[0].artifacts[0].name == "foil-overlay.png"
+    assert first[0].metrics == {"reasons": []} and daemon.store.gets == ["j1"]
+    assert routes._recent(daemon)[0] is first[0] and daemon.store.gets == ["j1"]  # same summary: not decoded again
+    Store.rows = [dataclasses.replace(job, verdict="fail", metrics={"reasons": ["dent"]})]
+    again = routes._recent(daemon)  # the part re-judged: decoded again
+    assert again[0].metrics["reasons"] == ["dent"] and daemon.store.gets == ["j1", "j1"]
+    Store.rows = [dataclasses.replace(job, id="j2"), Store.rows[0]]
+    assert [j.id for j in routes._recent(daemon)] == ["j2", "j1"] and daemon.store.gets == ["j1", "j1", "j2"]
+    assert all(isinstance(j, InspectionPublic) for j in again)
