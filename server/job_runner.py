@@ -107,6 +107,11 @@ def raw_tmp_buffer(store: JobStore, job: Job):
     return make
 
 
+def _smoothed(previous: float | None, value: float, weight: float = 0.2) -> float:
+    """Exponential moving average: ``value`` given ``weight`` against ``previous`` (``value`` when none)."""
+    return value if previous is None else (1.0 - weight) * previous + weight * value
+
+
 class JobRunner:
     """Runs jobs from the store to a verdict.
 
@@ -326,8 +331,7 @@ class JobRunner:
 
         self._capturing = (job.id, cancel)
         try:
-            request = CaptureRequest(cancel, on_start, progress, raw_tmp_buffer(self.store, job))
-            stack = self.rig.capture(request).result()
+            stack = self.rig.capture(CaptureRequest(cancel, on_start, progress, raw_tmp_buffer(self.store, job))).result()
             captured, t_captured = stack is not None, time.time()
             if captured and not cancel.is_set():
                 save_raw(self.store, job, stack)
@@ -344,8 +348,7 @@ class JobRunner:
         if not captured or cancel.is_set():
             return
         t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
-        cycle = t1 - started[0]
-        self._cycle_s = cycle if self._cycle_s is None else 0.8 * self._cycle_s + 0.2 * cycle
+        self._cycle_s = _smoothed(self._cycle_s, t1 - started[0])
         self._handoff_s[job.id] = t1 - t_captured
         upd = self.store.transition(job.id, ("capturing",), "processing", capture_ended=t_captured)
         if upd is None:
