@@ -28,8 +28,11 @@ The field is then bounded by ``min(J)`` at every pixel. That opening is the
 start; the refinement (``refine_rounds`` > 0, the default) replaces it with
 noise-unbiased linear per-pixel estimates ``s = mean(J) - b (q . J)`` (``q``
 the ink's unit chroma direction), ink ratios ``b`` with the noise
-deconvolved, and inlier means over scales chosen per pixel by the
-intersection of confidence intervals [4]_ (see :func:`_refine`). Detection is noise
+deconvolved and, after the first pass, tied to the field of the other inks
+around each ink's pixels (:func:`_cross_ratios`), and inlier means over scales
+chosen per pixel by the intersection of confidence intervals [4]_ (see
+:func:`_refine`); inks too faint for a per-pixel estimate bound the field
+from above where they are (:func:`_faint_ink_caps`). Detection is noise
 aware: ``sd``, the field's noise (from the estimated sensor noise), sets a
 soft confidence ``c = clip((s / sd - z0) / (z1 - z0), 0, 1)``; only pixels
 with ``c > 0`` change, by ``c s``: a pixel not confidently specular is kept.
@@ -183,8 +186,10 @@ def _faint_ink_caps(J, candidates, b, sig, p: HighlightParams) -> np.ndarray:
     Js = cv2.GaussianBlur(np.ascontiguousarray(J, np.float32), (0, 0), h)
     ts = np.minimum(np.minimum(Js[..., 0], Js[..., 1]), Js[..., 2])
     rs = np.maximum(np.maximum(Js[..., 0], Js[..., 1]), Js[..., 2]) - ts
-    hs = _hue_bins(Js, p.n_hues)
-    faint = candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts) & ~np.isfinite(b[hs])
+    faint = candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts)
+    hs = np.zeros(faint.shape, np.int32)
+    hs[faint] = _hue_bins(Js[faint], p.n_hues)  # (only where needed: the arctangent is not cheap)
+    faint &= ~np.isfinite(b[hs])
     if int(faint.sum()) < 20:
         return cap
     sig_s = np.asarray(sig, np.float64) * ks

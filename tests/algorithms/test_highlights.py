@@ -374,8 +374,9 @@ def test_faint_ink_sphere_keeps_its_body():
     Two dark violet spheres have a chroma under the per-pixel threshold (no estimate of their own);
     they took the varnished board's glow (about 0.18) and were removed to near black (rms 0.13 on
     their pixels, 29.5 dB overall). The faint-ink caps (the hue of a 1.5 px mean colour) bound the
-    field there: measured 31.0 dB and rms 0.072 on those spheres (0.136 before; the input's own
-    rms there, highlights and noise, is 0.078).
+    field there: measured 31.9 dB and rms 0.075 on those spheres (31.0 / 0.072 with the caps alone,
+    before the cross-ink ratios; 0.136 before the caps; the input's own rms there, highlights and
+    noise, is 0.078).
     """
     s = zoo_scene("print_warm_n020", (480, 640), seed=2)
     res = remove_highlights(s.image)
