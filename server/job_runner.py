@@ -57,6 +57,7 @@ import shutil
 import threading
 import time
 from concurrent.futures import Future
+from dataclasses import replace
 
 import numpy as np
 
@@ -110,6 +111,24 @@ def raw_tmp_buffer(store: JobStore, job: Job):
 def _smoothed(previous: float | None, value: float, weight: float = 0.2) -> float:
     """Exponential moving average: ``value`` given ``weight`` against ``previous`` (``value`` when none)."""
     return value if previous is None else (1.0 - weight) * previous + weight * value
+
+
+def capture_raw(rig: RigRunner, store: JobStore, job: Job, request: CaptureRequest) -> float | None:
+    """Capture ``job`` into its mapped ``raw.tmp/`` (:func:`raw_tmp_buffer`) and hand it off as ``raw/``
+    (:func:`save_raw`) unless cancelled meanwhile; returns the time the capture ended, None when nothing
+    was captured. The daemon keeps no copy of the stack (the workers map ``raw/frames.npy``), and a
+    ``raw.tmp/`` that was not handed off (cancelled, failed) is removed.
+
+    Raises what :meth:`RigRunner.capture`'s future or :func:`save_raw` raise.
+    """
+    try:
+        stack = rig.capture(replace(request, stack_buffer=raw_tmp_buffer(store, job))).result()
+        t_captured = time.time()
+        if stack is not None and not request.cancel.is_set():
+            save_raw(store, job, stack)
+        return None if stack is None else t_captured
+    finally:
+        shutil.rmtree(store.job_dir(job.id) / "raw.tmp", ignore_errors=True)
 
 
 class JobRunner:
@@ -331,11 +350,8 @@ class JobRunner:
 
         self._capturing = (job.id, cancel)
         try:
-            stack = self.rig.capture(CaptureRequest(cancel, on_start, progress, raw_tmp_buffer(self.store, job))).result()
-            captured, t_captured = stack is not None, time.time()
-            if captured and not cancel.is_set():
-                save_raw(self.store, job, stack)
-            del stack  # the daemon keeps no copy of the stack: the workers map raw/frames.npy
+            t_captured = capture_raw(self.rig, self.store, job, CaptureRequest(cancel, on_start, progress))
+            captured = t_captured is not None
         except StationBusy:  # the rig never ran it (faulted or stopping): the job stays queued
             return
         except Exception as exc:  # a failed capture (or frames that cannot be stored) fails this part
@@ -344,7 +360,6 @@ class JobRunner:
             return
         finally:
             self._capturing = self._capture_t0 = None
-            shutil.rmtree(self.store.job_dir(job.id) / "raw.tmp", ignore_errors=True)  # a capture not handed off
         if not captured or cancel.is_set():
             return
         t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
