@@ -271,7 +271,9 @@ class Archiver:
             try:
                 self.archive(job_id)
             except Exception as exc:  # a deleted job, a full disk: raw/ stays, recovery tries again
-                log.warning("archiving the frames of %s failed: %s", job_id, exc)
+                # the text only: a record kept by a log handler must not keep the traceback, whose frames
+                # map raw/frames.npy (a deleted job's file would then hold its disk space and pages)
+                log.warning("archiving the frames of %s failed: %s", job_id, str(exc))
             finally:
                 with self._lock:
                     self._pending.pop(job_id).set()

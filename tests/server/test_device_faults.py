@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import signal
+import shutil
 import subprocess
 import time
 
@@ -152,6 +153,9 @@ def test_disk_full_while_writing_artifacts(tmp_path):
             for j in ids[:-1]:
                 srv.client.delete(f"/v1/inspections/{j}")
             _until(lambda: srv.anon.get("/readyz").status_code == 200, "store not writable again")
+            files = sum(f.stat().st_blocks * 512 for f in data.rglob("*") if f.is_file())
+            held = shutil.disk_usage(data).used - files  # space of deleted files still open or mapped
+            assert held < 256 * 1024, f"deleted inspections still hold {held} bytes (a mapped raw/frames.npy?)"
             assert srv.wait(_post(srv, "after-cleanup"))["state"] == "done"
     finally:
         subprocess.run(["umount", "-l", str(data)], check=False)
