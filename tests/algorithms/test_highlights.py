@@ -304,7 +304,7 @@ def test_zoo_accuracy_320x240(family, bound, gain):
     30.0 (white, not in the bound) and 43.5, 37.3, 38.3 dB (smooth) on seed 2; the ceiling (the input
     with its true specular part subtracted) is 45.8 / 40.0 / 34.0 dB. Before the ink-ratio selection
     and support fixes: 32.1 (sigma 0.01), 28.4, 29.1, 27.8; before the field refinement 26.2, 22.1,
-    24.9, 26.2. The 640 x 480 rows are in docs/highlights.md (one, sigma 0.02 seed 2, is under 30 dB).
+    24.9, 26.2 (these figures predate session 5). The 640 x 480 rows are in docs/highlights.md (all 8 >= 30 dB).
     """
     s = zoo_scene(family, (240, 320), seed=2)
     res = remove_highlights(s.image)
