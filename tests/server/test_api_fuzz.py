@@ -13,21 +13,40 @@ from __future__ import annotations
 
 import os
 
+import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
-from hypothesis import strategies as st
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from tests.server.conftest import TOKEN
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))
 
-# Build the strategy schemathesis draws first for a negative case now, before the daemon's threads run:
-# building it imports and parses source (ast), and CPython 3.11's AST constructor keeps its recursion
-# depth per interpreter, so a parse racing one in a daemon thread (e.g. numpy reading an .npy header with
-# ast.literal_eval) fails with "SystemError: AST constructor recursion depth mismatch" (cpython
-# gh-106905), which Hypothesis then reports as a flaky test.
-st.randoms().validate()
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_ast_parse_at_a_time():
+    """Serialise ``ast.parse`` in this process while the fuzzing runs.
+
+    CPython 3.11's AST constructor keeps its recursion depth per interpreter (cpython gh-106905), so
+    Hypothesis parsing source (strategy and lambda descriptions) in the test thread while a thread of
+    the in-process daemon parses too (numpy reads ``.npy`` headers with ``ast.literal_eval``, which calls
+    ``ast.parse``) fails with "SystemError: AST constructor recursion depth mismatch", reported by
+    Hypothesis as a flaky test. A lock around the one entry point removes the race, not the check.
+    """
+    import ast
+    import threading
+
+    lock, parse = threading.RLock(), ast.parse
+
+    def locked(*args, **kwargs):
+        with lock:
+            return parse(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ast, "parse", locked)
+        yield
+
+
 CALLS: list[str] = []
 
 
