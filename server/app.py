@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Callable
 
 from fastapi import FastAPI
@@ -19,7 +20,7 @@ from server import VERSION, errors, ui, ui_thumbs  # VERSION re-exported: the on
 from server.calibration import CalibrationStore
 from server.config import Settings
 from server.events import EventBroker
-from server.job_runner import JobRunner
+from server.job_runner import JobRunner, prewarm_solver
 from server.metrics import Metrics
 from server.rig_runner import RigRunner
 from server.shift import TREND_PARTS, Shift
@@ -71,7 +72,7 @@ class Daemon:
         self.metrics = Metrics(self.store.counts)
         self.shift = Shift(settings.data_dir, self.broker, history=lambda: self.store.list(limit=TREND_PARTS + 50))
         self.pool = WorkerPool(settings.workers or st.workers, st.scheduler, on_stage=self._stage,
-                               on_report=self._early)
+                               on_report=self._early, cache_dir=Path(settings.data_dir) / "cache")
         self.metrics.workers.set(self.pool.size)
         self.rig = RigRunner(self.profile, self.broker, self.metrics, rig_factory=rig_factory,
                              calibrations=CalibrationStore(settings.data_dir, self.profile.name),
@@ -93,6 +94,7 @@ class Daemon:
         if self.opcua is not None:  # before the rig: a client sees Preoperational while the devices open
             self.opcua.start()
         self.rig.start()
+        prewarm_solver(self.profile, self.rig, self.pool)  # the workers prepare the solve before the first part
         self.jobs.start(self.recovered["reprocess"], self.recovered["archive"])
 
     def _stage(self, job_id: str, stage: str) -> None:

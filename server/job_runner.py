@@ -73,7 +73,7 @@ from server.workers import BrokenProcessPool, WorkerPool
 #: Capture cycle (s) assumed for ``Retry-After`` until one has been measured.
 DEFAULT_CYCLE_S = 2.0
 
-__all__ = ["JobRunner", "save_raw"]
+__all__ = ["JobRunner", "save_raw", "prewarm_solver"]
 
 
 def save_raw(store: JobStore, job: Job, stack) -> None:
@@ -129,6 +129,19 @@ def capture_raw(rig: RigRunner, store: JobStore, job: Job, request: CaptureReque
         return None if stack is None else t_captured
     finally:
         shutil.rmtree(store.job_dir(job.id) / "raw.tmp", ignore_errors=True)
+
+
+def prewarm_solver(profile, rig: RigRunner | None, pool: WorkerPool) -> None:
+    """Have the pool prepare the solve of this station's captures (:meth:`WorkerPool.prewarm`): the rig's
+    lights (the calibration's, when it has any) at the imager's frame size (its ROI's, when set). Nothing
+    without a rig or a known frame size (a real camera reports its own)."""
+    size = profile.imager.size if profile.imager.roi is None else profile.imager.roi[2:]
+    if rig is None or size is None:
+        return
+    lights = profile.geometry.light_model()
+    if rig.calibration is not None:
+        lights = rig.calibration.light_model(lights)
+    pool.prewarm(lights.to_dict(), (int(size[1]), int(size[0])))
 
 
 class JobRunner:

@@ -65,10 +65,16 @@ class JobFolderBusy(RuntimeError):
 _STAGES = None
 
 
-def _init_worker(parent_pid: int, stages) -> None:
-    """Worker initializer: watch the daemon (:func:`_watch_parent`) and keep its stage queue."""
+def _init_worker(parent_pid: int, stages, cache_dir: str | None = None) -> None:
+    """Worker initializer: watch the daemon (:func:`_watch_parent`), keep its stage queue and, with
+    ``cache_dir``, share the solvers' kept matrices with the other workers through files there
+    (:func:`algorithms.normals.l2.keep_near_inverses`)."""
     global _STAGES
     _STAGES = stages
+    if cache_dir is not None:
+        from algorithms.normals.l2 import keep_near_inverses
+
+        keep_near_inverses(cache_dir)
     stages.cancel_join_thread()  # a worker's exit never waits for the daemon to read its last stage
     _watch_parent(parent_pid)
 
@@ -236,6 +242,20 @@ def _warm() -> int:
     return os.getpid()
 
 
+def _prewarm(lights: dict, shape: tuple[int, int]) -> bool:
+    """Prepare what the default solve of a ``shape`` capture under ``lights`` keeps between stacks (a
+    worker process; :meth:`WorkerPool.prewarm`); False when there is nothing to prepare."""
+    from algorithms.lights import light_model_from_dict
+    from algorithms.normals.l2 import prepare_near_inverse
+
+    return prepare_near_inverse(light_model_from_dict(lights), tuple(shape))
+
+
+def _log_prewarm_error(fut: Future) -> None:
+    if not fut.cancelled() and fut.exception() is not None:  # the first stack then computes it itself
+        log.warning("preparing the solve failed: %s", fut.exception())
+
+
 class WorkerPool:
     """Local process pool, or a Dask cluster when a scheduler address is given.
 
@@ -257,6 +277,12 @@ class WorkerPool:
         writing its artifacts: ``summary`` is ``{"report", "artifacts"}``,
         the artifacts of ``out/`` with ``bytes`` and ``etag`` None (not yet
         written). The job's future still completes with the full result.
+    cache_dir : path, optional
+        Where a local pool's workers keep what they compute once per rig
+        and frame size (the near-field solve's inverse normal matrices),
+        as files every worker maps, and a restarted daemon's workers too
+        (:func:`algorithms.normals.l2.keep_near_inverses`). None: each
+        worker keeps its own in memory.
 
     Raises
     ------
@@ -268,8 +294,9 @@ class WorkerPool:
 
     def __init__(self, workers: int, scheduler: str | None = None, *, connect_timeout_s: float = 10.0,
                  on_stage: Callable[[str, str], None] | None = None,
-                 on_report: Callable[[str, dict], None] | None = None):
+                 on_report: Callable[[str, dict], None] | None = None, cache_dir: str | os.PathLike | None = None):
         self.size = workers
+        self.cache_dir = None if cache_dir is None else str(cache_dir)
         self.on_stage, self.on_report = on_stage, on_report
         self._stages = None
         self.scheduler = scheduler
@@ -294,9 +321,23 @@ class WorkerPool:
         self._stages = ctx.Queue()  # a new one per pool: a worker killed mid-put may leave the old one locked
         threading.Thread(target=self._read_stages, args=(self._stages,), name="relief-stages", daemon=True).start()
         self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init_worker,
-                                         initargs=(os.getpid(), self._stages))
+                                         initargs=(os.getpid(), self._stages, self.cache_dir))
         for _ in range(self.size):
             self._pool.submit(_warm)
+
+    def prewarm(self, lights: dict, shape: tuple[int, int]) -> Future | None:
+        """Have a worker prepare the solve of ``shape`` (h, w) captures under ``lights`` (a light model's
+        ``to_dict()``) before the first one arrives: with :attr:`cache_dir`, the other workers then map
+        what it wrote instead of computing it on their first stack. The future's result is False when
+        the lights need nothing prepared. None on a Dask cluster (its workers keep their own)."""
+        if self._pool is None:
+            return None
+        try:
+            fut = self._pool.submit(_prewarm, lights, tuple(shape))
+        except BrokenProcessPool:
+            return None
+        fut.add_done_callback(_log_prewarm_error)
+        return fut
 
     def _read_stages(self, queue) -> None:
         """Hand ``(job id, stage)`` items to ``on_stage`` until the ``None`` that :meth:`_end_stages` puts."""

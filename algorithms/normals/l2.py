@@ -40,10 +40,16 @@ References
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
 import json
+import math
+import mmap
+import os
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -243,35 +249,133 @@ def _near_a(h: np.ndarray, x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
 #: the last unweighted near-field solve's inverse normal matrices: ``{(shape, lights): (inv, ok)}``
 _NEAR_CACHE: dict = {}
 _NEAR_LOCK = threading.Lock()
+#: folder of the kept inverses' files (:func:`keep_near_inverses`); None: kept in this process only
+_NEAR_DIR: Path | None = None
+#: file name prefix of a kept inverse in :data:`_NEAR_DIR`
+NEAR_FILE_PREFIX = "near-inverse-"
+
+
+def keep_near_inverses(folder: str | os.PathLike | None) -> None:
+    """Keep the near-field inverse normal matrices as files in ``folder``, shared by every process using it.
+
+    The unweighted near-field solve's ``A^-1`` (:func:`_solve_near`) depends on the rig geometry and the
+    frame size only. With a folder, the first process to need it for a rig and size writes it to
+    ``folder/near-inverse-<hash>.npy`` (``(7, h * w)`` float32: the six upper-triangle rows, then 1 where
+    ``A`` is regular; 28 bytes a pixel); every process, including later ones (a restarted daemon's
+    workers), maps that file read-only instead of computing it: one copy in the page cache for all
+    of them, no anonymous memory. Only the latest rig and size is kept (older files are removed). A file
+    that cannot be written (full disk, read-only folder) leaves the inverse in this process's memory,
+    as without a folder; a file that cannot be read is recomputed.
+
+    Parameters
+    ----------
+    folder : path or None
+        Created if missing; None: keep the inverse in this process only (the default).
+    """
+    global _NEAR_DIR
+    with _NEAR_LOCK:
+        _NEAR_DIR = None if folder is None else Path(folder)
+        _NEAR_CACHE.clear()
+
+
+def prepare_near_inverse(lights, shape: tuple[int, int], workers: int | None = None) -> bool:
+    """Compute (or map) the kept inverse of an unweighted near-field ``l2`` solve of ``shape`` frames
+    under ``lights`` now, so that no stack pays for it (a station's workers call this when they start).
+
+    Returns
+    -------
+    bool
+        False when ``lights`` are distant (nothing to prepare).
+    """
+    if lights.is_distant:
+        return False
+    geo = lights.plane_geometry(shape)
+    _near_inverse(lights, geo, _near_matrices(geo)[1], shape, max(1, NEAR_CHUNK // shape[1]), default_workers(workers))
+    return True
+
+
+def _near_file(key: tuple) -> Path | None:
+    if _NEAR_DIR is None:
+        return None
+    return _NEAR_DIR / f"{NEAR_FILE_PREFIX}{hashlib.sha256(repr(key).encode()).hexdigest()[:20]}.npy"
+
+
+def _map_npy(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``path``'s float32 ``.npy`` of ``shape``, mapped read-only with its page tables filled
+    (``MAP_POPULATE``: one call, not a fault per page); None if it is missing or not that array."""
+    try:
+        with open(path, "rb") as f:
+            read = {(1, 0): np.lib.format.read_array_header_1_0,
+                    (2, 0): np.lib.format.read_array_header_2_0}.get(np.lib.format.read_magic(f))
+            if read is None:
+                return None
+            fshape, fortran, dtype = read(f)
+            offset = f.tell()
+            if fshape != shape or fortran or dtype != np.float32:
+                return None
+            size = offset + 4 * math.prod(shape)
+            if os.fstat(f.fileno()).st_size != size:
+                return None
+            buf = mmap.mmap(f.fileno(), size, flags=mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0),
+                            prot=mmap.PROT_READ)
+    except (OSError, ValueError):
+        return None
+    return np.frombuffer(buf, np.float32, offset=offset).reshape(shape)
+
+
+def _store_npy(path: Path, arr: np.ndarray) -> np.ndarray:
+    """Write ``arr`` to ``path`` atomically (others see the whole file or none) and return the mapped file
+    (the anonymous copy can then go); ``arr`` itself when the file cannot be written or read back."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        return arr
+    for old in path.parent.glob(f"{NEAR_FILE_PREFIX}*.npy"):  # one rig and size kept, as in memory
+        if old != path:
+            old.unlink(missing_ok=True)  # a process mapping it keeps its pages until it lets go
+    mapped = _map_npy(path, arr.shape)
+    return arr if mapped is None else mapped
 
 
 def _near_inverse(lights, geo, am: np.ndarray, shape: tuple[int, int], step: int,
                   workers: int) -> tuple[np.ndarray, np.ndarray]:
     """``A^-1`` of every pixel of the unweighted near-field solve, ``(6, h * w)`` float32 upper triangles,
-    and where ``A`` is regular, ``(h * w,)`` bool.
+    and where ``A`` is regular, ``(h * w,)`` float32, 1 or 0.
 
     ``A = sum_k l l^T`` depends on the rig geometry and the frame size only, so it is computed once
-    and kept for the next stack of the same rig (a station's captures): one entry, 24 bytes a pixel
-    (120 MB at 5 MP).
+    and kept for the next stack of the same rig (a station's captures): one entry, 28 bytes a pixel
+    (140 MB at 5 MP), in this process or in a file every process maps (:func:`keep_near_inverses`).
     """
-    key = (shape, json.dumps(lights.to_dict()))
+    key = (shape, json.dumps(lights.to_dict(), sort_keys=True))
     with _NEAR_LOCK:
         hit = _NEAR_CACHE.get(key)
         if hit is not None:
             return hit
         _NEAR_CACHE.clear()
         h, w = shape
-        inv, ok = np.empty((6, h * w), np.float32), np.empty(h * w, bool)
+        path = _near_file(key)
+        both = None if path is None else _map_npy(path, (7, h * w))
+        if both is None:
+            both = np.empty((7, h * w), np.float32)
 
-        def run(r0: int) -> None:
-            r1 = min(r0 + step, h)
-            e2 = geo.factors(slice(r0, r1))
-            e2 *= e2
-            a = _near_a((am @ e2).reshape(10, r1 - r0, w), geo.x, geo.y[r0:r1, None])
-            ok[r0 * w : r1 * w] = inv_sym3_planar([r.reshape(-1) for r in a], inv[:, r0 * w : r1 * w])
+            def run(r0: int) -> None:
+                r1 = min(r0 + step, h)
+                e2 = geo.factors(slice(r0, r1))
+                e2 *= e2
+                a = _near_a((am @ e2).reshape(10, r1 - r0, w), geo.x, geo.y[r0:r1, None])
+                ok = inv_sym3_planar([r.reshape(-1) for r in a], both[:6, r0 * w : r1 * w])
+                both[6, r0 * w : r1 * w] = ok
 
-        map_blocks(run, range(0, h, step), workers)
-        _NEAR_CACHE[key] = hit = (inv, ok)
+            map_blocks(run, range(0, h, step), workers)
+            if path is not None:
+                both = _store_npy(path, both)
+        _NEAR_CACHE[key] = hit = (both[:6], both[6])
         return hit
 
 
@@ -314,7 +418,7 @@ def _solve_near(stack: ImageStack, *, shadow_threshold, saturation_threshold, mi
             e *= wts
         b = _near_b((bm @ c).reshape(4, *shape), x, y).reshape(3, -1)
         if wts is None:
-            g, ok = apply_sym3_planar(inv_all[:, span], b, np.empty_like(b)), ok_all[span].copy()
+            g, ok = apply_sym3_planar(inv_all[:, span], b, np.empty_like(b)), ok_all[span] != 0
         else:
             a = _near_a((am @ e).reshape(10, *shape), x, y)
             g, ok = solve_sym3_planar(np.stack(a).reshape(6, -1), b)
@@ -408,7 +512,8 @@ def solve_l2(stack: ImageStack, p: L2Params) -> NormalResult:
     (blocks of 65536 pixels unless ``chunk_pixels``); near-field lights take
     the factored near-field path (whole rows, about 16384 pixels; the
     unweighted normal matrices' inverse is kept for the next stack of the
-    same rig and frame size, 24 bytes a pixel); otherwise per-pixel normal
+    same rig and frame size, 28 bytes a pixel, in a file all the
+    workers map when :func:`keep_near_inverses` names a folder); otherwise per-pixel normal
     equations (blocks of 32768).
 
     Returns

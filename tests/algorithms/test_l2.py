@@ -12,6 +12,7 @@ from algorithms.calibrate import angular_errors_deg
 from algorithms.errors import StackError
 from algorithms.lights import DistantLights, NearFieldLights, ring_positions
 from algorithms.normals import solve
+from algorithms.normals import l2
 from algorithms.normals.l2 import solve_l2
 from algorithms.render import lambertian_sphere, rig_lights
 from algorithms.stack import ImageStack, load_stack
@@ -138,6 +139,61 @@ def test_near_field_kept_inverse_follows_the_rig():
         g, _ = _near_reference(fr, lights, None, None)
         np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g,
                                    atol=2e-5 * np.abs(g).max())
+
+
+@pytest.fixture
+def near_files(tmp_path):
+    """Kept near-field inverses as files in a fresh folder (as a station's workers keep them), reset after."""
+    l2.keep_near_inverses(tmp_path)
+    yield tmp_path
+    l2.keep_near_inverses(None)
+
+
+def _no_inverse(*args, **kwargs):
+    raise AssertionError("the inverse normal matrices were computed again instead of mapped from the file")
+
+
+def test_near_field_inverse_file_is_shared_and_replaced(near_files, monkeypatch):
+    """The first solve writes the kept inverse to a file; a process without it in memory maps the file (no
+    recompute), gets the same normals, and a changed rig replaces the file (one kept)."""
+    rng = np.random.default_rng(7)
+    frames = rng.uniform(0.1, 1.0, (8, 30, 40)).astype(np.float32)
+    first = NearFieldLights(ring_positions(8, 40.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
+    moved = NearFieldLights(ring_positions(8, 45.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
+    computed = solve(ImageStack(frames, first), "l2")
+    files = sorted(near_files.glob("near-inverse-*.npy"))
+    assert len(files) == 1 and np.load(files[0]).shape == (7, 30 * 40)
+    l2.keep_near_inverses(near_files)  # another worker: nothing in memory, the same folder
+    with monkeypatch.context() as m:
+        m.setattr(l2, "inv_sym3_planar", _no_inverse)
+        mapped = solve(ImageStack(frames, first), "l2")
+    np.testing.assert_array_equal(mapped.normals, computed.normals)
+    np.testing.assert_array_equal(mapped.albedo, computed.albedo)
+    res = solve(ImageStack(frames, moved), "l2")
+    g, _ = _near_reference(frames, moved, None, None)
+    np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g, atol=2e-5 * np.abs(g).max())
+    assert [p.name for p in near_files.glob("near-inverse-*.npy")] != [files[0].name]
+    assert len(list(near_files.glob("near-inverse-*.npy"))) == 1
+
+
+def test_near_field_inverse_file_damaged_or_unwritable(near_files, tmp_path_factory):
+    """A truncated file is recomputed (not read as an inverse); an unwritable folder keeps it in memory."""
+    rng = np.random.default_rng(8)
+    frames = rng.uniform(0.1, 1.0, (8, 20, 25)).astype(np.float32)
+    lights = NearFieldLights(ring_positions(8, 40.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
+    assert l2.prepare_near_inverse(lights, (20, 25))
+    assert not l2.prepare_near_inverse(spiral_lights(8), (20, 25))  # distant lights: nothing to keep
+    (path,) = near_files.glob("near-inverse-*.npy")
+    path.write_bytes(path.read_bytes()[:-100])
+    g, _ = _near_reference(frames, lights, None, None)
+    blocked = tmp_path_factory.mktemp("blocked") / "file-not-folder"
+    blocked.write_text("")
+    for folder in (near_files, blocked):
+        l2.keep_near_inverses(folder)
+        res = solve(ImageStack(frames, lights), "l2")
+        np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g,
+                                   atol=2e-5 * np.abs(g).max())
+    assert np.load(path).shape == (7, 20 * 25)  # rewritten whole
 
 
 def test_noise_residual_matches_sigma():

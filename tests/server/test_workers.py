@@ -85,3 +85,47 @@ def test_the_second_writer_proceeds_once_the_stale_one_is_gone(tmp_path):
     res = process_job(str(job), {"methods": ["l2"]}, writer_wait_s=30)
     assert (job / "out" / "report.json").exists()
     assert any(a["name"] == "report.json" for a in res["artifacts"])
+
+
+def test_prewarm_prepares_the_inverse_the_station_captures_use(tmp_path, monkeypatch):
+    """The daemon's pre-warm asks for the rig's lights at the imager's frame size, and what a worker
+    prepares from that is what the solve of a capture (its lights through ``raw/meta.json``) maps."""
+    import json
+
+    import numpy as np
+
+    from algorithms.lights import light_model_from_dict
+    from algorithms.normals import l2, solve
+    from algorithms.stack import ImageStack
+    from bench._daemon import small_profile
+    from server import workers
+    from server.job_runner import prewarm_solver
+    from server.profiles import load_profile
+    from server.station_factory import build_rig
+
+    profile = load_profile(small_profile(tmp_path, size=(40, 30)))
+    asked = []
+
+    class Pool:
+        def prewarm(self, lights, shape):
+            asked.append((lights, shape))
+
+    class Rig:
+        calibration = None
+
+    prewarm_solver(profile, None, Pool())
+    assert asked == []  # no rig: analyses only, nothing to prepare
+    prewarm_solver(profile, Rig(), Pool())
+    ((lights, shape),) = asked
+    assert shape == (30, 40)
+    try:
+        l2.keep_near_inverses(tmp_path / "cache")
+        assert workers._prewarm(lights, shape)
+        assert len(list((tmp_path / "cache").glob("near-inverse-*.npy"))) == 1
+        l2.keep_near_inverses(tmp_path / "cache")  # another worker: nothing in memory
+        monkeypatch.setattr(l2, "inv_sym3_planar", lambda *a, **k: pytest.fail("inverse computed, not mapped"))
+        geometry = light_model_from_dict(json.loads(json.dumps(build_rig(profile).geometry.to_dict())))
+        frames = np.random.default_rng(0).uniform(0.1, 1, (geometry.k, 30, 40)).astype(np.float32)
+        assert solve(ImageStack(frames, geometry), "l2").stats["path"] == "near"
+    finally:
+        l2.keep_near_inverses(None)
