@@ -288,39 +288,78 @@ def _seed(stack: ImageStack, *, percentile: float = 99.0, light_percentile: floa
 # ----------------------------------------------------------------------------- our stack method
 
 
-def _frame_stats(frames: np.ndarray, drop: int, rows_per_chunk: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(max, argmax, mean without the drop largest)`` per pixel, one pass over the frames.
+def _frame_stats(frames: np.ndarray, drop: int, pixels_per_chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    """``(max, mean without the drop largest)`` per pixel, one pass over the frames (``drop`` 1 or 2).
 
-    Row chunks keep the working planes in cache; all operations write in place.
+    Blocks of about ``pixels_per_chunk`` pixels (whole rows) keep the working
+    planes in cache; every operation writes in place: per frame one maximum
+    (and one minimum and maximum for the second largest), the sum by one
+    reduction per block. The brightest frame's index is only needed at the
+    glints, where :func:`_stack` takes it from the gathered values.
     """
+    if drop not in (1, 2):
+        raise ValueError(f"drop must be 1 or 2, got {drop}")
     k, h, w = frames.shape
     mx = np.empty((h, w), np.float32)
-    arg = np.empty((h, w), np.uint8 if k < 256 else np.int32)
     rest = np.empty((h, w), np.float32)
-    for r0 in range(0, h, rows_per_chunk):  # loop over row chunks and frames, vectorised over pixels
-        r1 = min(h, r0 + rows_per_chunk)
-        top = [np.full((r1 - r0, w), -np.inf, np.float32) for _ in range(drop)]
-        a = arg[r0:r1]
-        a[:] = 0
-        total = np.zeros((r1 - r0, w), np.float32)
-        v = np.empty_like(total)
-        t = np.empty_like(total)
-        new = np.empty(total.shape, bool)
-        for j in range(k):
-            f = frames[j, r0:r1]
-            total += f
-            np.greater(f, top[0], out=new)
-            a[new] = j
-            v[:] = f
-            for tp in top:  # insert into the sorted top list (largest first)
-                np.minimum(tp, v, out=t)
-                np.maximum(tp, v, out=tp)
-                v, t = t, v
-        mx[r0:r1] = top[0]
-        for tp in top:
-            total -= tp
-        np.multiply(total, np.float32(1.0 / (k - drop)), out=rest[r0:r1])
-    return mx, arg, rest
+    rows = max(1, pixels_per_chunk // max(w, 1))
+    t = np.empty((rows, w), np.float32)
+    second = np.empty((rows, w), np.float32)
+    for r0 in range(0, h, rows):  # loop over row blocks and frames, vectorised over pixels
+        r1 = min(h, r0 + rows)
+        blk, top, tot = frames[:, r0:r1], mx[r0:r1], rest[r0:r1]
+        np.sum(blk, axis=0, dtype=np.float32, out=tot)
+        np.copyto(top, blk[0])
+        if drop == 2:
+            sec, tt = second[:r1 - r0], t[:r1 - r0]
+            sec.fill(-np.inf)
+        for j in range(1, k):
+            if drop == 2:  # the second largest: max(second, min(top, f)), before top takes f
+                np.minimum(top, blk[j], out=tt)
+                np.maximum(sec, tt, out=sec)
+            np.maximum(top, blk[j], out=top)
+        tot -= top
+        if drop == 2:
+            tot -= sec
+        tot *= np.float32(1.0 / (k - drop))
+    return mx, rest
+
+
+def _glint_geometry(frames: np.ndarray, diffuse: np.ndarray, glint: np.ndarray, lights, normals, geometry: str,
+                    glint_ratio: float, tol_deg: float) -> int:
+    """Drop (in place, from ``glint``) the glints whose normal is not within ``tol_deg`` of the half vector
+    of their brightest light; return how many were dropped (step 3 of the ``stack`` method).
+
+    ``geometry="refit"``: the normal of a glinting pixel from its other frames, per-pixel 3 x 3
+    weighted normal equations with the rig's per-pixel light vectors (a normal map solved with
+    every frame is pulled towards the glinting light: ~40 deg on the renders); ``"normals"``:
+    the given ``(h, w, 3)`` map. The brightest frame is the first maximum of the pixel's values.
+    """
+    k, h, w = frames.shape
+    rows, cols = np.nonzero(glint)
+    vals = frames[:, rows, cols].T  # (n, k) float32, one gather of the stack at the glints
+    j = np.argmax(vals, axis=1)
+    lv = np.asarray(lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
+    if geometry == "normals":
+        n = np.asarray(normals, dtype=np.float64)
+        if n.shape != (h, w, 3):
+            raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {n.shape}")
+        nn = n[rows, cols]
+    else:
+        d = diffuse[rows, cols][:, None]
+        wts = ((vals < np.float32(1.0 + glint_ratio) * d) & (vals > np.float32(0.05) * d)).astype(np.float64)
+        wl = lv * wts[..., None]  # (n, k, 3)
+        m3 = np.matmul(wl.transpose(0, 2, 1), lv) + 1e-9 * np.eye(3)
+        b3 = np.matmul(vals.astype(np.float64)[:, None, :], wl)[:, 0]
+        nn = np.linalg.solve(m3, b3[..., None])[..., 0]
+    nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+    l = lv[np.arange(rows.size), j]
+    l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
+    half = l + np.array([0.0, 0.0, 1.0])
+    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    ok = np.einsum("nc,nc->n", nn, half) >= np.cos(np.radians(tol_deg))
+    glint[rows[~ok], cols[~ok]] = False
+    return int((~ok).sum())
 
 
 def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_level: float = 0.5,
@@ -331,10 +370,11 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
     if k < 3:
         raise ValueError(f"the stack method needs >= 3 frames, got {k}")
     drop = 2 if k >= 8 else 1
-    mx, arg, diffuse = _frame_stats(frames, drop)
-    floor = np.float32(max(float(np.percentile(diffuse, 50)), 1e-6) * 0.02)
+    mx, diffuse = _frame_stats(frames, drop)
+    p50, p90 = (float(v) for v in np.percentile(diffuse, [50, 90]))  # one selection for both
+    floor = np.float32(max(p50, 1e-6) * 0.02)
     score = (mx - diffuse) / np.maximum(diffuse, floor)
-    level = glint_level * float(np.percentile(diffuse, 90))  # "bright": relative to well-lit paper
+    level = glint_level * p90  # "bright": relative to well-lit paper
     glint = (score > glint_ratio) & (mx > level)
     if stack.mask is not None:
         glint &= stack.mask
@@ -345,31 +385,8 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
     if geometry == "normals" and normals is None:
         raise ValueError("geometry='normals' needs a normal map")
     if geometry != "off" and stack.lights is not None and n_raw:
-        rows, cols = np.nonzero(glint)
-        j = arg[rows, cols].astype(np.intp)
-        lv = np.asarray(stack.lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
-        if geometry == "normals":
-            n = np.asarray(normals, dtype=np.float64)
-            if n.shape != (h, w, 3):
-                raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {n.shape}")
-            nn = n[rows, cols]
-        else:
-            # the normal of a glinting pixel from its other frames (a normal map solved with every
-            # frame is pulled towards the glinting light: ~40 deg on the renders)
-            vals = frames[:, rows, cols].T.astype(np.float64)  # (n, k)
-            d = diffuse[rows, cols][:, None].astype(np.float64)
-            wts = ((vals < (1.0 + glint_ratio) * d) & (vals > 0.05 * d)).astype(np.float64)
-            m3 = np.einsum("nk,nki,nkj->nij", wts, lv, lv) + 1e-9 * np.eye(3)
-            b3 = np.einsum("nk,nk,nki->ni", wts, vals, lv)
-            nn = np.linalg.solve(m3, b3[..., None])[..., 0]
-        nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
-        l = lv[np.arange(rows.size), j]
-        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
-        half = l + np.array([0.0, 0.0, 1.0])
-        half /= np.linalg.norm(half, axis=1, keepdims=True)
-        ok = np.einsum("nc,nc->n", nn, half) >= np.cos(np.radians(geometry_tol_deg))
-        n_geom_rejected = int((~ok).sum())
-        glint[rows[~ok], cols[~ok]] = False
+        n_geom_rejected = _glint_geometry(frames, diffuse, glint, stack.lights, normals, geometry, glint_ratio,
+                                          geometry_tol_deg)
     stats = {"glints_raw": n_raw, "glints_geometry_rejected": n_geom_rejected, "glints": int(glint.sum()),
              "params": {"glint_ratio": glint_ratio, "glint_level": glint_level, "geometry": geometry,
                         "geometry_tol_deg": geometry_tol_deg,
@@ -514,11 +531,11 @@ def emboss_edges(relief, *, window_px: int = 21, min_height: float | None = None
     return _edge_pixels(*_level_field(relief, window_px, min_height))
 
 
-def _edge_pixels(g: np.ndarray, strong: np.ndarray) -> np.ndarray:
-    """Raised pixels (``g > 0``) with a flat 8-neighbour, where the outline is ``strong``."""
+def _edge_pixels(g: np.ndarray, strong: np.ndarray | None) -> np.ndarray:
+    """Raised pixels (``g > 0``) with a flat 8-neighbour, where the outline is ``strong`` (None: everywhere)."""
     raised = g > 0
     edge = raised & (cv2.erode(raised.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
-    return edge & strong
+    return edge if strong is None else edge & strong
 
 
 def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False,
@@ -568,18 +585,29 @@ def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndar
     than 2 px from the best (None and ``inf`` without one): a second edge that
     fits almost as well may make the match ambiguous (:func:`_second_match`).
     """
-    rows, cols = np.nonzero(_edge_pixels(gf, np.ones(gf.shape, bool)))
-    dt = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+    rows, cols = np.nonzero(_edge_pixels(gf, None))
+    if rows.size == 0:  # a mask over the whole frame: nothing to match (the caller finds no crossings either)
+        return np.zeros(2), float("inf"), None, float("inf")
+    # the shifted points stay within the outline's box +- smax (B); an edge farther than the truncation
+    # (2 smax, with 10 % for the 5 x 5 chamfer's error) from B cannot count: distances on B + that margin
+    h, w = gf.shape
+    r0, r1 = max(0, int(rows.min()) - smax), min(h, int(rows.max()) + smax + 1)
+    c0, c1 = max(0, int(cols.min()) - smax), min(w, int(cols.max()) + smax + 1)
+    m = int(np.ceil(2.2 * smax)) + 2
+    e0, e1, f0, f1 = max(0, r0 - m), min(h, r1 + m), max(0, c0 - m), min(w, c1 + m)
+    dt = cv2.distanceTransform((~edges[e0:e1, f0:f1]).astype(np.uint8), cv2.DIST_L2, 5)[r0 - e0:r1 - e0, c0 - f0:c1 - f0]
     dt = np.minimum(dt, np.float32(2 * smax))  # truncated chamfer: robust to missing foil or emboss parts
+    rows, cols = rows - r0, cols - c0
     if rows.size > 4000:  # subsample the outline evenly (cost only)
         step = rows.size // 4000 + 1
         rows, cols = rows[::step], cols[::step]
     shifts = np.arange(-smax, smax + 1)
     cost = np.empty((shifts.size, shifts.size), np.float32)
+    flat = dt.ravel()
+    cc = np.clip(cols[:, None] - shifts[None, :], 0, dt.shape[1] - 1).astype(np.intp)  # (n, shifts)
     for a, sr in enumerate(shifts):  # loop over row shifts, vectorised over points and column shifts
-        rr = np.clip(rows - sr, 0, dt.shape[0] - 1)[:, None]
-        cc = np.clip(cols[:, None] - shifts[None, :], 0, dt.shape[1] - 1)
-        cost[a] = dt[rr, cc].mean(axis=0)
+        rr = np.clip(rows - sr, 0, dt.shape[0] - 1).astype(np.intp) * dt.shape[1]
+        cost[a] = np.take(flat, rr[:, None] + cc).mean(axis=0, dtype=np.float32)
     a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
     local = cost <= cv2.erode(cost, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     ia, ib = np.nonzero(local)

@@ -28,7 +28,8 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
 Run: ``.venv/bin/python -m bench foil`` (``--quick``: 1000 x 1000, fewer shapes);
 ``.venv/bin/python -m bench.bench_foil accuracy [--quick] [--jobs N]`` (the matrix alone, progress per cell,
 ``bench/results/foil_accuracy.json``); ``.venv/bin/python -m bench.bench_foil resolution [--repeat N]``
-(``bench/results/foil_resolution.json``); ``.venv/bin/python -m bench.bench_foil markdown [--quick]``
+(``bench/results/foil_resolution.json``); ``.venv/bin/python -m bench.bench_foil station [--repeat N]``
+(``station_rows``: the station's foil stage at 2448 x 2048, ``bench/results/foil_station.json``); ``.venv/bin/python -m bench.bench_foil markdown [--quick]``
 (the docs/foil.md tables from the matrix JSON).
 """
 
@@ -227,6 +228,60 @@ def resolution_rows(sizes=RESOLUTIONS, repeat: int = 3) -> list[dict]:
     return rows
 
 
+def station_scene(shape: tuple[int, int] = (2048, 2448), up: int = 4, seed: int = 3):
+    """A station-sized ring24 near-field carton (rect foil offset (0.3, 0) mm, 12 bit, noise 0.002).
+
+    Rendered at ``shape / up`` with 0.1 mm pixels and up-sampled ``up`` x (bilinear), as the simulated
+    camera up-samples its renders for industrial sensors; the near-field ring is the rig's at the
+    sensor's pixel size (``0.1 / up`` mm, the same field of view in mm). Returns ``(stack, truth mask,
+    pixel size mm, true offset mm)``.
+    """
+    import cv2
+
+    from algorithms.render.rigs import rig_lights
+    from algorithms.stack import ImageStack
+
+    h, w = shape[0] // up, shape[1] // up
+    sc = carton((h, w), rig="ring24", pixel_size_mm=0.1, foil_offset_mm=(0.3, 0.0), bits=12, noise_sigma=0.002,
+                seed=seed)
+    size = (shape[1], shape[0])
+    frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_LINEAR) for f in sc.stack.frames])
+    truth = cv2.resize(sc.foil_mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    ps = 0.1 / up
+    lights = rig_lights("ring24", shape, ps)
+    return ImageStack(frames.astype(np.float32), lights, meta={"pixel_size_mm": ps}), truth, ps, (0.3, 0.0)
+
+
+def station_rows(repeat: int = 3, methods=("stack", "auto")) -> list[dict]:
+    """The foil stage of the station path at 2448 x 2048 (issue #15): per method, median wall and CPU
+    seconds of ``extract_foil`` and of ``foil_misalignment`` (from the extraction's ``coverage`` and the
+    L2 normal map, as ``algorithms.pipeline`` calls it), IoU and misalignment error (mm)."""
+    stack, truth, ps, offset = station_scene()
+    normals = solve(stack, "l2").normals
+    rows = []
+    for method in methods:
+        times = {"extract": ([], []), "misalignment": ([], [])}
+        for i in range(repeat + 1):  # the first run warms up
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = extract_foil(stack, method=method)
+            t1, c1 = time.perf_counter(), time.process_time()
+            mis = foil_misalignment(res.coverage, normals, pixel_size_mm=ps)
+            t2, c2 = time.perf_counter(), time.process_time()
+            if i:
+                for key, (wall, cpu) in (("extract", (t1 - t0, c1 - c0)), ("misalignment", (t2 - t1, c2 - c1))):
+                    times[key][0].append(wall)
+                    times[key][1].append(cpu)
+        err = None if mis.dx_mm is None else round(float(np.hypot(mis.dx_mm - offset[0], mis.dy_mm - offset[1])), 4)
+        row = {"case": "station", "size": "x".join(str(v) for v in stack.frames.shape), "method": method}
+        for key, (wall, cpu) in times.items():
+            row[f"{key}_s"] = round(float(np.median(wall)), 3)
+            row[f"{key}_cpu_s"] = round(float(np.median(cpu)), 3)
+        row.update({"iou": round(iou(res.mask, truth), 4), "mis_err_mm": err, "mis_uncertain": bool(mis.uncertain),
+                    "load_average": round(os.getloadavg()[0], 1)})
+        rows.append(row)
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     rows = []
     size = 1000 if quick else 1500
@@ -284,12 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     from bench.__main__ import _table
 
     ap = argparse.ArgumentParser(prog="python -m bench.bench_foil", description=main.__doc__)
-    ap.add_argument("what", choices=("accuracy", "resolution", "markdown"),
+    ap.add_argument("what", choices=("accuracy", "resolution", "station", "markdown"),
                     help="accuracy: the zoo matrix (accuracy_rows); resolution: auto seconds at 2.25, 5 and 12.3 MP; "
+                         "station: extraction and misalignment at 2448 x 2048 on a ring24 carton, stack and auto; "
                          "markdown: the docs tables from bench/results/foil_accuracy.json")
     ap.add_argument("--quick", action="store_true", help="accuracy: 128 px, two prints")
     ap.add_argument("--jobs", type=int, default=None, help="accuracy: worker processes (default: CPUs, at most 4)")
-    ap.add_argument("--repeat", type=int, default=3, help="resolution: runs per size (median)")
+    ap.add_argument("--repeat", type=int, default=3, help="resolution, station: runs per size (median)")
     args = ap.parse_args(argv)
     if args.what == "markdown":
         name = "foil_accuracy_quick.json" if args.quick else "foil_accuracy.json"
@@ -297,6 +353,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.what == "accuracy":
         rows = accuracy_rows(args.quick, jobs=args.jobs)
+    elif args.what == "station":
+        rows = station_rows(repeat=args.repeat)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        _write(RESULTS / "foil_station.json", rows, False, 0.0, done=True, name="foil_station")
     else:
         rows = resolution_rows(repeat=args.repeat)
         RESULTS.mkdir(parents=True, exist_ok=True)
