@@ -195,28 +195,52 @@ class LobeGeometry:
 
 
 
-def solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+def solve_spd(M: np.ndarray, b: np.ndarray, act: np.ndarray | None = None) -> np.ndarray:
     """Solve ``n`` symmetric positive definite systems ``M x = b`` by a Cholesky factorisation, planar.
 
-    ``M (a, a, n)``, ``b (a, r, n)`` float64; returns ``x (a, r, n)``. The
-    loops run over the matrix entries (``a`` is small), every operation over
-    all pixels: several times faster than ``numpy.linalg.solve`` on
-    ``(n, a, a)`` stacks of tiny matrices.
+    ``M (a, a, n)``, ``b (a, r, n)`` float64; returns ``x (a, r, n)``. With
+    ``act (a, n)`` (bool) the system solved is :func:`masked_system` ``(M,
+    act)`` (rows and columns outside the support replaced by the identity)
+    without forming it. The loops run over the matrix entries (``a`` is
+    small), unrolled into multiply-adds over all pixels: several times
+    faster than ``numpy.linalg.solve`` on ``(n, a, a)`` stacks of tiny
+    matrices, and 3x faster than the same loops with ``einsum`` over the
+    entries' slices.
     """
     a = M.shape[0]
-    L = np.zeros_like(M)
+    on = None if act is None else act.astype(M.dtype)
+
+    def entry(i: int, j: int) -> np.ndarray:
+        if on is None:
+            return M[i, j].copy()
+        if i == j:
+            return M[i, i] * on[i] + (1 - on[i])
+        return M[i, j] * (on[i] * on[j])
+
+    L: dict[tuple[int, int], np.ndarray] = {}
+    inv = []
     for j in range(a):
-        d = M[j, j] - np.einsum("jn,jn->n", L[j, :j], L[j, :j])
-        L[j, j] = np.sqrt(np.maximum(d, 1e-300))
-        inv = 1.0 / L[j, j]
+        d = entry(j, j)
+        for p in range(j):
+            d -= L[j, p] * L[j, p]
+        inv.append(1.0 / np.sqrt(np.maximum(d, 1e-300)))
         for i in range(j + 1, a):
-            L[i, j] = (M[i, j] - np.einsum("jn,jn->n", L[i, :j], L[j, :j])) * inv
-    y = np.empty_like(b)
-    for i in range(a):
-        y[i] = (b[i] - np.einsum("jn,jrn->rn", L[i, :i], y[:i])) / L[i, i]
+            v = entry(i, j)
+            for p in range(j):
+                v -= L[i, p] * L[j, p]
+            v *= inv[j]
+            L[i, j] = v
     x = np.empty_like(b)
-    for i in reversed(range(a)):
-        x[i] = (y[i] - np.einsum("jn,jrn->rn", L[i + 1:, i], x[i + 1:])) / L[i, i]
+    for i in range(a):  # forward: L y = b (y kept in x)
+        v = b[i].copy()
+        for p in range(i):
+            v -= L[i, p] * x[p]
+        x[i] = v * inv[i]
+    for i in reversed(range(a)):  # back: L^T x = y
+        v = x[i].copy()
+        for p in range(i + 1, a):
+            v -= L[p, i] * x[p]
+        x[i] = v * inv[i]
     return x
 
 
@@ -295,7 +319,7 @@ def nnls(G: np.ndarray, c: np.ndarray, x: np.ndarray, sweeps: int) -> np.ndarray
     a, npx = x.shape
     act = x > 0
     act[0] = True
-    z = solve_spd(masked_system(G, act), np.where(act, c, 0.0)[:, None])[:, 0]
+    z = solve_spd(G, np.where(act, c, 0.0)[:, None], act)[:, 0]
     ok = np.all(z >= 0, axis=0) & np.all(np.isfinite(z), axis=0)
     np.copyto(x, z, where=ok)
     inv = 1.0 / np.maximum(np.einsum("aan->an", G), 1e-30)
@@ -309,6 +333,62 @@ def nnls(G: np.ndarray, c: np.ndarray, x: np.ndarray, sweeps: int) -> np.ndarray
     return x
 
 
+
+
+#: a coefficient outside the support joins it when adding it would lower the NNLS objective by more than
+#: this fraction of the fitted energy ``c . x`` (its gradient ``w_q > NNLS_KKT sqrt(G_qq c . x)``)
+NNLS_KKT = 1e-6
+
+
+def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int | None = None) -> np.ndarray:
+    """Exact non-negative least squares ``min x^T G x - 2 c^T x, x >= 0`` per pixel, in place on ``x (a, n)``.
+
+    The active-set method of Lawson & Hanson (1974, ch. 23), all pixels at
+    once, warm-started from the support of the feasible ``x`` (``x >= 0``;
+    the diffuse coefficient ``x_0`` starts in the support). Each pass is one
+    batched Cholesky solve on the current supports; a pixel whose solution
+    is infeasible steps back to the boundary and drops the coefficients it
+    reaches, a feasible one adds its most violated coefficient (KKT
+    gradient above :data:`NNLS_KKT`) or stops. Pixels that stopped leave the
+    batch, so a warm start close to the solution costs about one solve.
+    After ``max_passes`` (default ``3 a``) the remaining pixels keep their
+    last feasible iterate.
+    """
+    a, npx = x.shape
+    passes = 3 * a if max_passes is None else max_passes
+    act = x > 0
+    act[0] = True
+    cols = np.arange(npx)
+    Gw, cw, xw = G, c, x.copy()
+    for _ in range(passes):
+        z = solve_spd(Gw, np.where(act, cw, 0.0)[:, None], act)[:, 0]
+        z[~act] = 0
+        bad = act & ~(z > 0)  # infeasible (or not finite) on the support
+        infeasible = bad.any(axis=0)
+        # infeasible: move from x towards z until the first coefficient reaches 0; it leaves the support
+        ratio = np.where(bad, xw / np.maximum(xw - np.where(np.isfinite(z), z, -np.inf), 1e-300), np.inf)
+        alpha = np.where(infeasible, np.clip(ratio.min(axis=0), 0, 1), 1.0)
+        zs = np.where(np.isfinite(z), z, xw)
+        xw += alpha * (zs - xw)
+        hit = bad & (ratio <= alpha)
+        xw[hit] = 0
+        np.maximum(xw, 0, out=xw)
+        act &= ~hit
+        # feasible: add the most violated coefficient, or stop
+        grad = cw - np.einsum("abn,bn->an", Gw, xw)
+        limit = NNLS_KKT * np.sqrt(np.maximum(np.einsum("aan->an", Gw) * np.maximum(np.einsum("an,an->n", cw, xw), 0), 0))
+        viol = np.where(act, -np.inf, grad - limit)
+        best = viol.argmax(axis=0)
+        grow = ~infeasible & (viol[best, np.arange(best.size)] > 0)
+        act[best[grow], np.flatnonzero(grow)] = True
+        done = ~infeasible & ~grow
+        x[:, cols[done]] = xw[:, done]
+        if done.all():
+            return x
+        keep = np.flatnonzero(~done)
+        cols, Gw, cw, xw, act = cols[keep], Gw[:, :, keep], cw[:, keep], xw[:, keep], act[:, keep]
+    x[:, cols] = xw
+    return x
 def predict(B: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """``(k, n)`` model intensities ``sum_a theta_a B_a``."""
     out = B[0] * theta[0].astype(np.float32)
@@ -364,11 +444,14 @@ class _State:
         return _State(**{name: np.take(getattr(self, name), keep, axis=-1) for name in self.__slots__})
 
 
-def _evaluate(geom: LobeGeometry, y, w, n, theta, terms, sweeps) -> _State:
-    """Basis, NNLS coefficients (warm-started from ``theta``, in place) and residuals at normals ``n``."""
+def _evaluate(geom: LobeGeometry, y, w, n, theta, terms, sweeps: int | None) -> _State:
+    """Basis, NNLS coefficients (warm-started from ``theta``, in place) and residuals at normals ``n``.
+
+    ``sweeps``: coordinate-descent sweeps of :func:`nnls`; None: the exact :func:`nnls_active_set`.
+    """
     B, cl, x = basis_images(geom, n, terms)
     G, c = gram(B, w, y)
-    theta = nnls(G, c, theta, sweeps)
+    theta = nnls_active_set(G, c, theta) if sweeps is None else nnls(G, c, theta, sweeps)
     r = y - predict(B, theta)
     cost = np.einsum("kn,kn->n", w * r, r, dtype=np.float64)
     return _State(n=n, theta=theta, B=B, cl=cl, x=x, G=G, r=r, cost=cost)
@@ -398,7 +481,7 @@ def _normal_step(geom: LobeGeometry, st: _State, w: np.ndarray, terms: np.ndarra
     act = st.theta > 0
     act[0] = True
     cross *= act[None]
-    X = solve_spd(masked_system(st.G, act), cross.transpose(1, 0, 2))  # (a, 3, n): G^-1 C^T
+    X = solve_spd(st.G, cross.transpose(1, 0, 2), act)  # (a, 3, n): G^-1 C^T
     S = np.einsum("can,adn->cdn", cross, X)  # C G^-1 C^T
     for row, (i, j) in enumerate(_TRIU):
         A[row] -= S[i, j]
@@ -427,6 +510,7 @@ def gloss_fit(
     outlier_band: float,
     tol: float = STABLE_STEP,
     damping: tuple[float, float, float] = DAMPING,
+    exact: bool = False,
 ) -> tuple[_State, np.ndarray, np.ndarray, np.ndarray]:
     """Fit the sum-of-lobes model to normalised intensities ``y (k, n)`` from unit normals ``n0 (3, n)``.
 
@@ -436,7 +520,10 @@ def gloss_fit(
     normal step's system), is multiplied by ``grow`` after a rejected step
     and by ``shrink`` after an accepted one. Pixels stop when their accepted
     step is below ``tol`` (radians) or the damping saturates; the iterated columns are compacted
-    once half of them have stopped. Returns the final state (all pixels),
+    once half of them have stopped. ``exact``: the coefficients come from the exact
+    :func:`nnls_active_set` instead of :data:`NNLS_SWEEPS` coordinate-descent sweeps, so the
+    reduced objective is the same function at every step (the sweeps' inexact minima made half
+    the steps look like ascents); a pixel then also stops when a rejected step is below ``tol``. Returns the final state (all pixels),
     the weights used, the iterations per pixel and ``converged (n,)``.
     """
     npx = y.shape[1]
@@ -448,7 +535,8 @@ def gloss_fit(
     converged = np.zeros(npx, bool)
     idx = np.arange(npx)
     yw, gw, ww, uw = y, geom, W, usable
-    st = _evaluate(gw, yw, ww, N.copy(), theta, terms, 4 * NNLS_SWEEPS)
+    sweeps = None if exact else NNLS_SWEEPS
+    st = _evaluate(gw, yw, ww, N.copy(), theta, terms, None if exact else 4 * NNLS_SWEEPS)
     start, grow, shrink = damping
     lam = np.full(npx, start)
     live = np.ones(npx, bool)
@@ -456,13 +544,13 @@ def gloss_fit(
         if it == 2 and outlier_band > 0:  # from here on, gross outliers of the model leave the fit
             ww = (uw & (np.abs(st.r) <= np.float32(outlier_band))).astype(np.float32)
             st.cost = np.einsum("kn,kn->n", ww * st.r, st.r, dtype=np.float64)
-        cand = _evaluate(gw, yw, ww, _normal_step(gw, st, ww, terms, lam), st.theta.copy(), terms, NNLS_SWEEPS)
+        cand = _evaluate(gw, yw, ww, _normal_step(gw, st, ww, terms, lam), st.theta.copy(), terms, sweeps)
         better = (cand.cost < st.cost) & live
         step = np.sqrt(np.maximum(1 - np.einsum("cn,cn->n", cand.n, st.n) ** 2, 0))
         st = _State.merge(st, cand, better, live)  # rejected steps keep their state
         lam = np.where(better, np.maximum(lam * shrink, 1e-7), np.minimum(lam * grow, 1e7))
         iters[idx[live]] += 1
-        done = live & ((better & (step < tol)) | (lam >= 1e7))
+        done = live & (((better | exact) & (step < tol)) | (lam >= 1e7))
         fin = np.flatnonzero(done)
         converged[idx[fin]] = True
         N[:, idx[fin]], theta[:, idx[fin]], W[:, idx[fin]] = st.n[:, fin], st.theta[:, fin], ww[:, fin]
@@ -475,7 +563,7 @@ def gloss_fit(
             yw, gw, ww, uw = yw[:, keep], gw.take(keep), ww[:, keep], uw[:, keep]
     rest = np.flatnonzero(live)
     N[:, idx[rest]], theta[:, idx[rest]], W[:, idx[rest]] = st.n[:, rest], st.theta[:, rest], ww[:, rest]
-    return _evaluate(geom, y, W, N, theta, terms, NNLS_SWEEPS), W, iters, converged
+    return _evaluate(geom, y, W, N, theta, terms, sweeps), W, iters, converged
 
 
 @dataclass(frozen=True)
@@ -615,6 +703,7 @@ def refine(
     inlier_threshold: float,
     tol: float = STABLE_STEP,
     damping: tuple[float, float, float] = DAMPING,
+    exact: bool = False,
 ) -> tuple[BlockOut, np.ndarray, np.ndarray]:
     """The sum-of-lobes fit of intensities ``i (k, n)`` (RMS ``s``) from scaled normals ``g0 (3, n)``.
 
@@ -647,7 +736,7 @@ def refine(
         sub = lights.take(cols)
         st, w, it, cv = gloss_fit(np.ascontiguousarray(y[:, cols]), LobeGeometry(sub), n0[:, cols],
                                   np.ascontiguousarray(usable[:, cols]), terms=terms, max_iter=max_iter,
-                                  outlier_band=outlier_band, tol=tol, damping=damping)
+                                  outlier_band=outlier_band, tol=tol, damping=damping, exact=exact)
         inl = (np.abs(st.r) <= np.float32(inlier_threshold)) & usable[:, cols]
         conf[cols] = inl.sum(axis=0) / np.float32(k)
         resid[cols] = np.sqrt(st.cost / np.maximum(w.sum(axis=0), 1)) * s[cols]

@@ -169,6 +169,47 @@ def test_solve_spd_matches_numpy():
     np.testing.assert_allclose(np.moveaxis(x, -1, 0), np.linalg.solve(m, b), rtol=1e-8, atol=1e-10)
 
 
+def test_solve_spd_on_a_support_is_the_masked_system():
+    """``solve_spd(G, b, act)`` solves ``masked_system(G, act)`` without forming it."""
+    from algorithms.normals.gloss import masked_system
+
+    rng = np.random.default_rng(2)
+    m = rng.normal(size=(200, 5, 7))
+    G = np.moveaxis(m @ m.transpose(0, 2, 1) + 0.1 * np.eye(5), 0, -1)
+    act = rng.random((5, 200)) < 0.6
+    b = np.where(act[:, None], rng.normal(size=(5, 3, 200)), 0)
+    np.testing.assert_allclose(solve_spd(G, b, act), solve_spd(masked_system(G, act), b), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_active_set_nnls_is_exact(warm):
+    """Batched Lawson-Hanson against scipy's NNLS, pixel by pixel, from the diffuse-only start and from a
+    perturbed solution (the refit's warm start); the coordinate-descent sweeps stay above its minimum."""
+    from scipy.optimize import nnls as scipy_nnls
+
+    from algorithms.normals.gloss import nnls, nnls_active_set
+
+    rng = np.random.default_rng(3)
+    a, k, n = 5, 24, 400
+    B = rng.random((a, k, n)) ** rng.integers(1, 40, (a, 1, 1))
+    y = (B[0] * rng.random(n) + 0.3 * B[2] * rng.random(n) - 0.2 * B[3] * rng.random(n)
+         + 0.01 * rng.standard_normal((k, n)))
+    G, c = np.einsum("akn,bkn->abn", B, B), np.einsum("akn,kn->an", B, y)
+    ref = np.array([scipy_nnls(B[:, :, j].T, y[:, j])[0] for j in range(n)]).T
+    x0 = np.zeros((a, n))
+    x0[0] = 1
+    if warm:
+        x0 = np.maximum(ref + 0.05 * rng.standard_normal(ref.shape) * (ref > 0), 0)
+    x = nnls_active_set(G, c, x0.copy())
+    np.testing.assert_allclose(x, ref, atol=1e-9)
+    assert (x >= 0).all() and ((ref > 0).sum(axis=0) > 1).mean() > 0.3  # lobes in the support, not only diffuse
+
+    def objective(v):
+        return np.einsum("an,abn,bn->n", v, G, v) - 2 * np.einsum("an,an->n", c, v)
+
+    assert (objective(nnls(G, c, x0.copy(), 6)) - objective(x) > -1e-12).all()
+
+
 def test_clipped_observations_leave_the_fit(glossy):
     """The zoo's 16-bit GGX sphere clips its highlights at 1.0: detected, and the fit is better without them."""
     sc = glossy["ggx-r0.35-sphere"]
