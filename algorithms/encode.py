@@ -4,6 +4,8 @@ Pure functions: arrays in, ``bytes`` out, so the daemon can serve or store
 them and the CLI can write them with :func:`write_atomic`.
 
 - :func:`png` -- 8- or 16-bit grey / RGB / RGBA PNG (OpenCV's libpng).
+- :func:`png_fast` -- the same PNG files, ``sub``-filtered in numpy and deflated by ISA-L
+  (4-7x less CPU than libpng at zlib level 1, and no larger): the pipeline's views.
 - :func:`npy` -- NumPy ``.npy`` bytes (any dtype, shape preserved).
 - :func:`gif` -- animated GIF of ``uint8`` frames (Pillow).
 - :func:`write_atomic` -- temp file in the target folder, fsync, rename.
@@ -13,19 +15,34 @@ from __future__ import annotations
 
 import io
 import os
+import struct
 import tempfile
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
+from isal import isal_zlib
 from PIL import Image
 
-__all__ = ["png", "npy", "gif", "write_atomic", "PNG_FILTERS"]
+__all__ = ["png", "png_fast", "npy", "gif", "write_atomic", "PNG_FILTERS", "PNG_FAST_LEVELS"]
 
 
 #: PNG row filters :func:`png` can be asked for (``None``: libpng's adaptive choice per row)
 PNG_FILTERS = {"none": cv2.IMWRITE_PNG_FILTER_NONE, "sub": cv2.IMWRITE_PNG_FILTER_SUB,
                "up": cv2.IMWRITE_PNG_FILTER_UP, "paeth": cv2.IMWRITE_PNG_FILTER_PAETH}
+
+
+def _png_pixels(img) -> np.ndarray:
+    """``img`` as a uint8 / uint16 array a PNG can hold (bool: 0 / 255); ValueError naming what is wrong."""
+    a = np.asarray(img)
+    if a.dtype == bool:
+        a = a.astype(np.uint8) * np.uint8(255)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"png needs uint8 or uint16 pixels, got dtype {a.dtype}")
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3, 4))) or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"png needs a non-empty (h, w), (h, w, 3) or (h, w, 4) image, got shape {a.shape}")
+    return a
 
 
 def png(img: np.ndarray, *, compression: int = 3, row_filter: str | None = None) -> bytes:
@@ -56,13 +73,7 @@ def png(img: np.ndarray, *, compression: int = 3, row_filter: str | None = None)
     ValueError
         Wrong dtype, shape or compression level.
     """
-    a = np.asarray(img)
-    if a.dtype == bool:
-        a = a.astype(np.uint8) * np.uint8(255)
-    if a.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"png needs uint8 or uint16 pixels, got dtype {a.dtype}")
-    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3, 4))) or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ValueError(f"png needs a non-empty (h, w), (h, w, 3) or (h, w, 4) image, got shape {a.shape}")
+    a = _png_pixels(img)
     if not 0 <= int(compression) <= 9:
         raise ValueError(f"png compression must be 0-9, got {compression}")
     if row_filter is not None and row_filter not in PNG_FILTERS:
@@ -78,6 +89,61 @@ def png(img: np.ndarray, *, compression: int = 3, row_filter: str | None = None)
     if not ok:  # pragma: no cover - libpng refuses only on out-of-memory
         raise ValueError(f"PNG encoding failed for shape {a.shape}, dtype {a.dtype}")
     return buf.tobytes()
+
+
+#: ISA-L compression levels of :func:`png_fast` (0 fastest; 1 is as small as zlib's level 1, 4-7x faster)
+PNG_FAST_LEVELS = range(isal_zlib.ISAL_BEST_SPEED, isal_zlib.ISAL_BEST_COMPRESSION + 1)
+#: PNG colour type by channel count: grey, (grey + alpha), RGB, RGBA (PNG spec, section 11.2.2)
+_PNG_COLOUR = {1: 0, 2: 4, 3: 2, 4: 6}
+
+
+def _png_chunk(tag: bytes, data) -> bytes:
+    crc = zlib.crc32(data, zlib.crc32(tag))
+    return struct.pack(">I", len(data)) + tag + bytes(data) + struct.pack(">I", crc)
+
+
+def png_fast(img: np.ndarray, *, level: int = 1) -> bytes:
+    """PNG bytes of a ``uint8`` or ``uint16`` image, every row ``sub``-filtered, deflated by ISA-L.
+
+    The same images as :func:`png` (any PNG reader decodes them to the same pixels), made with far less
+    CPU: the ``sub`` row filter (each byte minus the one a pixel to its left, PNG spec section 9.2) is
+    one numpy subtraction over the whole image, and the deflate stream comes from Intel's ISA-L
+    (``isal.isal_zlib``, which releases the GIL while it compresses) instead of zlib. At 2448 x 2048
+    the station's views take 0.04-0.14 CPU-s each instead of 0.16-0.55 s (libpng, zlib level 1,
+    ``sub``), and are 2-5 % smaller (docs/speed.md). One ``IDAT`` chunk; no ancillary chunks.
+
+    Parameters
+    ----------
+    img : (h, w), (h, w, 3) or (h, w, 4) uint8 or uint16 ndarray
+        Grey, RGB or RGBA (channel order R, G, B[, A]). ``bool`` is written as 0 / 255 grey.
+    level : int
+        ISA-L level, one of :data:`PNG_FAST_LEVELS` (0-3; 0 fastest, about 10 % larger).
+
+    Returns
+    -------
+    bytes
+        A complete PNG file; 16-bit input gives a 16-bit PNG (samples big-endian, as the format has them).
+
+    Raises
+    ------
+    ValueError
+        Wrong dtype, shape or level.
+    """
+    a = _png_pixels(img)
+    if int(level) not in PNG_FAST_LEVELS:
+        raise ValueError(f"png_fast level must be {PNG_FAST_LEVELS.start}-{PNG_FAST_LEVELS.stop - 1}, got {level}")
+    h, w = a.shape[:2]
+    channels = 1 if a.ndim == 2 else a.shape[2]
+    bpp = channels * a.itemsize  # bytes per pixel: the sub filter's distance
+    raw = np.ascontiguousarray(a, dtype=">u2" if a.itemsize == 2 else np.uint8).view(np.uint8).reshape(h, w * bpp)
+    rows = np.empty((h, 1 + w * bpp), np.uint8)
+    rows[:, 0] = 1  # filter type 1: sub
+    rows[:, 1 : 1 + bpp] = raw[:, :bpp]
+    np.subtract(raw[:, bpp:], raw[:, :-bpp], out=rows[:, 1 + bpp :])  # modulo 256, as the filter is defined
+    colour = _PNG_COLOUR[channels]
+    header = struct.pack(">IIBBBBB", w, h, 8 * a.itemsize, colour, 0, 0, 0)
+    return b"".join([b"\x89PNG\r\n\x1a\n", _png_chunk(b"IHDR", header),
+                     _png_chunk(b"IDAT", isal_zlib.compress(rows, int(level))), _png_chunk(b"IEND", b"")])
 
 
 def npy(arr: np.ndarray) -> bytes:

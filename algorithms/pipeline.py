@@ -43,10 +43,8 @@ MEDIA_TYPES = {".png": "image/png", ".npy": "application/x-npy", ".gif": "image/
 #: smallest frame side, pixels: the derivative views and the depth solve need two samples per axis
 MIN_SIDE = 2
 
-#: zlib level of the view PNGs: 1 encodes about 2x faster than 3 for a few percent more bytes
+#: ISA-L level of the view PNGs (:func:`algorithms.encode.png_fast`: ``sub`` row filter, ISA-L deflate)
 VIEW_PNG_LEVEL = 1
-#: PNG row filter of the views: one fixed filter instead of libpng's per-row search (1.5-2.5x faster)
-VIEW_PNG_FILTER = "sub"
 #: threads that compute and encode the views once the verdict's inputs are ready
 ENCODE_THREADS = max(1, min(4, os.cpu_count() or 1))
 
@@ -276,8 +274,8 @@ def check_stack(stack: ImageStack, options: Options | None = None) -> None:
 
 
 def _png(img: np.ndarray) -> bytes:
-    """A view's PNG bytes with the fast zlib level and row filter (:data:`VIEW_PNG_LEVEL`, :data:`VIEW_PNG_FILTER`)."""
-    return encode.png(img, compression=VIEW_PNG_LEVEL, row_filter=VIEW_PNG_FILTER)
+    """A view's PNG bytes (:func:`algorithms.encode.png_fast` at :data:`VIEW_PNG_LEVEL`)."""
+    return encode.png_fast(img, level=VIEW_PNG_LEVEL)
 
 
 def _add_views(col: _Collector, options: Options, method: str, makers: dict[str, Callable[[], bytes]]) -> None:
@@ -377,7 +375,7 @@ def run(
     normals, runs on a thread beside the solve; its misalignment follows
     the solve); the views (normal maps, Sobel, curvature, albedo,
     depth images, foil mask and overlay, GIF) are queued meanwhile and are
-    computed and PNG-encoded (zlib level :data:`VIEW_PNG_LEVEL`) by
+    computed and PNG-encoded (:func:`algorithms.encode.png_fast`) by
     :data:`ENCODE_THREADS` background threads once ``run`` returns. The
     artifact list is complete at return; a view's ``Artifact.data`` waits for
     its encode when read (``relief analyze`` and the daemon's workers read

@@ -211,6 +211,31 @@ def test_png_round_trip(shape, dtype, row_filter):
     assert back.shape == shape and (back.astype(np.int64) == img).all()
 
 
+@pytest.mark.parametrize("shape", [(7, 9), (1, 1), (7, 9, 1), (6, 5, 3), (7, 9, 4)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, bool])
+@pytest.mark.parametrize("level", [0, 1, 3])
+def test_png_fast_round_trip(shape, dtype, level):
+    """``png_fast`` files decode (Pillow and libpng) to the pixels given, as ``png``'s do."""
+    rng = np.random.default_rng(3)
+    if dtype == bool:
+        img = rng.uniform(size=shape) < 0.5
+        want = img.astype(np.uint8) * 255
+    else:
+        img = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype, endpoint=True)
+        img[..., :2] = np.iinfo(dtype).max  # a wrap-around in the sub filter (255 - 0 and back)
+        want = img
+    data = encode.png_fast(img, level=level)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    ref = cv2.imdecode(np.frombuffer(encode.png(img), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert back.dtype == ref.dtype and np.array_equal(back, ref)
+    if len(shape) == 3 and shape[2] > 1:
+        back = cv2.cvtColor(back, cv2.COLOR_BGR2RGB if shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+    assert (back.reshape(want.shape).astype(np.int64) == want).all()
+    if not (dtype == np.uint16 and len(shape) == 3 and shape[2] > 1):  # Pillow cannot open 16-bit colour
+        assert (np.asarray(Image.open(io.BytesIO(data))).reshape(want.shape).astype(np.int64) == want).all()
+
+
 def test_npy_round_trip():
     a = np.random.default_rng(2).random((5, 6, 3)).astype(np.float32)
     back = np.load(io.BytesIO(encode.npy(a)))
@@ -272,6 +297,9 @@ _N = plane(6, 7, 0, 0)
         (lambda: encode.png(np.zeros((3, 3, 2), np.uint8)), r"\(3, 3, 2\)"),
         (lambda: encode.png(np.zeros((3, 3), np.uint8), compression=11), "compression"),
         (lambda: encode.png(np.zeros((3, 3), np.uint8), row_filter="avg2"), "row_filter.*'avg2'"),
+        (lambda: encode.png_fast(np.zeros((3, 3), np.float64)), "float64"),
+        (lambda: encode.png_fast(np.zeros((0, 3), np.uint8)), r"\(0, 3\)"),
+        (lambda: encode.png_fast(np.zeros((3, 3), np.uint8), level=4), "level must be 0-3, got 4"),
         (lambda: encode.gif(np.zeros((0, 3, 3), np.uint8)), "k >= 1"),
         (lambda: encode.gif(np.zeros((2, 3, 3), np.uint8), duration_ms=0), "duration"),
         (lambda: encode.npy(np.array([object()])), "object"),
