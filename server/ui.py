@@ -22,7 +22,7 @@ from server import ui_overlay, ui_style, ui_thumbs
 from server.models import InspectionPublic
 
 __all__ = ["page", "station_fragment", "inspections_fragment", "thumb_view", "progress_fragment",
-           "progress_text", "last_fragment", "shown_image", "banner", "jpegs_ahead", "THUMB_PX"]
+           "progress_text", "last_fragment", "shown_preview", "shown_image", "banner", "jpegs_ahead", "THUMB_PX"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
 
@@ -50,6 +50,7 @@ def page(title: str, body: str, *, watch: str = "", event_id: int | None = None)
     """A whole HTML page; ``watch`` is the inspection id a detail page follows, ``event_id`` the last
     event id before ``body`` was rendered (the page's stream resumes after it)."""
     return _template("base.html").substitute(title=_e(title), body=body, watch=_e(watch), style=ui_style.STYLE,
+                                             script=ui_style.SCRIPT,
                                              event_id="" if event_id is None else int(event_id))
 
 
@@ -162,10 +163,12 @@ def _foil_line(job: InspectionPublic) -> str:
     return f'<p class="foil">foil misalignment <strong>{value:.3f} mm</strong>{_e(lim)}{dxdy}</p>'
 
 
-def _figure(job: InspectionPublic, key: str, label: str, href: str, geometry: dict | None) -> str:
-    """One large view: the display-size preview (the stack GIF itself), linked to the full image (``data-full``:
-    what a zoom loads), with the SVG layer of :mod:`server.ui_overlay` over it."""
-    src = _e(_view_src(job, key, href))
+def _figure(job: InspectionPublic, key: str, label: str, href: str, geometry: dict | None,
+            preview: bytes | None = None) -> str:
+    """One large view: the display-size preview (the stack GIF itself; inline as a ``data:`` URI when ``preview``,
+    its made JPEG, is given), linked to the full image (``data-full``: what a zoom loads), with the SVG layer of
+    :mod:`server.ui_overlay` over it."""
+    src = ui_thumbs.data_uri(preview) if preview else _e(_view_src(job, key, href))
     limit = next((c.get("limit") for c in job.metrics.get("checks", [])
                   if c.get("rule") == "max_foil_misalignment_mm"), None)
     layer = ui_overlay.overlay_svg(geometry, job.metrics, limit, arrow=key == "foil-overlay") if geometry else ""
@@ -185,6 +188,13 @@ def _shown(views: list[tuple[str, str, str]], view: str | None) -> str | None:
     return view if view in keys else (keys[0] if keys else None)
 
 
+def shown_preview(job: InspectionPublic | None, view: str | None = None) -> str | None:
+    """The PNG view whose display-size JPEG preview :func:`last_fragment` shows for ``job`` and ``view``
+    (``None``: no view, or the stack GIF, shown as itself): the one worth inlining."""
+    shown = _shown(_views(job), view) if job is not None else None
+    return None if shown is None or shown == "stack" else shown + ".png"
+
+
 def shown_image(job: InspectionPublic | None, view: str | None = None) -> str | None:
     """The URL of the one image :func:`last_fragment` puts in the page for ``job`` and ``view`` (``None``:
     no image), for a ``Link: rel=preload`` header that lets the browser ask for it before it parses the page."""
@@ -193,7 +203,8 @@ def shown_image(job: InspectionPublic | None, view: str | None = None) -> str | 
     return next((_view_src(job, k, h) for k, _, h in views if k == shown), None)
 
 
-def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, view: str | None = None) -> str:
+def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, view: str | None = None,
+                  preview: bytes | None = None) -> str:
     """The last finished part, large: verdict banner, foil misalignment vs limit, a view switcher.
 
     ``geometry`` (:func:`server.ui_overlay.geometry`: frame size, pixel
@@ -202,8 +213,9 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
     limit. Only the view ``view`` (a key of the switcher; the first, the foil
     overlay, when absent or unknown) is in the page; the others are inert
     ``<template>`` elements, fetched by nobody until chosen, so the first load is
-    one display-size preview (``/ui/inspections/{id}/view/NAME``) with or
-    without JavaScript. The switcher is a GET form: without JavaScript a
+    one display-size preview with or without JavaScript: ``preview``, its made
+    JPEG (:func:`shown_preview`, ``server.ui_thumbs.stored``), inline as a
+    ``data:`` URI (no request), else ``/ui/inspections/{id}/view/NAME``. The switcher is a GET form: without JavaScript a
     button reloads ``/?view=KEY``; ``relief.js`` instead shows the chosen
     view in place (from its template), keeps the choice across refreshes
     and zooms a view where it is clicked (loading the full image).
@@ -216,7 +228,7 @@ def last_fragment(job: InspectionPublic | None, geometry: dict | None = None, vi
         f'<button type="submit" name="view" value="{_e(k)}" data-view="{_e(k)}"'
         f' aria-pressed="{"true" if k == shown else "false"}">{_e(lab)}</button>' for k, lab, _ in views)
     figures = "".join(
-        _figure(job, k, lab, h, geometry) if k == shown else
+        _figure(job, k, lab, h, geometry, preview) if k == shown else
         f'<template data-view="{_e(k)}">{_figure(job, k, lab, h, geometry)}</template>' for k, lab, h in views
     ) or "<p>no views</p>"
     switcher = f'<form class="switcher" method="get" action="/#last">{buttons}</form>' if views else ""

@@ -13,8 +13,8 @@ fields ``method``, ``path``, ``status``, ``duration_ms``, ``request_id`` and
 
 :class:`SecurityHeaders` adds ``X-Content-Type-Options: nosniff`` and
 ``Referrer-Policy: no-referrer`` to every answer, and to HTML pages a
-Content-Security-Policy without inline script, and no inline style but the
-page's own style sheet by its hash (:data:`CSP`, :mod:`server.ui_style`: the
+Content-Security-Policy with no inline script or style but the page's own
+script and style sheet by their hashes (:data:`CSP`, :mod:`server.ui_style`: the
 status page loads only its own origin's files and talks only to its origin)
 plus ``X-Frame-Options: DENY``. No CORS headers are ever sent: browsers on
 other origins cannot read the API.
@@ -27,7 +27,7 @@ import re
 import time
 import uuid
 
-from server.ui_style import CSP_SOURCE
+from server.ui_style import CSP_SOURCE, SCRIPT_CSP_SOURCE
 
 __all__ = ["HeadAsGet", "AccessLog", "SecurityHeaders", "REQUEST_ID_HEADER", "CSP"]
 
@@ -35,8 +35,9 @@ REQUEST_ID_HEADER = "x-request-id"
 _GOOD_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 log = logging.getLogger("relief.access")
 
-#: Content-Security-Policy of every HTML page (inline style only the page's own style sheet, by its hash).
-CSP = (f"default-src 'none'; script-src 'self'; style-src 'self' {CSP_SOURCE}; img-src 'self' data:; "
+#: Content-Security-Policy of every HTML page (inline style and script only the page's own, by their hashes).
+CSP = (f"default-src 'none'; script-src 'self' {SCRIPT_CSP_SOURCE}; style-src 'self' {CSP_SOURCE}; "
+       "img-src 'self' data:; "
        "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
 _ALWAYS = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer")]
 _HTML = [(b"content-security-policy", CSP.encode()), (b"x-frame-options", b"DENY")]

@@ -10,13 +10,17 @@ from server.api.middleware import CSP
 
 
 def test_status_page_has_a_csp_without_inline_script(live):
+    from server.ui_style import SCRIPT, SCRIPT_CSP_SOURCE
+
+    # the one inline script is the page's own relief.js, allowed by its hash; nothing else inline could run
+    assert next(d for d in CSP.split("; ") if d.startswith("script-src ")) == f"script-src 'self' {SCRIPT_CSP_SOURCE}"
     for path in ("/", "/ui/station", "/ui/inspections"):
         r = live.client.get(path)
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/html"), path
         assert r.headers["content-security-policy"] == CSP and "'unsafe-inline'" not in CSP
         assert r.headers["x-frame-options"] == "DENY" and r.headers["x-content-type-options"] == "nosniff"
         scripts = re.findall(r"<script\b[^>]*>(.*?)</script>", r.text, flags=re.S)
-        assert all(not s.strip() for s in scripts), f"inline script on {path}"
+        assert [s for s in scripts if s.strip()] == ([SCRIPT] if path == "/" else []), f"inline script on {path}"
         assert not re.search(r"\son[a-z]+\s*=", r.text) and " style=" not in r.text, f"inline handler/style on {path}"
 
 

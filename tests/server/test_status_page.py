@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import re
 
 import pytest
 from playwright.sync_api import sync_playwright
@@ -237,6 +238,7 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
     finally:
         page.close()
     # without JavaScript: the same banner, one view (its preview), the switcher's buttons reload /?view=KEY
+    preview = live.client.get(f"/ui/inspections/{job}/view/foil-overlay.png").content  # made (ahead, or now)
     ctx = browser.new_context(java_script_enabled=False)
     try:
         page = ctx.new_page()
@@ -246,11 +248,20 @@ def test_last_part_is_large_with_verdict_banner_foil_value_and_a_view_switcher(l
         assert page.locator("#last .banner").inner_text().startswith(done["verdict"].upper())
         assert page.locator("#last .switcher button").all_inner_texts() == labels
         assert page.locator("#last figure:visible").count() == 1
-        assert page.locator("#last figure:visible img").get_attribute("alt").startswith("foil overlay")
-        views = [u for u in fetched if "/artifacts/" in u or "/view/" in u]
-        assert views == [f"{live.url}/ui/inspections/{job}/view/foil-overlay.png"]  # nothing else, no GIF
-        link = live.client.get("/").headers["link"]  # asked for as the headers arrive, before the page is parsed
-        assert link == f"</static/relief.js>; rel=preload; as=script, <{views[0][len(live.url):]}>; rel=preload; as=image"
+        shown = page.locator("#last figure:visible img")
+        assert shown.get_attribute("alt").startswith("foil overlay")
+        assert shown.get_attribute("src") == "data:image/jpeg;base64," + base64.b64encode(preview).decode()
+        assert fetched == [live.url + "/"]  # the page alone: its script, style sheet and made preview are inline
+        assert "link" not in live.client.get("/").headers  # nothing left to preload
+        # a view whose preview is not made yet is linked, and preloaded as the headers arrive (before parsing)
+        keys = page.locator("#last .switcher button").evaluate_all("bs => bs.map(b => b.value)")
+        curv = next(k for k in keys if k.startswith("curvature-"))
+        r = live.client.get(f"/?view={curv}")
+        assert r.headers["link"] == f"</ui/inspections/{job}/view/{curv}.png>; rel=preload; as=image"
+        assert re.sub(r"(?s)<template.*?</template>", "", r.text).count(f'src="/ui/inspections/{job}/view/{curv}.png"') == 1
+        made = live.client.get(f"/ui/inspections/{job}/view/{curv}.png").content
+        r = live.client.get(f"/?view={curv}")
+        assert "link" not in r.headers and "data:image/jpeg;base64," + base64.b64encode(made).decode() in r.text
         page.locator(f'#last .switcher button:text-is("{sobel}")').click()
         page.wait_for_url("**/?view=sobel-*")
         shown = page.locator("#last figure:visible img")

@@ -272,7 +272,7 @@ def test_the_list_shows_made_thumbnails_inline_and_links_the_others():
     assert html.count('<span class="nothumb"></span>') == 1
 
 
-def test_every_page_inlines_the_style_sheet_the_csp_allows_by_its_hash_and_nothing_else():
+def test_every_page_inlines_the_style_sheet_and_script_the_csp_allows_by_their_hashes_and_nothing_else():
     import base64
     import hashlib
     import re
@@ -288,7 +288,11 @@ def test_every_page_inlines_the_style_sheet_the_csp_allows_by_its_hash_and_nothi
     digest = base64.b64encode(hashlib.sha256(css.encode()).digest()).decode()
     style_src = next(d for d in CSP.split("; ") if d.startswith("style-src "))
     assert style_src == f"style-src 'self' 'sha256-{digest}'"  # that text only: no 'unsafe-inline'
-    assert next(d for d in CSP.split("; ") if d.startswith("script-src ")) == "script-src 'self'"
+    scripts = re.findall(r"<script>(.*?)</script>", html, flags=re.S)
+    js = (Path(__file__).parents[2] / "server" / "static" / "relief.js").read_text()
+    assert scripts == [js] and "<script src" not in html  # no round trip before DOMContentLoaded either
+    digest = base64.b64encode(hashlib.sha256(js.encode()).digest()).decode()
+    assert next(d for d in CSP.split("; ") if d.startswith("script-src ")) == f"script-src 'self' 'sha256-{digest}'"
 
 
 def test_the_list_thumbnail_and_first_preview_are_made_as_soon_as_the_views_are_written(tmp_path):
@@ -356,7 +360,7 @@ def test_the_image_preloaded_is_the_one_the_last_part_shows():
     import re
 
     from server.job import Artifact
-    from server.ui import last_fragment, shown_image
+    from server.ui import last_fragment, shown_image, shown_preview
 
     arts = tuple(Artifact(n, "image/png", 9, "e") for n in ("stack.gif", "sobel-l2.png", "foil-overlay.png"))
     job = _inspection(artifacts=arts)
@@ -367,6 +371,14 @@ def test_the_image_preloaded_is_the_one_the_last_part_shows():
     for view in (None, "sobel-l2", "stack"):
         html = re.sub(r"(?s)<template.*?</template>", "", last_fragment(job, None, view))  # what is fetched
         assert html.count("<img ") == 1 and f'src="{shown_image(job, view)}"' in html
+    # the shown view's made preview goes inline (no request at all); the others stay links, inert until chosen
+    assert shown_preview(job) == "foil-overlay.png" and shown_preview(job, "sobel-l2") == "sobel-l2.png"
+    assert shown_preview(job, "stack") is None and shown_preview(None) is None  # the GIF is shown as itself
+    html = last_fragment(job, None, "sobel-l2", preview=b"\xff\xd8jpeg")
+    shown = re.sub(r"(?s)<template.*?</template>", "", html)
+    assert shown.count("<img ") == 1 and 'src="data:image/jpeg;base64,/9hqcGVn"' in shown
+    assert f'data-full="/v1/inspections/{job.id}/artifacts/sobel-l2.png"' in shown  # a zoom loads the stored PNG
+    assert f'src="/ui/inspections/{job.id}/view/foil-overlay.png"' in html and html.count("data:") == 1
 
 
 def test_the_recent_list_decodes_an_inspection_again_only_when_its_summary_changed():

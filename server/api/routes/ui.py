@@ -82,22 +82,28 @@ def index(daemon: DaemonDep, view: str | None = ViewQuery):
     event_id = daemon.broker.last_id
     recent = _recent(daemon)
     last = _last(recent)
+    preview = _preview(daemon, last, view)
     body = (f'<div id="fault">{_fault(daemon)}</div>'
             f'<div id="progress">{_progress(daemon)}</div>'
-            f'<div id="last">{_last_html(daemon, last, view)}</div>'
+            f'<div id="last">{_last_html(daemon, last, view, preview)}</div>'
             f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
             f'<div id="inspections">{_inspections(daemon, recent)}</div>')
-    return HTMLResponse(ui.page("Station", body, event_id=event_id), headers={"Link": _preload(last, view)})
+    image = None if preview else ui.shown_image(last, view)
+    headers = {"Link": f"<{quote(image, safe='/:.-_~')}>; rel=preload; as=image"} if image else None
+    return HTMLResponse(ui.page("Station", body, event_id=event_id), headers=headers)
 
 
-def _preload(last: InspectionPublic | None, view: str | None) -> str:
-    """``Link: rel=preload`` of ``/``'s script and the last part's image: a browser acts on it as the answer's
-    headers arrive, before it has made the page's parser (tens of ms on a cold tab), so both are asked for
-    while the page is still being parsed rather than after."""
-    image = ui.shown_image(last, view)
-    return "</static/relief.js>; rel=preload; as=script" + (
-        f", <{quote(image, safe='/:.-_~')}>; rel=preload; as=image" if image else "")
+def _preview(daemon: Daemon, job: InspectionPublic | None, view: str | None) -> bytes | None:
+    """The made JPEG preview of the view the last part's panel shows (``None``: not made yet, or a GIF): inline
+    in the page, so a first load asks for nothing but the page (its script and style sheet are inline too). Not
+    made yet, the page links it and ``/`` answers with ``Link: rel=preload`` for it (a browser acts on it as the
+    headers arrive, before it has made the page's parser)."""
+    name = ui.shown_preview(job, view)
+    if name is None:
+        return None
+    return ui_thumbs.stored(daemon.store.job_dir(job.id), daemon.store.out_dir(job.id) / name,
+                            ui_detail.VIEW_PREVIEW_PX)
 
 
 def _report(daemon: Daemon, job: InspectionPublic) -> dict | None:
@@ -142,15 +148,18 @@ def _last(recent: list[InspectionPublic]) -> InspectionPublic | None:
     return next((j for j in recent if j.state in ("done", "failed")), None)
 
 
-def _last_html(daemon: Daemon, job: InspectionPublic | None, view: str | None = None) -> str:
-    """The last part's panel showing ``view``, with the scale bar and the misalignment arrow over its views."""
+def _last_html(daemon: Daemon, job: InspectionPublic | None, view: str | None = None,
+               preview: bytes | None = None) -> str:
+    """The last part's panel showing ``view`` (its made preview inline: :func:`_preview`), with the scale bar and
+    the misalignment arrow over its views."""
     geo = None if job is None else ui_overlay.geometry(daemon.store.out_dir(job.id), _report(daemon, job))
-    return ui.last_fragment(job, geo, view)
+    return ui.last_fragment(job, geo, view, preview)
 
 
 @router.get("/ui/last", response_class=HTMLResponse, dependencies=[ReadAuth])
 def last_fragment(daemon: DaemonDep, view: str | None = ViewQuery):
-    return _last_html(daemon, _last(_recent(daemon)), view)
+    last = _last(_recent(daemon))
+    return _last_html(daemon, last, view, _preview(daemon, last, view))
 
 
 def _progress(daemon: Daemon) -> str:
