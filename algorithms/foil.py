@@ -576,6 +576,23 @@ def _crossings(g: np.ndarray, keep: np.ndarray | None = None, area: bool = False
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return p, n / np.maximum(norm, 1e-12)
 
+def _foil_window(fm: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """The box of the foil (``fm > 0.5``) grown by ``margin`` px, clipped to the frame: all that a match sees.
+
+    The shifted outline stays within ``smax`` px of the foil, the chamfer distance is truncated at
+    ``2 smax``, the emboss outline's level field reaches half a window: ``margin = 3.2 smax + window / 2``
+    (with 10 % for the 5 x 5 chamfer error) keeps every edge that can count. Integrating and filtering only this box makes the cost follow the
+    foil's size instead of the frame's (a carton's foil is ~10 % of a station frame).
+    """
+    inside = fm > 0.5
+    rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    if rows.size == 0:
+        return slice(None), slice(None)
+    h, w = fm.shape
+    return (slice(max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + margin + 1)),
+            slice(max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + margin + 1)))
+
+
 def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndarray, float, np.ndarray | None, float]:
     """Integer chamfer search (Barrow et al. 1977): the best shift (row, col), its cost, the runner-up and its cost.
 
@@ -754,10 +771,12 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         raise ValueError(f"relief is {np.asarray(relief).shape[:2]}, foil mask is {fm.shape}")
     if fm.dtype != bool and not (np.all(np.isfinite(fm)) and fm.min() >= 0 and fm.max() <= 1):
         raise ValueError("foil_mask must be bool or a coverage in [0, 1]")
-    gf = fm.astype(np.float32) - np.float32(0.5)
     ps = pixel_size_mm
     smax = max(2, int(np.ceil(max_shift_mm / ps))) if ps else 20
-    ge, strong = _level_field(relief, window_px or (2 * smax + 1), None)
+    window = window_px or (2 * smax + 1)
+    win = _foil_window(fm, int(np.ceil(3.2 * smax)) + window // 2 + 2)
+    gf = fm[win].astype(np.float32) - np.float32(0.5)
+    ge, strong = _level_field(np.asarray(relief)[win], window, None)
     edges = _edge_pixels(ge, strong)
     none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0, True, "nothing to match")
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
