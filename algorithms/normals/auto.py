@@ -54,6 +54,7 @@ from algorithms.normals._robust_common import (
     sym3_inverse,
 )
 from algorithms.normals.gloss import (
+    AMBIENT_SPREAD,
     DEFAULT_EXPONENTS,
     GLOSS_BLOCK,
     OBSERVATIONS_PER_UNKNOWN,
@@ -340,27 +341,49 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     sel = np.sort(np.concatenate(flagged)) if flagged else np.zeros(0, np.int64)
     if stack.mask is not None:
         sel = sel[stack.mask.ravel()[sel]]
+    ambient = ambient_separable(stack)
     if sel.size:
-        _refit(stack, res, sel, p, sat, nw, summary)
+        _refit(stack, res, sel, p, sat, nw, summary, ambient)
     solved = int(res.stats.get("valid_pixels", 0))
     res.stats.update(method="auto", params={**p.as_dict(), "chunk_pixels": block, "workers": nw},
                      light_model=stack.lights.kind, saturation=None if not np.isfinite(sat) else float(sat),
-                     gloss_fraction=sel.size / solved if solved else 0.0,
+                     gloss_fraction=sel.size / solved if solved else 0.0, ambient_term=ambient,
                      corrected_fraction=sum(mild_count) / solved if solved else 0.0, **summary)
     return res
 
 
+def ambient_separable(stack: ImageStack) -> bool:
+    """Whether the stack's light directions can separate a constant offset from the diffuse term at all.
+
+    The smallest eigenvalue of their covariance must reach
+    :data:`~algorithms.normals.gloss.AMBIENT_SPREAD` (near-field lights: the
+    directions from the image centre); the refit then models an ambient
+    offset, on the pixels whose own usable lights spread that far
+    (:func:`~algorithms.normals.gloss.ambient_pixels`). A ring at one
+    elevation (``ring24``, ``quad4``, ``scanner4``) cannot.
+    """
+    d = stack.lights.directions if stack.lights.is_distant else stack.lights.mean_directions(stack.shape)
+    d = np.asarray(d, np.float64)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return bool(np.linalg.eigvalsh(np.cov(d.T, bias=True))[0] >= AMBIENT_SPREAD)
+
+
 def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams, sat: float, nw: int,
-           summary: dict) -> None:
+           summary: dict, ambient: bool) -> None:
     """Refit the flat pixels ``sel`` of ``res`` with the sum-of-lobes model from their robust normals, in place.
+
+    The refit's coefficients are exact non-negative least squares
+    (:func:`~algorithms.normals.gloss.nnls_active_set`); with ``ambient``
+    (:func:`ambient_separable`) the model has a constant (ambient) term
+    too, on the pixels whose usable lights separate it.
 
     The flagged pixels of all blocks are gathered into blocks of
     :data:`~algorithms.normals.gloss.GLOSS_BLOCK` (a refit's cost is then the
     pixels', not the numpy calls'); ``summary`` gets the refit iterations.
     """
-    opts = dict(terms=lobe_terms(p.exponents), max_iter=p.max_iter, outlier_band=p.outlier_band,
+    opts = dict(terms=lobe_terms(p.exponents, ambient=ambient), max_iter=p.max_iter, outlier_band=p.outlier_band,
                 shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
-                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING)
+                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True)
     grey = stack.grey()
     normals, albedo = res.normals.reshape(-1, 3), res.albedo.reshape(-1)
     conf, resid = res.confidence.reshape(-1), res.residual.reshape(-1)

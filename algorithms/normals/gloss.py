@@ -118,7 +118,11 @@ class LobeGeometry:
 
     Shared (distant) lights: ``u``, ``h`` ``(k, 3)``, ``e`` ``(k, 1)``.
     Per-pixel (near-field) lights: ``u``, ``h`` ``(3, k, n)`` planes, ``e`` ``(k, n)``.
+    ``ambient``: None, or ``(n,)`` float32 1 / 0, the pixels whose constant (ambient) basis image is 1 / 0
+    (:func:`ambient_pixels`).
     """
+
+    ambient: np.ndarray | None = None
 
     def __init__(self, lights: PixelLights):
         self.shared = lights.shared
@@ -143,9 +147,14 @@ class LobeGeometry:
 
     def take(self, keep: np.ndarray) -> "LobeGeometry":
         """The geometry of the pixels ``keep`` (index array) of the block."""
-        if self.shared:
+        if self.shared and self.ambient is None:
             return self
         out = object.__new__(LobeGeometry)
+        out.__dict__.update(self.__dict__)
+        if self.ambient is not None:
+            out.ambient = self.ambient[keep]
+        if self.shared:
+            return out
         out.shared = False
         out.u, out.h = np.take(self.u, keep, axis=2), np.take(self.h, keep, axis=2)
         out.e = np.take(self.e, keep, axis=1)
@@ -252,18 +261,20 @@ def masked_system(G: np.ndarray, act: np.ndarray) -> np.ndarray:
     return M
 
 
-def lobe_terms(exponents, cosine_exponents=()) -> np.ndarray:
+def lobe_terms(exponents, cosine_exponents=(), ambient: bool = False) -> np.ndarray:
     """``(a, 2)`` float64 ``(p, c)`` of the basis functions ``(n.h)^p (n.u)^c``: the diffuse ``(0, 1)`` first.
 
     Then one lobe ``(p, 0)`` per exponent and one ``(p, 1)`` per cosine
-    exponent (a lobe of the BRDF times the cosine factor).
+    exponent (a lobe of the BRDF times the cosine factor); with ``ambient``
+    last a constant ``(0, 0)``: an offset added to every observation, lit or
+    not (ambient light, a sensor's black level).
     """
     terms = [(0.0, 1.0)] + [(float(p), 0.0) for p in exponents] + [(float(p), 1.0) for p in cosine_exponents]
-    return np.array(terms)
+    return np.array(terms + [(0.0, 0.0)] * bool(ambient))
 
 
 def basis_images(geom: LobeGeometry, n: np.ndarray, terms: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(a, k, n)`` float32 basis images ``e [n.u > 0] (n.h)^p (n.u)^c`` for unit normals ``n (3, n)``.
+    """``(a, k, n)`` float32 basis images ``e [n.u > 0] (n.h)^p (n.u)^c`` for unit normals ``n (3, n)`` (1 for ``(0, 0)``).
 
     Also returns ``n.u`` and ``n.h`` (``(k, n)``, clipped to ``[1e-6, 1]``)
     for the derivatives.
@@ -278,7 +289,10 @@ def basis_images(geom: LobeGeometry, n: np.ndarray, terms: np.ndarray) -> tuple[
     lx = np.log(x)
     for q, (p, c) in enumerate(terms):
         if p == 0:
-            np.multiply(lit, cl, out=B[q])
+            if c:
+                np.multiply(lit, cl, out=B[q])
+            else:  # the constant (ambient) term
+                B[q] = 1 if geom.ambient is None else geom.ambient
             continue
         np.multiply(lx, np.float32(p), out=B[q])
         np.exp(B[q], out=B[q])
@@ -684,6 +698,28 @@ def robust_start(i: np.ndarray, lights: PixelLights, ws: Workspace, shadow_thres
     return s, fit, valid
 
 
+#: a pixel's constant (ambient) term is fitted only where its usable light directions tell it from the diffuse
+#: term: the smallest eigenvalue of their covariance (unit directions) is at least this. Lights at one elevation
+#: (a ring) see ``n.u_j`` vary only by azimuth, so a constant trades against the albedo times ``n_z`` and the slope
+#: comes loose (print-checker@ring24 1.6 -> 3.1 deg with it); the zoo's ``distant24`` / ``distant50`` have 0.016,
+#: ``ring24``, ``quad4`` and ``scanner4`` 0.0000; clipping the brightest observations narrows a pixel's spread
+AMBIENT_SPREAD = 0.005
+
+
+def ambient_pixels(geom: LobeGeometry, usable: np.ndarray) -> np.ndarray:
+    """``(n,)`` float32 1 where the ``usable (k, n)`` light directions of a pixel spread by :data:`AMBIENT_SPREAD`."""
+    w = usable.astype(np.float32)
+    count = np.maximum(w.sum(axis=0), 1)
+    u = geom.u
+    mean = (matmul_cols(geom.ut, w) if geom.shared else np.einsum("ckn,kn->cn", u, w)) / count
+    cov = np.empty((w.shape[1], 3, 3))
+    for i, j in _TRIU:
+        uu = u[:, i] * u[:, j] if geom.shared else u[i] * u[j]
+        m = (uu @ w if geom.shared else np.einsum("kn,kn->n", uu, w)) / count
+        cov[:, i, j] = cov[:, j, i] = m - mean[i] * mean[j]
+    return (np.linalg.eigvalsh(cov)[:, 0] >= AMBIENT_SPREAD).astype(np.float32)
+
+
 #: a pixel needs this many usable observations per unknown (normal 2 + coefficients) for the lobe fit
 OBSERVATIONS_PER_UNKNOWN = 2
 
@@ -722,7 +758,9 @@ def refine(
     n0 = np.where(valid, g0 / np.where(valid, rho0, 1), np.float32([[0], [0], [1]]))
     y = i * (np.float32(1) / s)
     usable = (y >= np.float32(shadow_threshold)) & (i < np.float32(saturation))
-    fitted = valid & (usable.sum(axis=0) >= OBSERVATIONS_PER_UNKNOWN * (terms.shape[0] + 2))
+    ambient = bool((terms == 0).all(axis=1).any())
+    n_usable = usable.sum(axis=0)
+    fitted = valid & (n_usable >= OBSERVATIONS_PER_UNKNOWN * (terms.shape[0] + 2 - ambient))
     g = np.where(valid, g0, 0).T.copy()
     r = y - lights.predict(g0) * (np.float32(1) / s)  # the Lambertian start's residuals, for the others
     r *= usable
@@ -733,8 +771,11 @@ def refine(
     conv = np.zeros(npx, bool)
     cols = np.flatnonzero(fitted)
     if cols.size:
-        sub = lights.take(cols)
-        st, w, it, cv = gloss_fit(np.ascontiguousarray(y[:, cols]), LobeGeometry(sub), n0[:, cols],
+        geom = LobeGeometry(lights.take(cols))
+        if ambient:  # the constant term is one more unknown: only where the pixel has the observations for it
+            geom.ambient = ambient_pixels(geom, usable[:, cols]) * (n_usable[cols] >= OBSERVATIONS_PER_UNKNOWN
+                                                                    * (terms.shape[0] + 2))
+        st, w, it, cv = gloss_fit(np.ascontiguousarray(y[:, cols]), geom, n0[:, cols],
                                   np.ascontiguousarray(usable[:, cols]), terms=terms, max_iter=max_iter,
                                   outlier_band=outlier_band, tol=tol, damping=damping, exact=exact)
         inl = (np.abs(st.r) <= np.float32(inlier_threshold)) & usable[:, cols]

@@ -88,6 +88,23 @@ def test_within_a_quarter_degree_of_gloss(family, rig):
     assert err["auto"] < err["robust"] - 0.2, err
 
 
+def test_ambient_offset_is_modelled_where_the_lights_separate_it():
+    """An ambient offset of 0.03 (camera-ambient, distant24): the refit's constant term takes it (robust 7.2,
+    gloss 3.0, auto 1.5 deg at 64 px, seed 0); rings at one elevation cannot tell a constant from the diffuse
+    term, so their refit has none."""
+    from algorithms.normals.auto import ambient_separable
+
+    sc = render_family("camera-ambient", 64, seed=0)
+    err = {m: mean_err(solve(sc.stack, m), sc) for m in ("robust", "gloss")}
+    res = solve(sc.stack, "auto")
+    assert res.stats["ambient_term"] is True
+    assert mean_err(res, sc) < 0.7 * err["gloss"] and mean_err(res, sc) < 0.3 * err["robust"], (mean_err(res, sc), err)
+    for rig, separable in (("distant24", True), ("distant50", True), ("ring24", False), ("quad4", False),
+                           ("scanner4", False)):
+        assert ambient_separable(render_family("carton-emboss", 16, rig=rig, seed=0).stack) is separable, rig
+    assert solve(render_family("print-plain", 32, seed=0).stack, "auto").stats["ambient_term"] is False
+
+
 def test_lobe_shift_sees_lobes_not_noise():
     """The shift test: 0 on a noisy Lambertian sphere (the lobe is not significant), degrees on a GGX one."""
     from algorithms.normals._robust_common import PixelLights

@@ -210,6 +210,30 @@ def test_active_set_nnls_is_exact(warm):
     assert (objective(nnls(G, c, x0.copy(), 6)) - objective(x) > -1e-12).all()
 
 
+def test_ambient_term_only_where_the_usable_lights_spread():
+    """The constant basis image is 1 on pixels whose usable light directions spread in every direction, 0 on a
+    ring at one elevation (or where too few observations are left)."""
+    from algorithms.normals._robust_common import PixelLights
+    from algorithms.normals.gloss import LobeGeometry, ambient_pixels, basis_images
+
+    rng = np.random.default_rng(6)
+    elev, azim = np.radians(rng.uniform(25, 75, 24)), rng.uniform(0, 2 * np.pi, 24)
+    spread = np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], axis=1)
+    ring = spread.copy()
+    ring[:, :2] *= np.cos(np.radians(55)) / np.cos(elev)[:, None]
+    ring[:, 2] = np.sin(np.radians(55))
+    usable = np.ones((24, 3), bool)
+    usable[:20, 2] = False  # 4 observations left: no spread to speak of
+    assert ambient_pixels(LobeGeometry(PixelLights(spread.astype(np.float32))), usable).tolist() == [1, 1, 0]
+    ring_geom = LobeGeometry(PixelLights(ring.astype(np.float32)))
+    assert not ambient_pixels(ring_geom, usable).any()
+    geom = LobeGeometry(PixelLights(spread.astype(np.float32)))
+    geom.ambient = np.float32([1, 0, 1])
+    B, _, _ = basis_images(geom, np.float32([[0, 0.1, 0], [0, 0, 0.1], [1, 0.99, 0.99]]), lobe_terms((4.0,), ambient=True))
+    assert B.shape == (3, 24, 3) and (B[2][:, [0, 2]] == 1).all() and not B[2][:, 1].any()
+    assert (geom.take(np.array([1, 2])).ambient == [0, 1]).all()
+
+
 def test_clipped_observations_leave_the_fit(glossy):
     """The zoo's 16-bit GGX sphere clips its highlights at 1.0: detected, and the fit is better without them."""
     sc = glossy["ggx-r0.35-sphere"]
