@@ -203,6 +203,18 @@ class _Collector:
         self._queued.clear()
         pool.shutdown(wait=False)  # the threads finish the queue, then exit
 
+    def on_thread(self, key: str, fn: Callable[[], object]) -> Future:
+        """Run ``fn()`` on a thread of its own, its time added to ``timings[key]``; its future."""
+        def timed_fn():
+            with self.timed(key):
+                return fn()
+
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"relief-{key}")
+        try:
+            return pool.submit(timed_fn)
+        finally:
+            pool.shutdown(wait=False)
+
     @contextmanager
     def timed(self, key: str):
         """Add the time spent in the ``with`` block to ``timings[key]`` (s)."""
@@ -324,23 +336,19 @@ def _start_foil(col: _Collector, stack: ImageStack, options: Options) -> "Future
     ``auto`` and ``seed`` take none), so the extraction does not wait for the solve. Its time is
     ``timings["foil_extract"]``.
     """
-    def extract() -> foil.FoilResult:
-        with col.timed("foil_extract"):
-            return foil.extract_foil(stack, method=options.foil_method)
-
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="relief-foil")
-    try:
-        return pool.submit(extract)
-    finally:
-        pool.shutdown(wait=False)
+    return col.on_thread("foil_extract", lambda: foil.extract_foil(stack, method=options.foil_method))
 
 
 def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Options, primary,
-                valid: np.ndarray, pixel_size: float | None) -> tuple[dict, np.ndarray]:
+                valid: np.ndarray, pixel_size: float | None,
+                depth: np.ndarray | None) -> tuple[dict, dict | None]:
     """Wait for the foil extraction (:func:`_start_foil`), measure its misalignment with the primary
-    normals, add its mask and overlay; return ``report["foil"]`` and the mask."""
+    normals and, with the primary ``depth`` and a pixel size, the deepest dent of the embossing under
+    the foil (on a thread beside the misalignment: both only read), add the mask and overlay views;
+    return ``report["foil"]`` and ``report["dent"]`` (None without depth or pixel size)."""
     with col.timed("foil"):
         fres = pending.result()
+        dent = _start_dent(col, depth, fres.mask & valid, pixel_size) if depth is not None and pixel_size else None
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
         mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size)
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
@@ -356,7 +364,13 @@ def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Op
         "uncertain": fres.uncertain,
         "reason": fres.reason,
         "stats": fres.stats,
-    }, fres.mask
+    }, None if dent is None else dent.result()
+
+
+def _start_dent(col: _Collector, depth: np.ndarray, region: np.ndarray, pixel_size: float) -> "Future[dict]":
+    """:func:`algorithms.dents.emboss_dent` of ``depth`` (mm) over ``region`` on a thread of its own (numpy's
+    array loops release the GIL); the future's result is its ``to_dict()``, its time ``timings["dent"]``."""
+    return col.on_thread("dent", lambda: dents.emboss_dent(depth, region, pixel_size).to_dict())
 
 
 def run(
@@ -480,11 +494,10 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
             report["stats"][method].update(stats)
     if wants_foil:
         say("foil")
-        report["foil"], foil_mask = _foil_stage(col, foil_job, options, primary, primary_valid, pixel_size)
-        if options.methods[0] in depths and pixel_size:  # a dent in the embossing the foil sits on (mm)
-            with col.timed("dent"):
-                report["dent"] = dents.emboss_dent(depths[options.methods[0]], foil_mask & primary_valid,
-                                                   pixel_size).to_dict()
+        report["foil"], dent = _foil_stage(col, foil_job, options, primary, primary_valid, pixel_size,
+                                           depths.get(options.methods[0]))
+        if dent is not None:  # a dent in the embossing the foil sits on (mm)
+            report["dent"] = dent
     say("verdict")
     if truth is not None:
         report["truth"] = truth_report(truth, mask, {m: r.normals for m, (r, _) in results.items()})
