@@ -102,15 +102,31 @@ def _csum(a: np.ndarray) -> np.ndarray:
     return a[..., 0] + a[..., 1] + a[..., 2]
 
 
+def _planes(a: np.ndarray) -> list[np.ndarray]:
+    """The three channels of ``(h, w, 3)`` as contiguous float32 planes (every later pass is then contiguous)."""
+    return [np.ascontiguousarray(a[..., c], dtype=np.float32) for c in range(3)]
+
+
 def _masks(norm: np.ndarray, raw: np.ndarray, p: HighlightParams):
     """``(saturated, lit, valid, chromatic)`` pixel masks of a normalised image."""
-    raw_max = _cmax(raw)
+    return _plane_masks(_planes(raw), None, p, norm=_planes(norm))[:4]
+
+
+def _plane_masks(raw: list[np.ndarray], scale, p: HighlightParams, *, norm: list[np.ndarray] | None = None):
+    """``(saturated, lit, valid, chromatic, norm, mx, s)`` of float32 channel planes ``raw`` (see :func:`_planes`).
+
+    ``norm`` (the planes of ``raw * scale``), ``mx`` and ``s`` (their largest channel and sum) are
+    what the detection needs too; ``norm`` is computed from ``scale`` unless given.
+    """
+    raw_max = np.maximum(np.maximum(raw[0], raw[1]), raw[2])
     saturated = raw_max >= p.saturation
     lit = ~saturated & (raw_max >= p.dark_level)
-    mx = _cmax(norm)
-    s = _csum(norm)
+    if norm is None:
+        norm = [x * np.float32(k) for x, k in zip(raw, scale)]
+    mx = np.maximum(np.maximum(norm[0], norm[1]), norm[2])
+    s = norm[0] + norm[1] + norm[2]
     chromatic = 3.0 * mx - s > p.achromatic * s  # 3 sigma_max - 1 > achromatic
-    return saturated, lit, lit & chromatic, chromatic
+    return saturated, lit, lit & chromatic, chromatic, norm, mx, s
 
 
 def _require_chroma(chromatic: np.ndarray, bright: np.ndarray, min_fraction: float) -> None:
@@ -154,14 +170,21 @@ def specular_free(image, *, illuminant=None, max_chroma: float = 0.6) -> np.ndar
     return (out / scale).reshape(raw.shape).astype(np.float32)
 
 
-def _detect(norm, valid, p: HighlightParams):
-    """Highlight pixels among ``valid`` ones of a normalised image (vectorised over pixels)."""
-    mx = _cmax(norm)
-    s = np.where(valid, _csum(norm), 1.0)
-    sig = np.where(valid, mx / s, 0.0)
-    u = p.paper_noise_sigma / s
-    q = np.log(np.maximum(3.0 * sig - 1.0, 1e-6))
-    sr, sg = norm[..., 0] / s, norm[..., 1] / s
+def _detect(norm, valid, p: HighlightParams, mx=None, s=None):
+    """Highlight pixels among ``valid`` ones of a normalised image (vectorised over pixels).
+
+    ``norm``: the image's float32 channel planes (:func:`_planes`, or an ``(h, w, 3)`` array);
+    ``mx`` and ``s``, their largest channel and sum, when known (:func:`_plane_masks`).
+    """
+    if not isinstance(norm, list):
+        norm = _planes(norm)
+    mx = np.maximum(np.maximum(norm[0], norm[1]), norm[2]) if mx is None else mx
+    # invalid pixels never pair (both of a pair must be valid), so any finite value does for them
+    inv = np.float32(1.0) / np.maximum(norm[0] + norm[1] + norm[2] if s is None else s, np.float32(1e-30))
+    sig = mx * inv
+    u = np.float32(p.paper_noise_sigma) * inv
+    q = np.log(np.maximum(3.0 * sig - 1.0, np.float32(1e-6)))
+    sr, sg = norm[0] * inv, norm[1] * inv
     ct = p.chroma_threshold
     out = np.zeros(valid.shape, bool)
     for axis in (0, 1):
@@ -215,8 +238,13 @@ def detect_highlights(image, params: HighlightParams | None = None, *, illuminan
         Bad image or parameter (the message names it).
     """
     p = HighlightParams.resolve(params, **overrides)
-    _, _, norm, (saturated, _, valid, _) = _prepare(image, illuminant, p)
-    return saturated | _detect(norm, valid, p)
+    return _highlight_mask(_planes(_as_rgb(image)), _illuminant_scale(illuminant), p)
+
+
+def _highlight_mask(raw: list[np.ndarray], scale, p: HighlightParams) -> np.ndarray:
+    """:func:`detect_highlights` of validated float32 channel planes (:func:`_planes`)."""
+    saturated, _, valid, _, norm, mx, s = _plane_masks(raw, scale, p)
+    return saturated | _detect(norm, valid, p, mx, s)
 
 
 def count_highlights(image, params: HighlightParams | None = None, *, illuminant=None, **overrides) -> int:
@@ -307,9 +335,9 @@ def _inpaint(img: np.ndarray, hole: np.ndarray) -> np.ndarray:
     return np.stack(chans, axis=-1)
 
 
-def _fill_hole(diffuse: np.ndarray, raw: np.ndarray, p: HighlightParams, exemplar: bool):
+def _fill_hole(diffuse: np.ndarray, saturated: np.ndarray, p: HighlightParams, exemplar: bool):
     """Saturated pixels grown by ``fill_margin``, filled; returns ``(diffuse, hole, stats)``."""
-    hole = _cmax(raw) >= p.saturation
+    hole = saturated
     if p.fill_margin and hole.any():
         k = 2 * p.fill_margin + 1
         hole = cv2.dilate(hole.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
@@ -338,14 +366,15 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
     field0, conf0, _ = _field.specular_field(small, usable, sigma, p, refine=False)
     grown = cv2.erode(usable.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     vote = grown & (conf0 >= 1.0) & (field0 > max(0.03, 5.0 * sigma))
-    e, conf, votes = _illuminant_fixed_point(small, vote)
+    voters = _estimate.InverseIntensityVotes(small, vote)
+    e, conf, votes = _illuminant_fixed_point(voters)
     # split-half agreement: the voters of the left and right halves must tell the same colour
     half = np.zeros_like(vote)
     half[:, : vote.shape[1] // 2] = True
     e_a = e_b = None
     if e is not None:  # (one round each from the whole image's estimate)
-        e_a, _, _ = _illuminant_fixed_point(small, vote & half, start=e)
-        e_b, _, _ = _illuminant_fixed_point(small, vote & ~half, start=e)
+        e_a, _, _ = _illuminant_fixed_point(voters, half, start=e)
+        e_b, _, _ = _illuminant_fixed_point(voters, ~half, start=e)
     agree = None if e_a is None or e_b is None else float(np.abs(e_a / e_a.sum() - e_b / e_b.sum()).max())
     info = {"illuminant_confidence": conf, "illuminant_votes": votes, "illuminant_split_difference": agree,
             "illuminant_locus_distance": None if e is None else _estimate.locus_distance(e)}
@@ -361,7 +390,8 @@ def _estimate_illuminant(raw: np.ndarray, usable: np.ndarray, sigma: float, p: H
     return e, {"illuminant_source": "estimated", **info}
 
 
-def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray, start: np.ndarray | None = None):
+def _illuminant_fixed_point(voters: _estimate.InverseIntensityVotes, subset: np.ndarray | None = None,
+                            start: np.ndarray | None = None):
     """``(e, confidence, votes)``: rounds of estimation, each in the image normalised by the last (e: max 1).
 
     From white, ``ILLUMINANT_ROUNDS`` rounds of a safeguarded fixed point: each round's estimate
@@ -373,11 +403,12 @@ def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray, start: np.ndarr
     print whose first estimate from white was poor (``print_warm_n010`` seed 3: green 0.52
     instead of 0.78, then 0.67 / 1 / 0.50, rejected by the locus test and white used: 22.5 dB
     instead of 35). From a ``start`` (the whole image's estimate, for the split-half test), one
-    plain round: the halves are judged in the image normalised by it.
+    plain round of the voters within ``subset``: the halves are judged in the image normalised by it
+    (the normalisation that the whole image's last round evaluated: ``voters`` keeps its per-voter
+    estimates, so a half costs only its medians).
     """
-    ic = _estimate.illuminant_chromaticity
     e = np.ones(3) if start is None else np.asarray(start, np.float64)
-    gamma, conf, votes = ic(small / e.astype(np.float32), vote)
+    gamma, conf, votes = voters.estimate(e, subset)
     if gamma is None:
         return None, 0.0, votes
     if start is not None:
@@ -387,7 +418,7 @@ def _illuminant_fixed_point(small: np.ndarray, vote: np.ndarray, start: np.ndarr
         for halving in range(ILLUMINANT_HALVINGS + 1):
             cand = e * (3.0 * gamma) ** (0.5**halving)
             cand = cand / cand.max()
-            g_c, conf_c, _ = ic(small / cand.astype(np.float32), vote)
+            g_c, conf_c, _ = voters.estimate(cand, subset)
             if g_c is not None and conf_c >= conf:
                 break
         if g_c is None:  # (too few usable votes in the candidate's normalisation: keep the last estimate)
@@ -415,12 +446,10 @@ def _remove_field(raw: np.ndarray, p: HighlightParams, illuminant):
     t0 = time.perf_counter()
     quant = _params.QUANTISATION_SIGMA_8BIT
     sigma = p.noise_sigma if p.noise_sigma is not None else _estimate.noise_sigma(raw, floor=quant)
-    mx = _cmax(raw)
-    usable = (mx < p.saturation) & (mx >= p.dark_level)
-    saturated, lit, _, chromatic = _masks(raw * _illuminant_scale(illuminant), raw, p)
+    saturated, lit, _, chromatic, _, _, _ = _plane_masks(_planes(raw), _illuminant_scale(illuminant), p)
     _require_chroma(chromatic, lit, p.min_chromatic_fraction)
-    if illuminant is None:
-        e, stats = _estimate_illuminant(raw, usable, sigma, p)
+    if illuminant is None:  # (the lit pixels are the usable ones: neither saturated nor too dark)
+        e, stats = _estimate_illuminant(raw, lit, sigma, p)
     else:
         e = np.asarray(illuminant, np.float64) / np.max(illuminant)
         stats = {"illuminant_source": "given", "illuminant_confidence": 1.0, "illuminant_votes": 0}
@@ -429,7 +458,7 @@ def _remove_field(raw: np.ndarray, p: HighlightParams, illuminant):
     diffuse = np.clip(J - (conf * field)[..., None], 0.0, None) * e.astype(np.float32)
     changed = conf > 0
     t1 = time.perf_counter()
-    diffuse, hole, fill_stats = _fill_hole(diffuse, raw, p, p.fill == "exemplar")
+    diffuse, hole, fill_stats = _fill_hole(diffuse, saturated, p, p.fill == "exemplar")
     stats.update(fstats)
     stats.update(fill_stats)
     stats.update({
@@ -450,7 +479,7 @@ def _remove_paper(raw: np.ndarray, p: HighlightParams, illuminant):
     t0 = time.perf_counter()
     diffuse, stats = separate_reflection(raw, p, illuminant=illuminant)
     t1 = time.perf_counter()
-    diffuse, hole, fstats = _fill_hole(diffuse, raw, p, True)
+    diffuse, hole, fstats = _fill_hole(diffuse, _cmax(raw) >= p.saturation, p, True)
     stats.update(fstats)
     stats.update({"method": "paper", "separation_s": t1 - t0, "fill_s": time.perf_counter() - t1,
                   "filled_px": int(hole.sum())})
@@ -510,8 +539,9 @@ def remove_highlights(image, params: HighlightParams | None = None, *, illuminan
     diffuse, hole, stats, e = run(raw, p, illuminant)
     # the paper's figure of merit, with the noise level the method used
     pd = p.replace(noise_sigma=stats["noise_sigma"]) if "noise_sigma" in stats else p
-    highlights = detect_highlights(raw, pd, illuminant=e)
-    after = int(detect_highlights(diffuse, pd, illuminant=e).sum())
+    scale = _illuminant_scale(e)
+    highlights = _highlight_mask(_planes(raw), scale, pd)
+    after = int(_highlight_mask(_planes(diffuse), scale, pd).sum())
     return HighlightResult(
         diffuse=diffuse.astype(np.float32),
         specular=(raw - diffuse).astype(np.float32),

@@ -57,7 +57,11 @@ def noise_sigma(rgb: np.ndarray, *, block: int = 16, percentile: float = 10.0, f
     hb, wb = max((h - 2) // block, 1), max((w - 2) // block, 1)
     bh, bw = min(block, h - 2), min(block, w - 2)
     blocks = resp[: hb * bh, : wb * bw].reshape(hb, bh, wb, bw, 3).transpose(0, 2, 4, 1, 3)
-    med = np.median(blocks.reshape(hb * wb, 3, -1), axis=2).mean(axis=1)  # per block, channels averaged
+    # per block and channel the median (np.sort: much faster than the partition of np.median on this layout)
+    srt = np.sort(blocks.reshape(hb * wb, 3, -1), axis=2)
+    n = srt.shape[2]
+    mid = srt[..., (n - 1) // 2] if n % 2 else np.mean(srt[..., n // 2 - 1 : n // 2 + 1], axis=2)
+    med = mid.mean(axis=1)  # per block, channels averaged
     # the mask's squared weights sum to 1: its response to white noise has the noise's deviation;
     # median |N(0, s)| = 0.6745 s
     sigma = float(np.percentile(med, percentile)) / 0.6745
@@ -65,9 +69,23 @@ def noise_sigma(rgb: np.ndarray, *, block: int = 16, percentile: float = 10.0, f
 
 
 def _weighted_quantiles(values: np.ndarray, weights: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
-    o = np.argsort(values)
+    """Weighted quantiles ``qs`` (in [0, 1]) of ``values``."""
+    o = _argsort32(values)
     cw = np.cumsum(weights[o])
     return values[o][np.minimum(np.searchsorted(cw, np.asarray(qs) * cw[-1]), values.size - 1)]
+
+
+def _argsort32(values: np.ndarray) -> np.ndarray:
+    """``np.argsort`` of float32-exact values (ties in index order), by one ``np.sort`` of packed keys.
+
+    The float32 bit pattern made monotonic (negatives inverted, positives' sign bit set) in the
+    high 32 bits and the index in the low 32: numpy's vectorised sort of ``uint64`` is about twice
+    as fast as ``argsort``'s indirect sort here (50 k voters, 18 sorts per image).
+    """
+    v = np.ascontiguousarray(values, np.float32).view(np.uint32)
+    mono = np.where(v >> np.uint32(31) != 0, ~v, v | np.uint32(0x80000000)).astype(np.uint64)
+    keys = np.sort((mono << np.uint64(32)) | np.arange(v.size, dtype=np.uint64))
+    return (keys & np.uint64(0xFFFFFFFF)).astype(np.intp)
 
 
 def illuminant_chromaticity(rgb: np.ndarray, vote: np.ndarray, *, min_votes: int = 100,
@@ -85,6 +103,7 @@ def illuminant_chromaticity(rgb: np.ndarray, vote: np.ndarray, *, min_votes: int
     leaves it; an edge between ink and paper, which would vote for the
     paper's colour, changes it), so that specular change outweighs diffuse
     shading and print edges; the channel's estimate is the weighted median.
+    (One call of :class:`InverseIntensityVotes`, which re-normalises one image cheaply.)
 
     Parameters
     ----------
@@ -108,35 +127,84 @@ def illuminant_chromaticity(rgb: np.ndarray, vote: np.ndarray, *, min_votes: int
     votes : int
         Number of voting pixels.
     """
-    img = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), 1.0)
-    S = img.sum(axis=2)
-    t = np.minimum(np.minimum(img[..., 0], img[..., 1]), img[..., 2])
-    sx, sy = cv2.Sobel(S, cv2.CV_32F, 1, 0), cv2.Sobel(S, cv2.CV_32F, 0, 1)
-    tx, ty = cv2.Sobel(t, cv2.CV_32F, 1, 0), cv2.Sobel(t, cv2.CV_32F, 0, 1)
-    mx = np.maximum(np.maximum(img[..., 0], img[..., 1]), img[..., 2])
-    r = mx - t  # range of the specular-free colour: white light leaves it, an ink edge changes it
-    rx, ry = cv2.Sobel(r, cv2.CV_32F, 1, 0), cv2.Sobel(r, cv2.CV_32F, 0, 1)
-    den = sx * sx + sy * sy
-    g2t, g2r = tx * tx + ty * ty, rx * rx + ry * ry
-    purity = g2t / np.maximum(g2t + 4.0 * g2r, 1e-12)
-    # rise of the minimum channel along the gradient of the total, where the chromatic range stays
-    w = (tx * sx + ty * sy) * purity**2
-    v = vote & (den > 1e-10) & (w > 0)
-    n = int(v.sum())
-    if n < min_votes:
-        return None, 0.0, n
-    wv = w[v].astype(np.float64)
-    gamma = np.empty(3)
-    spread = 0.0
-    for c in range(3):  # three channels, each vectorised over the voters
-        ch = np.ascontiguousarray(img[..., c])
-        g = ((cv2.Sobel(ch, cv2.CV_32F, 1, 0) * sx + cv2.Sobel(ch, cv2.CV_32F, 0, 1) * sy) / np.maximum(den, 1e-10))[v]
-        q1, med, q3 = _weighted_quantiles(g.astype(np.float64), wv, (0.25, 0.5, 0.75))
-        gamma[c] = med
-        spread = max(spread, 0.5 * (q3 - q1))
-    if not np.all(gamma > 0):
-        return None, 0.0, n
-    return gamma / gamma.sum(), float(1.0 / (1.0 + (spread / spread_scale) ** 2)), n
+    return InverseIntensityVotes(rgb, vote).estimate(np.ones(3), min_votes=min_votes, spread_scale=spread_scale)
+
+
+class InverseIntensityVotes:
+    """The voters of one image, for :func:`illuminant_chromaticity` under several illuminant normalisations.
+
+    The estimate is wanted for ``rgb / e`` at several ``e`` (the safeguarded fixed point and the
+    split-half test of :mod:`algorithms.highlights._core`). Blur and derivatives are linear, so the
+    smoothed image and its per-channel Sobel derivatives (at the voters) are computed once and
+    divided by ``e``; only the minimum and the range of the channels are not linear, and are
+    differentiated again for each ``e``. Results are those of the direct computation up to float32
+    rounding. The last normalisation's per-voter estimates are kept, so a subset of the voters
+    (``subset=``) at the same ``e`` costs only its weighted medians.
+
+    Parameters
+    ----------
+    rgb : (h, w, 3) float
+        Linear image (not normalised).
+    vote : (h, w) bool
+        The voters (every later ``subset`` is a subset of them).
+    """
+
+    def __init__(self, rgb: np.ndarray, vote: np.ndarray):
+        img = cv2.GaussianBlur(np.ascontiguousarray(rgb, np.float32), (0, 0), 1.0)
+        self.where = np.flatnonzero(vote)
+        self.ch = ch = [np.ascontiguousarray(img[..., c]) for c in range(3)]
+        # per channel, at the voters: d/dx and d/dy of the smoothed image (Sobel, OpenCV's border)
+        self.dx = [cv2.Sobel(x, cv2.CV_32F, 1, 0).ravel()[self.where] for x in ch]
+        self.dy = [cv2.Sobel(x, cv2.CV_32F, 0, 1).ravel()[self.where] for x in ch]
+        self._last = None
+
+    def estimate(self, e, subset: np.ndarray | None = None, *, min_votes: int = 100,
+                 spread_scale: float = 0.03) -> tuple[np.ndarray | None, float, int]:
+        """``(gamma, confidence, votes)`` of ``rgb / e`` (see :func:`illuminant_chromaticity`).
+
+        ``subset`` (``(h, w)`` bool, optional): only the voters within it vote.
+        """
+        e = np.asarray(e, np.float64)
+        if self._last is None or not np.array_equal(self._last[0], e):
+            self._last = (e.copy(), self._terms(e))
+        w, g = self._last[1]
+        if subset is not None:
+            keep = np.flatnonzero(subset.ravel()[self.where])
+            w, g = w[keep], [x[keep] for x in g]
+        v = np.flatnonzero(w > 0)
+        n = int(v.size)
+        if n < min_votes:
+            return None, 0.0, n
+        wv = w[v].astype(np.float64)
+        gamma = np.empty(3)
+        spread = 0.0
+        for c in range(3):  # three channels, each vectorised over the voters
+            q1, med, q3 = _weighted_quantiles(g[c][v].astype(np.float64), wv, (0.25, 0.5, 0.75))
+            gamma[c] = med
+            spread = max(spread, 0.5 * (q3 - q1))
+        if not np.all(gamma > 0):
+            return None, 0.0, n
+        return gamma / gamma.sum(), float(1.0 / (1.0 + (spread / spread_scale) ** 2)), n
+
+    def _terms(self, e: np.ndarray) -> tuple[np.ndarray, list]:
+        """Per voter: weight ``w`` (<= 0: no vote) and the three ratios ``dI_c / d(sum I)`` of ``rgb / e``."""
+        inv = [np.float32(1.0 / x) for x in e]
+        a, b, c = (x * k for x, k in zip(self.ch, inv))
+        t = np.minimum(np.minimum(a, b), c)
+        r = np.maximum(np.maximum(a, b), c) - t  # range of the specular-free colour: white light leaves it
+        at = self.where
+        tx, ty = cv2.Sobel(t, cv2.CV_32F, 1, 0).ravel()[at], cv2.Sobel(t, cv2.CV_32F, 0, 1).ravel()[at]
+        rx, ry = cv2.Sobel(r, cv2.CV_32F, 1, 0).ravel()[at], cv2.Sobel(r, cv2.CV_32F, 0, 1).ravel()[at]
+        dx = [d * k for d, k in zip(self.dx, inv)]
+        dy = [d * k for d, k in zip(self.dy, inv)]
+        sx, sy = dx[0] + dx[1] + dx[2], dy[0] + dy[1] + dy[2]
+        den = sx * sx + sy * sy
+        g2t, g2r = tx * tx + ty * ty, rx * rx + ry * ry
+        purity = g2t / np.maximum(g2t + 4.0 * g2r, 1e-12)
+        # rise of the minimum channel along the gradient of the total, where the chromatic range stays
+        w = (tx * sx + ty * sy) * purity**2 * (den > 1e-10)
+        inv_den = 1.0 / np.maximum(den, 1e-10)
+        return w, [(dx[k] * sx + dy[k] * sy) * inv_den for k in range(3)]
 
 
 #: white-light locus: blackbody colours 2000 K - 10000 K in linear sRGB (max channel 1), from the

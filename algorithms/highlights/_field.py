@@ -127,6 +127,11 @@ def specular_field(J: np.ndarray, usable: np.ndarray, sigma, p: HighlightParams,
     return (field * (conf > 0)).astype(np.float32), conf.astype(np.float32), stats
 
 
+def _at(mask: np.ndarray) -> np.ndarray:
+    """Flat indices of ``mask``: several gathers through them are much faster than boolean indexing each."""
+    return np.flatnonzero(mask)
+
+
 def _hue_bins(C: np.ndarray, n_hues: int) -> np.ndarray:
     """Hue bin (``0 .. n_hues - 1``) of each colour: its angle in the chromatic plane (adding white leaves it)."""
     hue = np.arctan2(np.sqrt(3.0) * (C[..., 1] - C[..., 2]), 2 * C[..., 0] - C[..., 1] - C[..., 2])
@@ -188,7 +193,8 @@ def _faint_ink_caps(J, candidates, b, sig, p: HighlightParams) -> np.ndarray:
     rs = np.maximum(np.maximum(Js[..., 0], Js[..., 1]), Js[..., 2]) - ts
     faint = candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts)
     hs = np.zeros(faint.shape, np.int32)
-    hs[faint] = _hue_bins(Js[faint], p.n_hues)  # (only where needed: the arctangent is not cheap)
+    fi = _at(faint)
+    hs.ravel()[fi] = _hue_bins(Js.reshape(-1, 3)[fi], p.n_hues)  # (only where needed: the arctangent is not cheap)
     faint &= ~np.isfinite(b[hs])
     if int(faint.sum()) < 20:
         return cap
@@ -207,7 +213,8 @@ def _faint_ink_caps(J, candidates, b, sig, p: HighlightParams) -> np.ndarray:
     ok = faint & have[hs]
     est, var = _per_pixel(gs, ms, hs, q, bf, sig_s, ok)
     spread = np.sqrt(var + np.square(u[hs] * ms))
-    cap[ok] = (est + p.ici_gamma * spread)[ok]
+    oi = _at(ok)
+    cap.ravel()[oi] = est.ravel()[oi] + p.ici_gamma * spread.ravel()[oi]
     return cap
 
 
@@ -223,8 +230,10 @@ def _ink_directions(J: np.ndarray, hb: np.ndarray, bright: np.ndarray, n_hues: i
     (the per-pixel ``min`` / ``max`` of noisy channels are not).
     """
     g = (J[..., 0] + J[..., 1] + J[..., 2]) / 3.0
-    hbb = hb[bright]
-    d = np.stack([np.bincount(hbb, weights=(J[..., c] - g)[bright], minlength=n_hues) for c in range(3)], -1)
+    bi = _at(bright)
+    hbb, gb = hb.ravel()[bi], g.ravel()[bi]
+    Jb = J.reshape(-1, 3)[bi]
+    d = np.stack([np.bincount(hbb, weights=Jb[:, c] - gb, minlength=n_hues) for c in range(3)], -1)
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     return (d / np.maximum(norm, 1e-12)).astype(np.float32)
 
@@ -278,6 +287,7 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
     interval of pixels without an estimate of their own from above (:func:`_faint_ink_caps`).
     """
     field = sd = None
+    dens = []  # the blurred inlier weights of the rounds whose inliers are ``pure`` (k <= 1)
     s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
     # spikes (1-2 px: ink-ink edge pixels) stand above the 3 x 3 opening; a highlight's profile does not
     spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
@@ -289,7 +299,7 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
             dev = (s_pix - field) / np.sqrt(var_pix)
             inl = pure & (dev < HI_SD) & (dev > -p.outlier_sd)
         field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
-                              p.ici_gamma, cap)
+                              p.ici_gamma, cap, dens if k <= 1 else None)
         if k + 1 < p.refine_rounds:
             if k == 0:  # the inks' ratios made consistent with the field of the other inks around them
                 b = _cross_ratios(g, m, hb, b, field, bright & inl, inl, p.n_hues)
@@ -320,8 +330,9 @@ def _cross_ratios(g, m, hb, b, field, voters, inl, n_hues: int) -> np.ndarray:
     gr, gc = -(-rows // f), -(-cols // f)
     blk = ((np.arange(rows, dtype=np.int32)[:, None] // f) * gc + np.arange(cols, dtype=np.int32)[None, :] // f)
     n, nb = n_hues, gr * gc
-    key = (hb * nb + blk)[inl]
-    sf = np.bincount(key, weights=field[inl], minlength=n * nb).reshape(n, gr, gc).astype(np.float32)
+    ii = _at(inl)
+    key = hb.ravel()[ii] * nb + blk.ravel()[ii]
+    sf = np.bincount(key, weights=field.ravel()[ii], minlength=n * nb).reshape(n, gr, gc).astype(np.float32)
     sw = np.bincount(key, minlength=n * nb).reshape(n, gr, gc).astype(np.float32)
     for j in np.nonzero(sw.reshape(n, -1).sum(1) > 0)[0]:  # one blur per hue bin with inliers, on the block grid
         sf[j] = cv2.GaussianBlur(sf[j], (0, 0), CROSS_SCALE / f, borderType=cv2.BORDER_REFLECT)
@@ -329,19 +340,19 @@ def _cross_ratios(g, m, hb, b, field, voters, inl, n_hues: int) -> np.ndarray:
     bf, bw = sf.reshape(n, -1), sw.reshape(n, -1)
     tf, tw = bf.sum(0), bw.sum(0)
     out = np.asarray(b, np.float64).copy()
-    v = voters.ravel()
+    v = _at(voters)
     hv, bv, gv = hb.ravel()[v], blk.ravel()[v], g.ravel()[v]
     inv = 1.0 / np.maximum(m.ravel()[v], 1e-6)
     for k in np.nonzero(np.isfinite(b) & (np.bincount(hv, minlength=n) >= 20))[0]:  # loop over inks
         near = [(k + d) % n for d in (-1, 0, 1)]
-        sel = hv == k
+        sel = np.flatnonzero(hv == k)
         bb = bv[sel]
-        den = tw[bb] - bw[near][:, bb].sum(0)
-        ok = den > CROSS_SUPPORT * f * f  # (block sums: f^2 pixels per block)
-        if ok.sum() < 20:
+        den = (tw - bw[near].sum(0))[bb]  # the other inks' inlier weight and field sums at the ink's voters
+        ok = np.flatnonzero(den > CROSS_SUPPORT * f * f)  # (block sums: f^2 pixels per block)
+        if ok.size < 20:
             continue
-        f_other = (tf[bb] - bf[near][:, bb].sum(0))[ok] / den[ok]
-        out[k] = float(np.median((gv[sel][ok] - f_other) * inv[sel][ok]))
+        f_other = (tf - bf[near].sum(0))[bb[ok]] / den[ok]
+        out[k] = float(np.median((gv[sel[ok]] - f_other) * inv[sel[ok]]))
     return out
 
 
@@ -369,8 +380,9 @@ def _mixtures(m: np.ndarray, known: np.ndarray, sig, radius: int) -> np.ndarray:
 def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray, n_hues: int, *, fallback: np.ndarray,
                  min_count: int = 20) -> np.ndarray:
     """Median of ``values[mask]`` per hue bin (one sort of ``(bin, value)`` keys); ``fallback`` where too few."""
-    hc = hb[mask]
-    v = np.clip(values[mask], -499.0, 499.0)
+    mi = _at(mask)
+    hc = hb.ravel()[mi]
+    v = np.clip(values.ravel()[mi], -499.0, 499.0)
     keys = np.sort(hc.astype(np.float64) * 1000.0 + v)
     counts = np.bincount(hc, minlength=n_hues)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -405,41 +417,55 @@ def _blur(x: np.ndarray, h: float) -> np.ndarray:
     return cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
 
 
-def _ici_mean(ws, wt, wv, gamma: float, cap=None):
+def _ici_mean(ws, wt, wv, gamma: float, cap=None, dens: list | None = None):
     """Per-pixel ICI choice among the normalised Gaussian means of ``ws / wt`` (``wv``: weighted variances).
 
     The variance of a normalised mean with kernel ``g`` is ``sum g^2 v / (sum g w)^2``,
     and ``g_h^2 = g_{h / sqrt 2} / (4 pi h^2)`` for a unit-sum Gaussian ``g_h``.
     Pixels without any inlier at any scale get ``sd = inf`` (not changed). ``cap``: an upper
     bound of the interval of pixels without their own estimate (a scale whose interval lies
-    wholly above it is not taken, nor any larger one).
+    wholly above it is not taken, nor any larger one). ``dens`` (optional list): the blurred
+    weights per scale, filled when empty and reused when not (the caller's rounds with the same
+    inliers ``wt``).
+
+    The per-pixel arithmetic and masks are OpenCV's (``uint8`` masks 0 / 255): the same IEEE
+    float32 operations as numpy's, on SIMD over both cores; numpy's masked selections on these
+    noisy masks cost about ten times an arithmetic pass.
     """
-    ws, wv = (wt * ws).astype(np.float32), (wt * wv).astype(np.float32)
-    own = wt > 0  # scale 0: the pixel's own estimate
-    est = np.where(own, ws, np.float32(0.0))
-    sd = np.where(own, np.sqrt(wv), np.float32(np.inf))
-    lo, hi = est - gamma * sd, est + gamma * sd  # (-inf, inf) where not own
+    wt = np.ascontiguousarray(wt, np.float32)
+    ws, wv = cv2.multiply(wt, np.ascontiguousarray(ws, np.float32)), cv2.multiply(wt, np.ascontiguousarray(wv, np.float32))
+    own = cv2.compare(wt, 0.0, cv2.CMP_GT)  # scale 0: the pixel's own estimate
+    not_own = cv2.bitwise_not(own)
+    inf = np.full(wt.shape, np.inf, np.float32)
+    est = ws.copy()  # (0 where not own)
+    sd = cv2.copyTo(inf, not_own, cv2.sqrt(wv))
+    g = float(gamma)
+    lo, hi = cv2.subtract(est, cv2.multiply(sd, g)), cv2.add(est, cv2.multiply(sd, g))  # (-inf, inf) where not own
     if cap is not None:
-        hi = np.where(own, hi, np.minimum(hi, cap))
-    alive = np.ones(wt.shape, bool)
-    support = np.where(own, np.float32(1e-3), np.float32(MIN_SUPPORT))  # interpolate, do not extrapolate
-    for h in ICI_SCALES:
-        den = _blur(wt, h)
-        inv = 1.0 / np.maximum(den, 1e-6)
-        e = _blur(ws, h) * inv
-        d = np.sqrt(np.maximum(_blur(wv, h / np.sqrt(2.0)), 0.0) * np.float32(1.0 / (4.0 * np.pi * h * h))) * inv
-        ok = den > support
-        d[~ok] = np.inf  # too few inliers within reach: no constraint, not taken (no extrapolation)
-        nlo = np.maximum(lo, e - gamma * d)
-        nhi = np.minimum(hi, e + gamma * d)
-        alive &= nlo <= nhi
-        take = alive & ok
-        np.copyto(est, e, where=take)
-        np.copyto(sd, d, where=take)
-        lo, hi = nlo, nhi  # (a dead pixel's interval no longer matters: it never takes a scale again)
-        own &= ~take
+        cv2.copyTo(cv2.min(hi, np.ascontiguousarray(cap, np.float32)), not_own, hi)
+    support = np.full(wt.shape, MIN_SUPPORT, np.float32)  # interpolate, do not extrapolate
+    support[own > 0] = 1e-3
+    alive = np.full(wt.shape, 255, np.uint8)
+    fill = dens is not None and not dens
+    for i, h in enumerate(ICI_SCALES):
+        den = _blur(wt, h) if dens is None or fill else dens[i]
+        if fill:
+            dens.append(den)
+        inv = cv2.divide(1.0, cv2.max(den, 1e-6))
+        e = cv2.multiply(_blur(ws, h), inv)
+        d = cv2.multiply(cv2.sqrt(cv2.multiply(cv2.max(_blur(wv, h / np.sqrt(2.0)), 0.0), 1.0 / (4.0 * np.pi * h * h))), inv)
+        ok = cv2.compare(den, support, cv2.CMP_GT)
+        cv2.copyTo(inf, cv2.bitwise_not(ok), d)  # too few inliers within reach: no constraint, not taken
+        gd = cv2.multiply(d, g)
+        lo = cv2.max(lo, cv2.subtract(e, gd))
+        hi = cv2.min(hi, cv2.add(e, gd))
+        alive = cv2.bitwise_and(alive, cv2.compare(lo, hi, cv2.CMP_LE))
+        take = cv2.bitwise_and(alive, ok)
+        cv2.copyTo(e, take, est)
+        cv2.copyTo(d, take, sd)
+        own = cv2.bitwise_and(own, cv2.bitwise_not(take))  # (a dead pixel never takes a scale again)
     # a pixel left at scale 0 is judged on its own noise: twice the deviations (a lone noisy pixel is not a highlight)
-    sd[own] *= 2.0
+    cv2.copyTo(cv2.multiply(sd, 2.0), own, sd)
     return est, sd
 
 
@@ -469,11 +495,12 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
         The share of the noise bias left uncorrected (0 with ``deconvolve``).
     """
     n_hues = p.n_hues
-    hc, rc = hb[bright], np.clip(ratio[bright], 0.0, 999.0)
+    bi = _at(bright)
+    hc, rc = hb.ravel()[bi], np.clip(ratio.ravel()[bi], 0.0, 999.0)
     key = hc.astype(np.float64) * 1000.0 + rc
     order = np.argsort(key)
     keys = key[order]
-    sd_sorted = sd_ratio[bright][order]
+    sd_sorted = sd_ratio.ravel()[bi][order]
     counts = np.bincount(hc, minlength=n_hues)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     a = np.full(n_hues, np.inf, np.float32)
@@ -514,9 +541,9 @@ def _smooth_field(s_pix: np.ndarray, known: np.ndarray, t: np.ndarray, radius: i
     have = known & (opened > -1e2)
     opened = np.maximum(opened, 0.0)
     # achromatic pixels (paper, text) and uncovered ones: normalised Gaussian interpolation of the chromatic field
-    spread = 3.0 * k
-    num = cv2.GaussianBlur(np.where(have, opened, 0.0).astype(np.float32), (0, 0), spread)
-    den = cv2.GaussianBlur(have.astype(np.float32), (0, 0), spread)
+    spread = 3.0 * k  # (a wide Gaussian: on the reduced grid of :func:`_blur`)
+    num = _blur(np.where(have, opened, 0.0), spread)
+    den = _blur(have.astype(np.float32), spread)
     interp = np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0)
     field = cv2.GaussianBlur(np.where(have, opened, interp).astype(np.float32), (0, 0), 1.0)
     return np.clip(np.minimum(field, t), 0.0, None)
