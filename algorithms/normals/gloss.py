@@ -354,23 +354,26 @@ def nnls(G: np.ndarray, c: np.ndarray, x: np.ndarray, sweeps: int) -> np.ndarray
 NNLS_KKT = 1e-6
 
 
-def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int | None = None) -> np.ndarray:
+def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int | None = None, *,
+                    full_start: bool = False) -> np.ndarray:
     """Exact non-negative least squares ``min x^T G x - 2 c^T x, x >= 0`` per pixel, in place on ``x (a, n)``.
 
     The active-set method of Lawson & Hanson (1974, ch. 23), all pixels at
     once, warm-started from the support of the feasible ``x`` (``x >= 0``;
-    the diffuse coefficient ``x_0`` starts in the support). Each pass is one
-    batched Cholesky solve on the current supports; a pixel whose solution
-    is infeasible steps back to the boundary and drops the coefficients it
-    reaches, a feasible one adds its most violated coefficient (KKT
-    gradient above :data:`NNLS_KKT`) or stops. Pixels that stopped leave the
-    batch, so a warm start close to the solution costs about one solve.
-    After ``max_passes`` (default ``3 a``) the remaining pixels keep their
-    last feasible iterate.
+    the diffuse coefficient ``x_0`` starts in the support; ``full_start``:
+    every coefficient does, which takes a cold start to the solution in a
+    few passes instead of one per coefficient). Each pass is one batched
+    Cholesky solve on the current supports; a pixel whose solution is
+    infeasible steps back towards it up to the boundary and drops the
+    coefficients it reaches, a feasible one adds its most violated
+    coefficient (KKT gradient above :data:`NNLS_KKT`) or stops. Pixels that
+    stopped leave the batch, so a warm start close to the solution costs
+    about one solve. After ``max_passes`` (default ``3 a``) the remaining
+    pixels keep their last feasible iterate.
     """
     a, npx = x.shape
     passes = 3 * a if max_passes is None else max_passes
-    act = x > 0
+    act = np.ones_like(x, bool) if full_start else x > 0
     act[0] = True
     cols = np.arange(npx)
     Gw, cw, xw = G, c, x.copy()
@@ -379,15 +382,17 @@ def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int
         z[~act] = 0
         bad = act & ~(z > 0)  # infeasible (or not finite) on the support
         infeasible = bad.any(axis=0)
-        # infeasible: move from x towards z until the first coefficient reaches 0; it leaves the support
-        ratio = np.where(bad, xw / np.maximum(xw - np.where(np.isfinite(z), z, -np.inf), 1e-300), np.inf)
-        alpha = np.where(infeasible, np.clip(ratio.min(axis=0), 0, 1), 1.0)
-        zs = np.where(np.isfinite(z), z, xw)
-        xw += alpha * (zs - xw)
-        hit = bad & (ratio <= alpha)
-        xw[hit] = 0
-        np.maximum(xw, 0, out=xw)
-        act &= ~hit
+        out = np.flatnonzero(infeasible)
+        if out.size:  # move from x towards z until the first coefficient reaches 0; it leaves the support
+            xo, zo, bo = xw[:, out], z[:, out], bad[:, out]
+            zo = np.where(np.isfinite(zo), zo, xo)
+            ratio = np.where(bo, xo / np.maximum(xo - zo, 1e-300), np.inf)
+            alpha = np.clip(ratio.min(axis=0), 0, 1)
+            z[:, out] = np.maximum(xo + alpha * (zo - xo), 0)
+            hit = bo & (ratio <= alpha)
+            z[:, out] *= ~hit
+            act[:, out] &= ~hit
+        xw = z
         # feasible: add the most violated coefficient, or stop
         grad = cw - np.einsum("abn,bn->an", Gw, xw)
         limit = NNLS_KKT * np.sqrt(np.maximum(np.einsum("aan->an", Gw) * np.maximum(np.einsum("an,an->n", cw, xw), 0), 0))
@@ -403,6 +408,8 @@ def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int
         cols, Gw, cw, xw, act = cols[keep], Gw[:, :, keep], cw[:, keep], xw[:, keep], act[:, keep]
     x[:, cols] = xw
     return x
+
+
 def predict(B: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """``(k, n)`` model intensities ``sum_a theta_a B_a``."""
     out = B[0] * theta[0].astype(np.float32)
@@ -458,14 +465,15 @@ class _State:
         return _State(**{name: np.take(getattr(self, name), keep, axis=-1) for name in self.__slots__})
 
 
-def _evaluate(geom: LobeGeometry, y, w, n, theta, terms, sweeps: int | None) -> _State:
+def _evaluate(geom: LobeGeometry, y, w, n, theta, terms, sweeps: int | None, cold: bool = False) -> _State:
     """Basis, NNLS coefficients (warm-started from ``theta``, in place) and residuals at normals ``n``.
 
-    ``sweeps``: coordinate-descent sweeps of :func:`nnls`; None: the exact :func:`nnls_active_set`.
+    ``sweeps``: coordinate-descent sweeps of :func:`nnls`; None: the exact :func:`nnls_active_set`
+    (from the full support when ``cold``).
     """
     B, cl, x = basis_images(geom, n, terms)
     G, c = gram(B, w, y)
-    theta = nnls_active_set(G, c, theta) if sweeps is None else nnls(G, c, theta, sweeps)
+    theta = nnls_active_set(G, c, theta, full_start=cold) if sweeps is None else nnls(G, c, theta, sweeps)
     r = y - predict(B, theta)
     cost = np.einsum("kn,kn->n", w * r, r, dtype=np.float64)
     return _State(n=n, theta=theta, B=B, cl=cl, x=x, G=G, r=r, cost=cost)
@@ -550,7 +558,7 @@ def gloss_fit(
     idx = np.arange(npx)
     yw, gw, ww, uw = y, geom, W, usable
     sweeps = None if exact else NNLS_SWEEPS
-    st = _evaluate(gw, yw, ww, N.copy(), theta, terms, None if exact else 4 * NNLS_SWEEPS)
+    st = _evaluate(gw, yw, ww, N.copy(), theta, terms, None if exact else 4 * NNLS_SWEEPS, cold=True)
     start, grow, shrink = damping
     lam = np.full(npx, start)
     live = np.ones(npx, bool)
@@ -712,11 +720,13 @@ def ambient_pixels(geom: LobeGeometry, usable: np.ndarray) -> np.ndarray:
     count = np.maximum(w.sum(axis=0), 1)
     u = geom.u
     mean = (matmul_cols(geom.ut, w) if geom.shared else np.einsum("ckn,kn->cn", u, w)) / count
+    if geom.shared:
+        second = matmul_cols(np.stack([u[:, i] * u[:, j] for i, j in _TRIU]), w)
+    else:
+        second = np.stack([np.einsum("kn,kn->n", u[i] * u[j], w) for i, j in _TRIU])
     cov = np.empty((w.shape[1], 3, 3))
-    for i, j in _TRIU:
-        uu = u[:, i] * u[:, j] if geom.shared else u[i] * u[j]
-        m = (uu @ w if geom.shared else np.einsum("kn,kn->n", uu, w)) / count
-        cov[:, i, j] = cov[:, j, i] = m - mean[i] * mean[j]
+    for row, (i, j) in enumerate(_TRIU):
+        cov[:, i, j] = cov[:, j, i] = second[row] / count - mean[i] * mean[j]
     return (np.linalg.eigvalsh(cov)[:, 0] >= AMBIENT_SPREAD).astype(np.float32)
 
 

@@ -181,10 +181,11 @@ def test_solve_spd_on_a_support_is_the_masked_system():
     np.testing.assert_allclose(solve_spd(G, b, act), solve_spd(masked_system(G, act), b), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("warm", [False, True])
-def test_active_set_nnls_is_exact(warm):
-    """Batched Lawson-Hanson against scipy's NNLS, pixel by pixel, from the diffuse-only start and from a
-    perturbed solution (the refit's warm start); the coordinate-descent sweeps stay above its minimum."""
+@pytest.mark.parametrize("start", ["diffuse", "full", "warm"])
+def test_active_set_nnls_is_exact(start):
+    """Batched Lawson-Hanson against scipy's NNLS, pixel by pixel, from the diffuse-only start (with the
+    diffuse or the full support) and from a perturbed solution (the refit's warm start); the
+    coordinate-descent sweeps stay above its minimum."""
     from scipy.optimize import nnls as scipy_nnls
 
     from algorithms.normals.gloss import nnls, nnls_active_set
@@ -198,9 +199,9 @@ def test_active_set_nnls_is_exact(warm):
     ref = np.array([scipy_nnls(B[:, :, j].T, y[:, j])[0] for j in range(n)]).T
     x0 = np.zeros((a, n))
     x0[0] = 1
-    if warm:
+    if start == "warm":
         x0 = np.maximum(ref + 0.05 * rng.standard_normal(ref.shape) * (ref > 0), 0)
-    x = nnls_active_set(G, c, x0.copy())
+    x = nnls_active_set(G, c, x0.copy(), full_start=start == "full")
     np.testing.assert_allclose(x, ref, atol=1e-9)
     assert (x >= 0).all() and ((ref > 0).sum(axis=0) > 1).mean() > 0.3  # lobes in the support, not only diffuse
 
