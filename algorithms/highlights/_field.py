@@ -150,11 +150,13 @@ def _refined_field(J, t, hb, chromatic, bright, sig, p: HighlightParams, usable)
     m = q[hb, 0] * J[..., 0] + q[hb, 1] * J[..., 1] + q[hb, 2] * J[..., 2]  # chroma along the bin's ink
     chromatic = chromatic & (m > 4.0 * sref)
     bright = bright & (m > 6.0 * sref)
-    ratio = g / np.maximum(m, 1e-6)
     # ink ratios from every chromatic pixel that is not an ink-paper mixture: selecting the well-exposed
     # ones instead (``bright``) selects by the glow too at high noise (only pixels lit and glowing pass)
     mixed = _mixtures(m, chromatic, sig, p.field_radius)
-    b, b_unc = _ink_ratios(hb, ratio, _ratio_sd(ratio, m, hb, q, sig), chromatic & ~mixed, p, deconvolve=True,
+    vi = _at(chromatic & ~mixed)
+    hv, mv = hb.ravel()[vi], m.ravel()[vi]
+    ratio = g.ravel()[vi] / np.maximum(mv, 1e-6)
+    b, b_unc = _ink_ratios(hv, ratio, _ratio_sd(ratio, mv, hv, q, sig), None, p, deconvolve=True,
                            percentile=p.refine_percentile)
     known = chromatic & np.isfinite(b[hb])
     cap = _faint_ink_caps(J, usable & ~chromatic, b, sig, p)
@@ -191,30 +193,34 @@ def _faint_ink_caps(J, candidates, b, sig, p: HighlightParams) -> np.ndarray:
     Js = cv2.GaussianBlur(np.ascontiguousarray(J, np.float32), (0, 0), h)
     ts = np.minimum(np.minimum(Js[..., 0], Js[..., 1]), Js[..., 2])
     rs = np.maximum(np.maximum(Js[..., 0], Js[..., 1]), Js[..., 2]) - ts
-    faint = candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts)
-    hs = np.zeros(faint.shape, np.int32)
-    fi = _at(faint)
-    hs.ravel()[fi] = _hue_bins(Js.reshape(-1, 3)[fi], p.n_hues)  # (only where needed: the arctangent is not cheap)
-    faint &= ~np.isfinite(b[hs])
-    if int(faint.sum()) < 20:
+    # from here on only the faint pixels' values (flat indices ``fi``, increasing) are computed
+    fi = _at(candidates & (rs > 8.0 * sref) & (rs > p.min_saturation * ts))
+    Jf = Js.reshape(-1, 3)[fi]
+    hf = _hue_bins(Jf, p.n_hues)
+    keep = np.flatnonzero(~np.isfinite(b[hf]))  # (hue bins without a ratio of their own)
+    if keep.size < 20:
         return cap
+    fi, Jf, hf = fi[keep], Jf[keep], hf[keep]
     sig_s = np.asarray(sig, np.float64) * ks
-    q = _ink_directions(Js, hs, faint, p.n_hues)
-    gs = (Js[..., 0] + Js[..., 1] + Js[..., 2]) / 3.0
-    ms = q[hs, 0] * Js[..., 0] + q[hs, 1] * Js[..., 1] + q[hs, 2] * Js[..., 2]
-    faint &= ms > 4.0 * sref
-    faint &= ~_mixtures(ms, faint, sig_s, p.field_radius)
+    q = _ink_directions(Jf[None], hf[None], np.ones((1, fi.size), bool), p.n_hues)
+    c0, c1, c2 = (np.ascontiguousarray(Jf[:, c]) for c in range(3))
+    gs = (c0 + c1 + c2) / 3.0
+    ms = q[hf, 0] * c0 + q[hf, 1] * c1 + q[hf, 2] * c2
+    keep = np.flatnonzero(ms > 4.0 * sref)
+    fi, hf, gs, ms = fi[keep], hf[keep], gs[keep], ms[keep]
+    full = np.zeros(cap.size, np.float32)
+    full[fi] = ms
+    keep = np.flatnonzero(~_mixtures(ms, None, sig_s, p.field_radius, top_of=full.reshape(cap.shape), at=fi))
+    fi, hf, gs, ms = fi[keep], hf[keep], gs[keep], ms[keep]
     ratio = gs / np.maximum(ms, 1e-6)
-    bf, _ = _ink_ratios(hs, ratio, _ratio_sd(ratio, ms, hs, q, sig_s), faint, p, deconvolve=True,
+    bf, _ = _ink_ratios(hf, ratio, _ratio_sd(ratio, ms, hf, q, sig_s), None, p, deconvolve=True,
                         percentile=p.refine_percentile)
-    med = _bin_medians(hs, ratio, faint, p.n_hues, fallback=np.full(p.n_hues, np.inf))
+    med = _bin_medians(hf, ratio, None, p.n_hues, fallback=np.full(p.n_hues, np.inf))
     have = np.isfinite(bf) & np.isfinite(med)
     u = np.where(have, np.maximum(np.where(have, med, 0.0) - np.where(have, bf, 0.0), 0.0), 0.0)
-    ok = faint & have[hs]
-    est, var = _per_pixel(gs, ms, hs, q, bf, sig_s, ok)
-    spread = np.sqrt(var + np.square(u[hs] * ms))
-    oi = _at(ok)
-    cap.ravel()[oi] = est.ravel()[oi] + p.ici_gamma * spread.ravel()[oi]
+    ok = np.flatnonzero(have[hf])
+    est, var = _per_pixel(gs[ok], ms[ok], hf[ok], q, bf, sig_s)
+    cap.ravel()[fi[ok]] = est + p.ici_gamma * np.sqrt(var + np.square(u[hf[ok]] * ms[ok]))
     return cap
 
 
@@ -251,19 +257,20 @@ def _ratio_sd(ratio, m, hb, q, sig):
     return np.sqrt(np.maximum(v, 0.0)) / np.maximum(m, 1e-6)
 
 
-def _per_pixel(g, m, hb, q, b, sig, known):
+def _per_pixel(g, m, hb, q, b, sig):
     """``(s, var)``: per-pixel specular estimate ``s = mean(J) - b m`` and its noise variance.
 
     An ink is ``rho = |P rho| (q + b (1, 1, 1))`` (``q`` its unit chroma
     direction, ``b`` its whiteness ratio); a pixel ``J = m_d rho + s (1, 1, 1)``
     has chroma ``m = q . J`` and grey level ``g = mean(J) = b m + s``. Both are
     linear in ``J`` (unbiased under noise), ``var = var g + b^2 var m - 2 b cov``
-    with the channel noise ``sig``.
+    with the channel noise ``sig``. Both are finite everywhere (``s = g`` in a bin without a
+    ratio); the caller knows which pixels have an estimate.
     """
     bk = np.where(np.isfinite(b), b, 0.0)
     var_g, var_m, cov = _noise_moments(q, sig)
-    var = (var_g + bk * bk * var_m - 2.0 * bk * cov)[hb].astype(np.float32)
-    s = np.where(known, g - bk[hb].astype(np.float32) * m, np.inf).astype(np.float32)
+    var = (var_g + bk * bk * var_m - 2.0 * bk * cov).astype(np.float32)[hb]
+    s = (g - bk.astype(np.float32)[hb] * m).astype(np.float32, copy=False)
     return s, var
 
 
@@ -288,9 +295,10 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
     """
     field = sd = None
     dens = []  # the blurred inlier weights of the rounds whose inliers are ``pure`` (k <= 1)
-    s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
+    s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig)  # (finite: the inliers are known pixels)
     # spikes (1-2 px: ink-ink edge pixels) stand above the 3 x 3 opening; a highlight's profile does not
-    spikes = s_pix > _smooth_field(s_pix, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
+    s_known = np.where(known, s_pix, np.float32(np.inf))
+    spikes = s_known > _smooth_field(s_known, known, np.full_like(s_pix, np.inf), 1) + p.outlier_sd * np.sqrt(var_pix)
     pure = known & ~mixed & ~spikes  # (mixed: :func:`_mixtures` of the chromatic pixels)
     for k in range(p.refine_rounds):
         if k <= 1:  # every pure pixel: no field yet (k = 0), or one from other ratios (k = 1: after the cross update)
@@ -298,15 +306,14 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
         else:
             dev = (s_pix - field) / np.sqrt(var_pix)
             inl = pure & (dev < HI_SD) & (dev > -p.outlier_sd)
-        field, sd = _ici_mean(np.where(inl, s_pix, 0.0), inl.astype(np.float32), np.where(inl, var_pix, 0.0),
-                              p.ici_gamma, cap, dens if k <= 1 else None)
+        field, sd = _ici_mean(s_pix, inl.astype(np.float32), var_pix, p.ici_gamma, cap, dens if k <= 1 else None)
         if k + 1 < p.refine_rounds:
             if k == 0:  # the inks' ratios made consistent with the field of the other inks around them
                 b = _cross_ratios(g, m, hb, b, field, bright & inl, inl, p.n_hues)
             else:  # then with their own inliers' field
                 b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
                                                       p.n_hues, fallback=b), b)
-            s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig, known)
+            s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig)
     return field, sd
 
 
@@ -363,26 +370,39 @@ CROSS_SCALE = 8.0
 CROSS_SUPPORT = 0.2
 
 
-def _mixtures(m: np.ndarray, known: np.ndarray, sig, radius: int) -> np.ndarray:
+def _mixtures(m: np.ndarray, known: np.ndarray | None, sig, radius: int, *, top_of: np.ndarray | None = None,
+              at: np.ndarray | None = None) -> np.ndarray:
     """Pixels whose chroma ``m`` falls clearly below the largest of their neighbourhood: ink mixed with paper.
 
     A halftone or ink-edge pixel that mixes an ink with paper (or another ink)
     has less chroma than a pure pixel of the ink beside it, and overestimates
     ``s``; a specular highlight leaves the chroma (``m = m_d |P rho|``, smooth).
     Tolerance: 5 % (shading over the window) plus 3 noise deviations.
+    ``top_of`` (optional): the ``(h, w)`` image whose dilation is the neighbourhood's largest
+    chroma (``m`` where ``known``, 0 elsewhere, by default); ``at``: flat indices of the pixels
+    whose values ``m`` holds (then the result is for those pixels only).
     """
     k = 2 * max(radius, 1) + 1
     se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    top = cv2.dilate(np.where(known, m, 0.0).astype(np.float32), se, borderType=cv2.BORDER_REPLICATE)
+    src = np.where(known, m, 0.0).astype(np.float32) if top_of is None else top_of
+    top = cv2.dilate(src, se, borderType=cv2.BORDER_REPLICATE)
+    if at is not None:
+        top = top.ravel()[at]
     return m < 0.95 * top - 3.0 * float(np.sqrt(np.mean(np.square(sig))))
 
 
-def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray, n_hues: int, *, fallback: np.ndarray,
+def _bin_medians(hb: np.ndarray, values: np.ndarray, mask: np.ndarray | None, n_hues: int, *, fallback: np.ndarray,
                  min_count: int = 20) -> np.ndarray:
-    """Median of ``values[mask]`` per hue bin (one sort of ``(bin, value)`` keys); ``fallback`` where too few."""
-    mi = _at(mask)
-    hc = hb.ravel()[mi]
-    v = np.clip(values.ravel()[mi], -499.0, 499.0)
+    """Median of ``values[mask]`` per hue bin (one sort of ``(bin, value)`` keys); ``fallback`` where too few.
+
+    ``mask`` None: every value (``hb`` and ``values`` already gathered).
+    """
+    if mask is None:  # (every value)
+        hc, v = hb, np.clip(values, -499.0, 499.0)
+    else:
+        mi = _at(mask)
+        hc = hb.ravel()[mi]
+        v = np.clip(values.ravel()[mi], -499.0, 499.0)
     keys = np.sort(hc.astype(np.float64) * 1000.0 + v)
     counts = np.bincount(hc, minlength=n_hues)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -424,7 +444,8 @@ def _ici_mean(ws, wt, wv, gamma: float, cap=None, dens: list | None = None):
     and ``g_h^2 = g_{h / sqrt 2} / (4 pi h^2)`` for a unit-sum Gaussian ``g_h``.
     Pixels without any inlier at any scale get ``sd = inf`` (not changed). ``cap``: an upper
     bound of the interval of pixels without their own estimate (a scale whose interval lies
-    wholly above it is not taken, nor any larger one). ``dens`` (optional list): the blurred
+    wholly above it is not taken, nor any larger one). ``ws`` and ``wv`` must be finite (they
+    count only where ``wt > 0``). ``dens`` (optional list): the blurred
     weights per scale, filled when empty and reused when not (the caller's rounds with the same
     inliers ``wt``).
 
@@ -469,7 +490,7 @@ def _ici_mean(ws, wt, wv, gamma: float, cap=None, dens: list | None = None):
     return est, sd
 
 
-def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright: np.ndarray, p: HighlightParams,
+def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright: np.ndarray | None, p: HighlightParams,
                 *, deconvolve: bool = False, percentile: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Diffuse ratio of each hue bin (inf: too few pixels), from one sort of (bin, ratio) keys.
 
@@ -495,7 +516,7 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
         The share of the noise bias left uncorrected (0 with ``deconvolve``).
     """
     n_hues = p.n_hues
-    bi = _at(bright)
+    bi = slice(None) if bright is None else _at(bright)  # (None: every value)
     hc, rc = hb.ravel()[bi], np.clip(ratio.ravel()[bi], 0.0, 999.0)
     key = hc.astype(np.float64) * 1000.0 + rc
     order = np.argsort(key)
@@ -509,7 +530,7 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
         return a, np.zeros(n_hues)
     pct = p.ratio_percentile if percentile is None else percentile  # (refinement: ``refine_percentile``)
     pos = np.minimum(starts + np.floor(pct / 100.0 * np.maximum(counts - 1, 0)).astype(np.int64), keys.size - 1)
-    med_sd = np.array([np.median(sd_sorted[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
+    med_sd = np.array([_median(sd_sorted[st : st + c]) if c >= 20 else 0.0 for st, c in zip(starts, counts)])
     z = _z_of_percentile(pct)
     low = keys[pos] - np.arange(n_hues) * 1000.0
     if deconvolve:
@@ -527,6 +548,13 @@ def _ink_ratios(hb: np.ndarray, ratio: np.ndarray, sd_ratio: np.ndarray, bright:
         return a, np.zeros(n_hues)
     a[full] = (low + p.ratio_noise_correction * z * med_sd)[full]
     return a, abs(1.0 - p.ratio_noise_correction) * z * med_sd
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array by ``np.sort`` (vectorised; ``np.median``'s partition is several times slower)."""
+    srt = np.sort(x)
+    n = srt.size
+    return float(srt[n // 2]) if n % 2 else float((srt[n // 2 - 1] + srt[n // 2]) / 2)
 
 
 def _smooth_field(s_pix: np.ndarray, known: np.ndarray, t: np.ndarray, radius: int) -> np.ndarray:
