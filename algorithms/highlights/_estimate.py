@@ -68,11 +68,10 @@ def noise_sigma(rgb: np.ndarray, *, block: int = 16, percentile: float = 10.0, f
     return max(sigma, floor)
 
 
-def _weighted_quantiles(values: np.ndarray, weights: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
-    """Weighted quantiles ``qs`` (in [0, 1]) of ``values``."""
-    o = _argsort32(values)
-    cw = np.cumsum(weights[o])
-    return values[o][np.minimum(np.searchsorted(cw, np.asarray(qs) * cw[-1]), values.size - 1)]
+def _sorted_quantiles(values: np.ndarray, weights: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """Weighted quantiles ``qs`` (in [0, 1]) of ascending ``values`` with their ``weights``."""
+    cw = np.cumsum(weights)
+    return values[np.minimum(np.searchsorted(cw, np.asarray(qs) * cw[-1]), values.size - 1)]
 
 
 def _argsort32(values: np.ndarray) -> np.ndarray:
@@ -166,20 +165,21 @@ class InverseIntensityVotes:
         """
         e = np.asarray(e, np.float64)
         if self._last is None or not np.array_equal(self._last[0], e):
-            self._last = (e.copy(), self._terms(e))
-        w, g = self._last[1]
-        if subset is not None:
-            keep = np.flatnonzero(subset.ravel()[self.where])
-            w, g = w[keep], [x[keep] for x in g]
-        v = np.flatnonzero(w > 0)
-        n = int(v.size)
+            w, g = self._terms(e)
+            v = np.flatnonzero(w > 0)
+            gv = [x[v].astype(np.float64) for x in g]
+            # each channel's sort order over the voting pixels: a subset's is this order filtered
+            self._last = (e.copy(), v, w[v].astype(np.float64), gv, [_argsort32(x) for x in gv])
+        _, v, wv, gv, orders = self._last
+        member = None if subset is None else subset.ravel()[self.where][v]
+        n = int(v.size if member is None else np.count_nonzero(member))
         if n < min_votes:
             return None, 0.0, n
-        wv = w[v].astype(np.float64)
         gamma = np.empty(3)
         spread = 0.0
         for c in range(3):  # three channels, each vectorised over the voters
-            q1, med, q3 = _weighted_quantiles(g[c][v].astype(np.float64), wv, (0.25, 0.5, 0.75))
+            o = orders[c] if member is None else orders[c][member[orders[c]]]
+            q1, med, q3 = _sorted_quantiles(gv[c][o], wv[o], (0.25, 0.5, 0.75))
             gamma[c] = med
             spread = max(spread, 0.5 * (q3 - q1))
         if not np.all(gamma > 0):

@@ -350,16 +350,19 @@ def _cross_ratios(g, m, hb, b, field, voters, inl, n_hues: int) -> np.ndarray:
     v = _at(voters)
     hv, bv, gv = hb.ravel()[v], blk.ravel()[v], g.ravel()[v]
     inv = 1.0 / np.maximum(m.ravel()[v], 1e-6)
-    for k in np.nonzero(np.isfinite(b) & (np.bincount(hv, minlength=n) >= 20))[0]:  # loop over inks
+    counts = np.bincount(hv, minlength=n)
+    by_ink = np.argsort(hv.astype(np.int16), kind="stable")  # (a radix sort: each ink's voters in index order)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    for k in np.nonzero(np.isfinite(b) & (counts >= 20))[0]:  # loop over inks
         near = [(k + d) % n for d in (-1, 0, 1)]
-        sel = np.flatnonzero(hv == k)
+        sel = by_ink[starts[k] : starts[k + 1]]
         bb = bv[sel]
         den = (tw - bw[near].sum(0))[bb]  # the other inks' inlier weight and field sums at the ink's voters
         ok = np.flatnonzero(den > CROSS_SUPPORT * f * f)  # (block sums: f^2 pixels per block)
         if ok.size < 20:
             continue
         f_other = (tf - bf[near].sum(0))[bb[ok]] / den[ok]
-        out[k] = float(np.median((gv[sel[ok]] - f_other) * inv[sel[ok]]))
+        out[k] = _median((gv[sel[ok]] - f_other) * inv[sel[ok]])
     return out
 
 
@@ -464,9 +467,10 @@ def _ici_mean(ws, wt, wv, gamma: float, cap=None, dens: list | None = None):
     lo, hi = cv2.subtract(est, cv2.multiply(sd, g)), cv2.add(est, cv2.multiply(sd, g))  # (-inf, inf) where not own
     if cap is not None:
         cv2.copyTo(cv2.min(hi, np.ascontiguousarray(cap, np.float32)), not_own, hi)
-    support = np.full(wt.shape, MIN_SUPPORT, np.float32)  # interpolate, do not extrapolate
-    support[own > 0] = 1e-3
+    # interpolate, do not extrapolate
+    support = cv2.copyTo(np.full(wt.shape, 1e-3, np.float32), own, np.full(wt.shape, MIN_SUPPORT, np.float32))
     alive = np.full(wt.shape, 255, np.uint8)
+    taken = np.zeros(wt.shape, np.uint8)  # pixels that took a scale (no longer judged at scale 0)
     fill = dens is not None and not dens
     for i, h in enumerate(ICI_SCALES):
         den = _blur(wt, h) if dens is None or fill else dens[i]
@@ -484,9 +488,9 @@ def _ici_mean(ws, wt, wv, gamma: float, cap=None, dens: list | None = None):
         take = cv2.bitwise_and(alive, ok)
         cv2.copyTo(e, take, est)
         cv2.copyTo(d, take, sd)
-        own = cv2.bitwise_and(own, cv2.bitwise_not(take))  # (a dead pixel never takes a scale again)
+        taken = cv2.bitwise_or(taken, take)  # (a dead pixel never takes a scale again)
     # a pixel left at scale 0 is judged on its own noise: twice the deviations (a lone noisy pixel is not a highlight)
-    cv2.copyTo(cv2.multiply(sd, 2.0), own, sd)
+    cv2.copyTo(cv2.multiply(sd, 2.0), cv2.bitwise_and(own, cv2.bitwise_not(taken)), sd)
     return est, sd
 
 
