@@ -163,6 +163,11 @@ class Misalignment:
         inside) that the match removed before the shift: what moves every
         outline point alike (a glint-widened mask, the relief of integrated
         normals 2-3 px inside a shoulder) and is no misalignment.
+    stderr_px, stderr_mm : float, float or None
+        Standard error of the shift (the larger axis), from a jackknife over
+        the outline's directions (:func:`_sector_stderr`): how much the shift
+        depends on which part of the outline it rests on. A bias of the
+        outline that differs between the sides of the foil shows here.
     """
 
     dx_mm: float | None
@@ -175,6 +180,8 @@ class Misalignment:
     uncertain: bool = False
     reason: str | None = None
     offset_px: float = 0.0
+    stderr_px: float = 0.0
+    stderr_mm: float | None = None
 
     def to_dict(self) -> dict:
         r = lambda v: None if v is None else round(float(v), 4)  # noqa: E731
@@ -183,6 +190,7 @@ class Misalignment:
             "angle_deg": round(float(self.angle_deg), 2), "confidence": round(float(self.confidence), 3),
             "dx_px": round(float(self.dx_px), 3), "dy_px": round(float(self.dy_px), 3),
             "uncertain": bool(self.uncertain), "reason": self.reason, "offset_px": round(float(self.offset_px), 3),
+            "stderr_px": round(float(self.stderr_px), 3), "stderr_mm": r(self.stderr_mm),
         }
 
 
@@ -689,6 +697,39 @@ def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol:
     return s, b, resid, cond
 
 
+def _sector_stderr(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, b: float, sectors: int = 8,
+                   max_points: int = 4000, tol: float = 3.0) -> float:
+    """Jackknife standard error (px, the larger axis) of the ICP shift over the outline's directions.
+
+    The matched foil points are grouped by the direction of their emboss
+    normal into ``sectors`` equal sectors; the shift is refitted (with its
+    offset, from ``s``) without each sector holding at least 5 % of them, and
+    ``se = sqrt((K - 1) / K sum_k |s_k - mean|^2)`` per axis (Efron & Stein 1981;
+    a delete-a-group jackknife, the groups being the sides of the foil). Under
+    the model (a translation and a uniform offset) every side gives the same
+    shift and ``se`` is at the localisation noise; a bias of the outline that
+    differs between the sides (a foil edge lost next to print of its level on
+    one side, a shoulder that shades one way) moves the shift by what the
+    other sides cannot check, and shows as a large ``se``. ``p`` is evenly
+    subsampled to ``max_points`` (cost: ``sectors`` ICP refits).
+    """
+    from scipy.spatial import cKDTree
+
+    if p.shape[0] > max_points:
+        p = p[:: p.shape[0] // max_points + 1]
+    dist, j = cKDTree(q).query(p - s, distance_upper_bound=tol + abs(b))
+    ok = np.isfinite(dist)
+    ang = np.arctan2(nq[j[ok], 0], nq[j[ok], 1])
+    sec = np.full(p.shape[0], -1)
+    sec[ok] = ((ang + np.pi) / (2 * np.pi) * sectors).astype(np.intp) % sectors
+    counts = np.bincount(sec[ok], minlength=sectors)
+    fits = [_icp_shift(p[sec != k], q, nq, s, tol)[0] for k in range(sectors) if counts[k] >= 0.05 * ok.sum()]
+    if len(fits) < 2:
+        return 0.0
+    f = np.asarray(fits)
+    return float(np.sqrt((len(f) - 1) / len(f) * ((f - f.mean(axis=0)) ** 2).sum(axis=0)).max())
+
+
 def _fit_cost(resid: np.ndarray, tol: float = 3.0) -> float:
     """Mean residual (px) of the foil outline points after a match, truncated at ``tol`` (unmatched: ``tol``)."""
     return float(np.minimum(resid, tol).mean())
@@ -723,6 +764,14 @@ MAX_ICP_POINTS = 20_000
 AMBIGUOUS_COST_RATIO = 0.8
 #: smallest conditioning of the shift (both directions must be pinned by edges)
 MIN_SHIFT_CONDITIONING = 0.05
+#: jackknife standard error of the shift over the outline's sides (:func:`_sector_stderr`) from which a match
+#: is not trusted: a shift that moves by more when one side of the foil is left out rests on sides that
+#: disagree. Both must be exceeded: the pixels (the localisation noise of a consistent outline is
+#: 0.1-0.3 px) and, with a pixel size, the millimetres (0.04: issue #10's 0.05 mm bound with a margin; a
+#: coarse pixel's 0.3 px noise is no disagreement, nor 0.5 px of a 0.025 mm pixel). ``stderr_mm`` is
+#: reported for a verdict to weigh against its own tolerance
+MAX_SHIFT_STDERR_PX = 0.4
+MAX_SHIFT_STDERR_MM = 0.04
 #: smallest share of the foil outline within 1.5 px of the emboss outline after the match (``confidence``):
 #: a shift that a minority of the outline supports is not trusted
 MIN_MATCHED_SHARE = 0.5
@@ -741,8 +790,11 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     see :func:`_icp_shift`). The match is ``uncertain``
     (with a ``reason``) when the best shift lies on the search border, when a
     second distinct minimum, refined alike, fits within :data:`AMBIGUOUS_COST_RATIO` of
-    the best, when the matched edges pin only one direction, or when less than
-    :data:`MIN_MATCHED_SHARE` of the outline supports the match.
+    the best, when the matched edges pin only one direction, when less than
+    :data:`MIN_MATCHED_SHARE` of the outline supports the match, or when the
+    sides of the outline disagree on the shift (its jackknife standard error over
+    the outline's directions, :func:`_sector_stderr`, at least
+    :data:`MAX_SHIFT_STDERR_PX` and, with a pixel size, :data:`MAX_SHIFT_STDERR_MM`).
 
     Parameters
     ----------
@@ -801,13 +853,17 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     conf = float((resid <= 1.5).mean())
     if reason is None and conf < MIN_MATCHED_SHARE:
         reason = f"only {conf:.0%} of the foil outline lies within 1.5 px of the emboss outline"
+    se = _sector_stderr(p, q, nq, sub, offset)
+    if reason is None and se >= MAX_SHIFT_STDERR_PX and (not ps or se * ps >= MAX_SHIFT_STDERR_MM):
+        reason = (f"the sides of the foil disagree on the shift (jackknife standard error {se:.2f} px"
+                  + (f", {se * ps:.3f} mm)" if ps else ")"))
     dx_px, dy_px = float(sub[1]), float(-sub[0])  # y up
     ang = float(np.degrees(np.arctan2(dy_px, dx_px))) if (dx_px or dy_px) else 0.0
     unc = reason is not None
     if ps is None:
-        return Misalignment(None, None, None, ang, conf, dx_px, dy_px, unc, reason, offset)
+        return Misalignment(None, None, None, ang, conf, dx_px, dy_px, unc, reason, offset, se)
     return Misalignment(dx_px * ps, dy_px * ps, float(np.hypot(dx_px, dy_px) * ps), ang, conf, dx_px, dy_px, unc, reason,
-                        offset)
+                        offset, se, se * ps)
 
 
 # ----------------------------------------------------------------------------- overlay

@@ -17,7 +17,8 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
   sub-pixel outline (``FoilResult.coverage``) against the L2 normal map (mm, None
   without a mask) and whether that match is ``uncertain`` (``mis_uncertain``, ``mis_reason``;
-  an uncertain match never counts as within 0.05 mm), its ``mis_confidence``, uniform outline
+  an uncertain match never counts as within 0.05 mm), its jackknife standard error over the outline's sides
+  (``mis_stderr_mm``), its ``mis_confidence``, uniform outline
   offset ``mis_offset_px``, the same
   error measured from the binary mask (``mis_err_mask_mm``, for comparison), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
@@ -69,12 +70,12 @@ def _cell(spec: tuple) -> dict:
     seconds = time.perf_counter() - t0
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
-    err, unsure, err_mask, mis_conf, offset, reason = (None,) * 6
+    err, unsure, err_mask, mis_conf, offset, reason, stderr = (None,) * 7
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
-        reason = mis.reason
+        reason, stderr = mis.reason, round(mis.stderr_mm, 3)
         err = _offset_error(mis, sc.foil_offset_mm)
         err_mask = _offset_error(foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm)
     candidate = auto.mask if auto.candidate is None else auto.candidate
@@ -83,7 +84,7 @@ def _cell(spec: tuple) -> dict:
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
-            "mis_reason": reason,
+            "mis_reason": reason, "mis_stderr_mm": stderr,
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
@@ -324,7 +325,7 @@ def markdown(doc: dict) -> str:
                      f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "confidence", "verdict", "seconds")
+            "mis_uncertain", "mis_stderr_mm", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":

@@ -200,3 +200,21 @@ def test_misalignment_ambiguous_between_two_equal_embossings():
     foil = np.clip(0.5 - _rect_sdf(shape, (64.0, 51.0), (20.0, 6.0)), 0, 1).astype(np.float32)
     mis = foil_misalignment(foil, height, pixel_size_mm=0.05)
     assert mis.uncertain and "ambiguous" in mis.reason
+
+
+def test_misalignment_uncertain_when_the_sides_disagree():
+    """One side of the foil outline 2.5 px out of place (a foil edge lost next to print of its level, or a
+    shoulder that shades one way), the others right: the shift rests on sides that disagree, which the
+    jackknife over the outline's sides shows (``stderr_px`` >= 0.6): uncertain, with that reason. The same
+    outline without the side bias: ``stderr_px`` < 0.2, trusted, the shift to 0.05 px."""
+    shape, shift = (128, 128), (-1.4, 1.68)  # (row, col) px
+    height = _shoulder(_rect_sdf(shape, (64.0, 64.0), (25.0, 35.0)))
+    good = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1]), (25.0, 35.0)), 0, 1)
+    mis = foil_misalignment(good.astype(np.float32), height, pixel_size_mm=0.05)
+    assert not mis.uncertain and mis.stderr_px < 0.2 and mis.stderr_mm == pytest.approx(0.05 * mis.stderr_px)
+    assert mis.dx_px == pytest.approx(shift[1], abs=0.05) and mis.dy_px == pytest.approx(-shift[0], abs=0.05)
+    assert mis.to_dict()["stderr_mm"] == pytest.approx(mis.stderr_mm, abs=1e-4)
+    # the left side 2.5 px outwards: the box grows by 2.5 px to the left only
+    biased = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1] - 1.25), (25.0, 36.25)), 0, 1)
+    mis = foil_misalignment(biased.astype(np.float32), height, pixel_size_mm=0.05)
+    assert mis.uncertain and "sides of the foil disagree" in mis.reason and mis.stderr_px >= 0.6
