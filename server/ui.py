@@ -250,24 +250,34 @@ def thumb_view(job: InspectionPublic) -> str | None:
     return next((n for n in ("foil-overlay.png", f"normal-{method}.png", "albedo.png") if n in names), None)
 
 
-def _thumb(job: InspectionPublic, data: bytes | None) -> str:
+def _thumb(job: InspectionPublic, data: bytes | None, deferred: bool = False) -> str:
     """A row's 96 px thumbnail: inline (``data:`` URI, no request) when ``data`` (the made JPEG) is given,
-    else a lazy link to ``/ui/inspections/{id}/thumb/NAME`` (which makes it)."""
+    else a lazy link to ``/ui/inspections/{id}/thumb/NAME`` (which makes it). ``deferred``: the inline one
+    inside ``<noscript>`` (:func:`inspections_fragment`)."""
     name = thumb_view(job)
     if name is None:
         return '<span class="nothumb"></span>'
     if data:
-        return (f'<img class="thumb" width="96" height="96" alt="{_e(name)}"'
-                f' src="{ui_thumbs.data_uri(data)}">')
+        img = (f'<img class="thumb" width="96" height="96" alt="{_e(name)}"'
+               f' src="{ui_thumbs.data_uri(data)}">')
+        return f'<noscript class="thumb">{img}</noscript>' if deferred else img
     return (f'<img class="thumb" loading="lazy" width="96" height="96" alt="{_e(name)}"'
             f' src="/ui/inspections/{_e(job.id)}/thumb/{_e(name)}">')
 
 
-def inspections_fragment(jobs: list[InspectionPublic], thumbs: dict[str, bytes] | None = None) -> str:
-    """Table of recent inspections; ``thumbs``: the made thumbnail JPEGs by inspection id (shown inline)."""
+def inspections_fragment(jobs: list[InspectionPublic], thumbs: dict[str, bytes] | None = None,
+                         deferred: bool = False) -> str:
+    """Table of recent inspections; ``thumbs``: the made thumbnail JPEGs by inspection id (shown inline).
+
+    ``deferred`` (the list in a whole page, ``/``, where it is below the fold): each inline thumbnail is put
+    inside a ``<noscript>`` element. Without JavaScript that is the plain ``<img>``; with it the parser keeps
+    it as text, so the page's first load decodes none of the 20 ``data:`` URIs, and ``relief.js`` puts them
+    in place just after the ``load`` event (what ``loading="lazy"`` does for a linked image, which the list
+    cannot use: browsers load every image eagerly when scripting is off).
+    """
     rows = "".join(
         f'<tr class="job {_e(j.state)}" data-id="{_e(j.id)}">'
-        f'<td><a href="/inspections/{_e(j.id)}">{_thumb(j, (thumbs or {}).get(j.id))}</a></td>'
+        f'<td><a href="/inspections/{_e(j.id)}">{_thumb(j, (thumbs or {}).get(j.id), deferred)}</a></td>'
         f'<td><a href="/inspections/{_e(j.id)}">{_e(j.part_id)}</a><br><small>{_e(j.kind)}</small></td>'
         f'<td class="state">{_e(j.state)}</td>'
         f'<td class="verdict {_e(j.verdict or "none")}">{_e(j.verdict or "–")}</td>'

@@ -73,7 +73,7 @@ def _scale_bar(geo: dict) -> str:
     mm = scale_bar_mm(w, ps)
     length = mm / ps
     x0, y0, th = 0.04 * w, 0.94 * h, max(1.0, 0.012 * h)
-    font = max(6.0, 0.05 * h)
+    font = max(5.0, 0.042 * h)  # the size of the arrow's second line: one font strike fewer
     return (f'<g class="scalebar"><rect x="{x0:.1f}" y="{y0 - th:.1f}" width="{length:.1f}" height="{th:.1f}"/>'
             f'<text x="{x0:.1f}" y="{y0 - 2 * th:.1f}" font-size="{font:.1f}">{mm:g} mm</text></g>')
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from html import escape
 
 from server.shift import COUNTS, TREND_PARTS, Part
@@ -122,7 +123,9 @@ def chart_svg(t: Trend) -> str:
             f'<polyline class="series" points="{line}"/>{"".join(marks)}</svg>')
 
 
+@lru_cache(maxsize=8)
 def _figure(t: Trend) -> str:
+    """One chart with its caption; kept for the same series (a page load between two parts draws nothing)."""
     vals = [v for v in t.values if v is not None]
     latest = f"{_fmt(vals[-1])} {_e(t.unit)}" if vals else "–"
     over = sum(t.beyond(v) for v in t.values)

@@ -144,6 +144,19 @@
   });
   switcher();
 
+  // The list's inline thumbnails arrive inside <noscript> in the whole page (server/ui.py inspections_fragment):
+  // with JavaScript on, the parser keeps them as text, so the first load decodes none of them (the list is
+  // below the fold); they are put in place right after the load event. Fragments fetched later carry plain <img>s.
+  function thumbnails() {
+    for (const ns of document.querySelectorAll("#inspections noscript.thumb")) {
+      const t = document.createElement("template");
+      t.innerHTML = ns.textContent;
+      ns.replaceWith(t.content);
+    }
+  }
+  if (document.readyState === "complete") thumbnails();
+  else window.addEventListener("load", () => setTimeout(thumbnails, 0));
+
   // EventSource reconnects by itself (after the server's retry: delay) and sends
   // Last-Event-ID, so the server replays what was missed or sends resync; on every
   // (re)open the fragments are fetched again, which covers a daemon restart.

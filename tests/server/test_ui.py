@@ -270,6 +270,12 @@ def test_the_list_shows_made_thumbnails_inline_and_links_the_others():
     assert (f'<img class="thumb" loading="lazy" width="96" height="96" alt="normal-l2.png"'
             f' src="/ui/inspections/{"b" * 32}/thumb/normal-l2.png">') in html
     assert html.count('<span class="nothumb"></span>') == 1
+    # in the whole page (deferred) the inline one is inside <noscript>: the plain <img> without JavaScript, text
+    # the parser does not decode with it (relief.js puts it in place after load); a linked one stays as it is
+    page = inspections_fragment([made, linked, none], {"a" * 32: b"\xff\xd8jpeg"}, deferred=True)
+    assert ('<a href="/inspections/' + "a" * 32 + '"><noscript class="thumb"><img class="thumb" width="96" height="96"'
+            ' alt="foil-overlay.png" src="data:image/jpeg;base64,/9hqcGVn"></noscript></a>') in page
+    assert page.replace('<noscript class="thumb">', "").replace("</noscript>", "") == html
 
 
 def test_every_page_inlines_the_style_sheet_and_script_the_csp_allows_by_their_hashes_and_nothing_else():

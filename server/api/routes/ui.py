@@ -57,15 +57,16 @@ def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return out
 
 
-def _inspections(daemon: Daemon, recent: list[InspectionPublic]) -> str:
-    """The list of last inspections, with the thumbnails already made inline (``server.ui_thumbs``)."""
+def _inspections(daemon: Daemon, recent: list[InspectionPublic], deferred: bool = False) -> str:
+    """The list of last inspections, with the thumbnails already made inline (``server.ui_thumbs``; ``deferred``:
+    put in place after the page's ``load`` event, ``server.ui.inspections_fragment``)."""
     thumbs = {}
     for j in recent:
         name = ui.thumb_view(j)
         data = name and ui_thumbs.stored(daemon.store.job_dir(j.id), daemon.store.out_dir(j.id) / name, ui.THUMB_PX)
         if data:
             thumbs[j.id] = data
-    return ui.inspections_fragment(recent, thumbs)
+    return ui.inspections_fragment(recent, thumbs, deferred)
 
 
 def _shift(daemon: Daemon) -> str:
@@ -88,7 +89,7 @@ def index(daemon: DaemonDep, view: str | None = ViewQuery):
             f'<div id="last">{_last_html(daemon, last, view, preview)}</div>'
             f'<div id="shift">{_shift(daemon)}</div>'
             f'<div id="station">{ui.station_fragment(station_public(daemon).model_dump())}</div>'
-            f'<div id="inspections">{_inspections(daemon, recent)}</div>')
+            f'<div id="inspections">{_inspections(daemon, recent, deferred=True)}</div>')
     image = None if preview else ui.shown_image(last, view)
     headers = {"Link": f"<{quote(image, safe='/:.-_~')}>; rel=preload; as=image"} if image else None
     return HTMLResponse(ui.page("Station", body, event_id=event_id), headers=headers)
