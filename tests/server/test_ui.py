@@ -423,3 +423,40 @@ def test_the_recent_list_decodes_an_inspection_again_only_when_its_summary_chang
     Store.rows = [dataclasses.replace(job, id="j2"), Store.rows[0]]
     assert [j.id for j in routes._recent(daemon)] == ["j2", "j1"] and daemon.store.gets == ["j1", "j1", "j2"]
     assert all(isinstance(j, InspectionPublic) for j in again)
+
+
+def test_the_list_is_rendered_again_only_when_a_row_or_its_thumbnail_changes(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from server import ui_thumbs
+    from server.api.routes import ui as routes
+
+    class Store:
+        def job_dir(self, job_id):
+            return tmp_path / job_id
+
+        def out_dir(self, job_id):
+            return tmp_path / job_id / "out"
+
+    store, made, looked = Store(), {}, []
+    daemon = SimpleNamespace(store=store)
+    jobs = [_inspection(id=c * 32, options={"methods": ["l2"]}) for c in "ab"]  # thumbnail view: normal-l2.png
+    routes._decoded[store] = {j.id: (("done", "fail", None, 104.5, 5), j) for j in jobs}  # as _recent read them
+
+    def stored(job_dir, view, px):
+        looked.append(job_dir.name)
+        return made.get(job_dir.name)
+
+    monkeypatch.setattr(ui_thumbs, "stored", stored)
+    first = routes._inspections(daemon, jobs, deferred=True)
+    assert looked == [jobs[0].id, jobs[1].id] and "data:" not in first  # none made yet: both linked
+    assert routes._inspections(daemon, jobs, deferred=True) == first and len(looked) == 4  # not made: looked again
+    made[jobs[1].id] = b"\xff\xd8jpeg"
+    second = routes._inspections(daemon, jobs, deferred=True)
+    assert second.count('src="data:image/jpeg;base64,/9hqcGVn"') == 1 and len(looked) == 6
+    assert routes._inspections(daemon, jobs, deferred=True) is second and looked[6:] == [jobs[0].id]  # kept
+    assert routes._inspections(daemon, jobs) == second.replace('<noscript class="thumb">', "").replace(
+        "</noscript>", "")  # the fragment: plain <img>s
+    routes._decoded[store][jobs[1].id] = (("done", "fail", None, 200.0, 5), jobs[1])  # reprocessed: looked again
+    del made[jobs[1].id]
+    assert "data:" not in routes._inspections(daemon, jobs, deferred=True) and looked[-1] == jobs[1].id

@@ -57,16 +57,35 @@ def _recent(daemon: Daemon) -> list[InspectionPublic]:
     return out
 
 
+#: Per store, the made list thumbnails by inspection id with the summary they were found at (a made one is not
+#: looked for on disk again while its inspection is unchanged), and the last list rendered (by ``deferred``) with
+#: what it showed: a page load between two parts renders no row.
+_thumbs: "weakref.WeakKeyDictionary[object, dict[str, tuple[tuple, bytes]]]" = weakref.WeakKeyDictionary()
+_listed: "weakref.WeakKeyDictionary[object, dict[bool, tuple[tuple, str]]]" = weakref.WeakKeyDictionary()
+
+
 def _inspections(daemon: Daemon, recent: list[InspectionPublic], deferred: bool = False) -> str:
     """The list of last inspections, with the thumbnails already made inline (``server.ui_thumbs``; ``deferred``:
     put in place after the page's ``load`` event, ``server.ui.inspections_fragment``)."""
-    thumbs = {}
+    summaries = {i: hit[0] for i, hit in _decoded.get(daemon.store, {}).items()}  # as :func:`_recent` read them
+    before, thumbs = _thumbs.get(daemon.store, {}), {}
     for j in recent:
+        key, hit = summaries.get(j.id), before.get(j.id)
+        if key is not None and hit is not None and hit[0] == key:
+            thumbs[j.id] = hit
+            continue
         name = ui.thumb_view(j)
         data = name and ui_thumbs.stored(daemon.store.job_dir(j.id), daemon.store.out_dir(j.id) / name, ui.THUMB_PX)
-        if data:
-            thumbs[j.id] = data
-    return ui.inspections_fragment(recent, thumbs, deferred)
+        if data and key is not None:
+            thumbs[j.id] = (key, data)
+    _thumbs[daemon.store] = thumbs
+    shown = tuple((j.id, summaries.get(j.id), j.id in thumbs) for j in recent)
+    listed = _listed.setdefault(daemon.store, {})
+    if deferred in listed and listed[deferred][0] == shown and None not in (k for _, k, _ in shown):
+        return listed[deferred][1]
+    html = ui.inspections_fragment(recent, {i: data for i, (_, data) in thumbs.items()}, deferred)
+    listed[deferred] = (shown, html)
+    return html
 
 
 def _shift(daemon: Daemon) -> str:
