@@ -181,10 +181,12 @@ def test_two_light_models_use_the_near_field_one_and_say_so(two_models_dir, tmp_
     near = truth["methods"]["auto"]["mean_deg"]
     assert near < 1.5, near
     assert "error against" in proc.stdout and "lights: near, from meta.json 'lights'" in proc.stdout
-    # what lights.txt silently gave before: the distant approximation of the ring is far off
+    # what lights.txt silently gave before: the distant approximation of the ring is far off, seen through
+    # robust, which follows the light model (auto's converged lobe refit absorbs part of the model error since
+    # issue #10's fifth session: 9.3 deg there, robust 18.0, l2 18.6)
     relief("analyze", str(two_models_dir), "--lights", str(two_models_dir / "lights.txt"), "--out", str(tmp_path / "b"),
-           "--no-gif", "--no-depth")
-    far = json.loads((tmp_path / "b" / "report.json").read_text())["truth"]["methods"]["auto"]["mean_deg"]
+           "--no-gif", "--no-depth", "--method", "robust")
+    far = json.loads((tmp_path / "b" / "report.json").read_text())["truth"]["methods"]["robust"]["mean_deg"]
     assert far > 10 * near and far > 12, (near, far)
 
 
