@@ -646,7 +646,7 @@ def _coarse_shift(gf: np.ndarray, edges: np.ndarray, smax: int) -> tuple[np.ndar
 
 
 def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol: float = 3.0,
-               iters: int = 30) -> tuple[np.ndarray, float, np.ndarray, float]:
+               iters: int = 30, tree=None) -> tuple[np.ndarray, float, np.ndarray, float]:
     """Point-to-line ICP for a translation and a uniform outline offset (Chen & Medioni 1992), from ``s``.
 
     Minimises ``sum (n_j . (p_i - s - q_j) + b)^2`` over the shift ``s`` and
@@ -671,7 +671,7 @@ def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol:
     """
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(q)
+    tree = cKDTree(q) if tree is None else tree  # a caller refitting against the same edges builds it once
     b, cond = 0.0, 0.0
     for it in range(iters):
         dist, j = tree.query(p - s, distance_upper_bound=tol + abs(b))
@@ -698,7 +698,7 @@ def _icp_shift(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, tol:
 
 
 def _sector_stderr(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, b: float, sectors: int = 8,
-                   max_points: int = 4000, tol: float = 3.0) -> float:
+                   max_points: int = 4000, tol: float = 3.0, tree=None) -> float:
     """Jackknife standard error (px, the larger axis) of the ICP shift over the outline's directions.
 
     The matched foil points are grouped by the direction of their emboss
@@ -717,13 +717,14 @@ def _sector_stderr(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, 
 
     if p.shape[0] > max_points:
         p = p[:: p.shape[0] // max_points + 1]
-    dist, j = cKDTree(q).query(p - s, distance_upper_bound=tol + abs(b))
+    tree = cKDTree(q) if tree is None else tree
+    dist, j = tree.query(p - s, distance_upper_bound=tol + abs(b))
     ok = np.isfinite(dist)
     ang = np.arctan2(nq[j[ok], 0], nq[j[ok], 1])
     sec = np.full(p.shape[0], -1)
     sec[ok] = ((ang + np.pi) / (2 * np.pi) * sectors).astype(np.intp) % sectors
     counts = np.bincount(sec[ok], minlength=sectors)
-    fits = [_icp_shift(p[sec != k], q, nq, s, tol)[0] for k in range(sectors) if counts[k] >= 0.05 * ok.sum()]
+    fits = [_icp_shift(p[sec != k], q, nq, s, tol, tree=tree)[0] for k in range(sectors) if counts[k] >= 0.05 * ok.sum()]
     if len(fits) < 2:
         return 0.0
     f = np.asarray(fits)
@@ -735,7 +736,8 @@ def _fit_cost(resid: np.ndarray, tol: float = 3.0) -> float:
     return float(np.minimum(resid, tol).mean())
 
 
-def _second_match(p, q, nq, first: tuple, start: np.ndarray, alt: np.ndarray) -> tuple[tuple, np.ndarray, str | None]:
+def _second_match(p, q, nq, first: tuple, start: np.ndarray, alt: np.ndarray,
+                  tree=None) -> tuple[tuple, np.ndarray, str | None]:
     """Refine the chamfer runner-up ``alt`` as the best, keep the better fit, and say whether the two compete.
 
     ``first`` = ``(shift, offset, resid, cond)`` of :func:`_icp_shift` from the
@@ -747,7 +749,7 @@ def _second_match(p, q, nq, first: tuple, start: np.ndarray, alt: np.ndarray) ->
     the offset, which the integer chamfer cost does not see). Returns the kept
     result, its integer start (``start`` or ``alt``) and the reason (None: not ambiguous).
     """
-    second = _icp_shift(p, q, nq, alt)
+    second = _icp_shift(p, q, nq, alt, tree=tree)
     if np.abs(second[0] - first[0]).max() <= 1.0:
         return first, start, None
     f1, f2 = _fit_cost(first[2]) + 0.1, _fit_cost(second[2]) + 0.1  # + 0.1 px: fits that close are equal
@@ -840,9 +842,12 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         return none
     if p.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
         p = p[:: p.shape[0] // MAX_ICP_POINTS + 1]
-    fit, reason = _icp_shift(p, q, nq, s), None
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(q)  # one tree of the emboss points for every refit below
+    fit, reason = _icp_shift(p, q, nq, s, tree=tree), None
     if s2 is not None and c1 >= AMBIGUOUS_COST_RATIO * c2:  # a second chamfer basin nearly as good: refine it too
-        fit, s, reason = _second_match(p, q, nq, fit, s, s2)
+        fit, s, reason = _second_match(p, q, nq, fit, s, s2, tree=tree)
     sub, offset, resid, cond = fit
     if cond < MIN_SHIFT_CONDITIONING:
         reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
@@ -853,7 +858,7 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     conf = float((resid <= 1.5).mean())
     if reason is None and conf < MIN_MATCHED_SHARE:
         reason = f"only {conf:.0%} of the foil outline lies within 1.5 px of the emboss outline"
-    se = _sector_stderr(p, q, nq, sub, offset)
+    se = _sector_stderr(p, q, nq, sub, offset, tree=tree)
     if reason is None and se >= MAX_SHIFT_STDERR_PX and (not ps or se * ps >= MAX_SHIFT_STDERR_MM):
         reason = (f"the sides of the foil disagree on the shift (jackknife standard error {se:.2f} px"
                   + (f", {se * ps:.3f} mm)" if ps else ")"))
