@@ -47,6 +47,7 @@ import json
 import math
 import mmap
 import os
+import shutil
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -253,6 +254,8 @@ _NEAR_LOCK = threading.Lock()
 _NEAR_DIR: Path | None = None
 #: file name prefix of a kept inverse in :data:`_NEAR_DIR`
 NEAR_FILE_PREFIX = "near-inverse-"
+#: a kept inverse is written to its folder only while the disk has this many times its size free
+NEAR_FILE_ROOM = 16
 
 
 def keep_near_inverses(folder: str | os.PathLike | None) -> None:
@@ -264,8 +267,9 @@ def keep_near_inverses(folder: str | os.PathLike | None) -> None:
     ``A`` is regular; 28 bytes a pixel); every process, including later ones (a restarted daemon's
     workers), maps that file read-only instead of computing it: one copy in the page cache for all
     of them, no anonymous memory. Only the latest rig and size is kept (older files are removed). A file
-    that cannot be written (full disk, read-only folder) leaves the inverse in this process's memory,
-    as without a folder; a file that cannot be read is recomputed.
+    that cannot be written (read-only folder, or less than :data:`NEAR_FILE_ROOM` times its size free
+    on the disk: the inspections' data comes first) leaves the inverse in this process's memory, as
+    without a folder; a file that cannot be read is recomputed.
 
     Parameters
     ----------
@@ -329,6 +333,8 @@ def _store_npy(path: Path, arr: np.ndarray) -> np.ndarray:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        if shutil.disk_usage(path.parent).free < NEAR_FILE_ROOM * arr.nbytes:
+            return arr  # a cache never takes what the inspections need of the disk
         with open(tmp, "wb") as f:
             np.save(f, arr)
         os.replace(tmp, path)

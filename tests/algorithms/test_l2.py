@@ -176,8 +176,9 @@ def test_near_field_inverse_file_is_shared_and_replaced(near_files, monkeypatch)
     assert len(list(near_files.glob("near-inverse-*.npy"))) == 1
 
 
-def test_near_field_inverse_file_damaged_or_unwritable(near_files, tmp_path_factory):
-    """A truncated file is recomputed (not read as an inverse); an unwritable folder keeps it in memory."""
+def test_near_field_inverse_file_damaged_or_unwritable(near_files, tmp_path_factory, monkeypatch):
+    """A truncated file is recomputed (not read as an inverse); an unwritable folder, or a disk without
+    room for it, keeps it in memory."""
     rng = np.random.default_rng(8)
     frames = rng.uniform(0.1, 1.0, (8, 20, 25)).astype(np.float32)
     lights = NearFieldLights(ring_positions(8, 40.0, 0.0), working_distance_mm=80.0, pixel_size_mm=0.5)
@@ -194,6 +195,12 @@ def test_near_field_inverse_file_damaged_or_unwritable(near_files, tmp_path_fact
         np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g,
                                    atol=2e-5 * np.abs(g).max())
     assert np.load(path).shape == (7, 20 * 25)  # rewritten whole
+    roomy = tmp_path_factory.mktemp("roomy")
+    monkeypatch.setattr(l2, "NEAR_FILE_ROOM", 1e15)  # more than any disk has free
+    l2.keep_near_inverses(roomy)
+    res = solve(ImageStack(frames, lights), "l2")
+    np.testing.assert_allclose(res.normals.reshape(-1, 3) * res.albedo.reshape(-1, 1), g, atol=2e-5 * np.abs(g).max())
+    assert not list(roomy.iterdir())
 
 
 def test_noise_residual_matches_sigma():
