@@ -242,7 +242,8 @@ class JobStore:
                 )
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
-                self._db.execute("ROLLBACK")
+                if self._db.in_transaction:  # SQLite itself rolls back after SQLITE_FULL / SQLITE_IOERR
+                    self._db.execute("ROLLBACK")
                 raise StoreError(f"cannot write job store: {exc}") from exc
         return self.get(job_id), True
 

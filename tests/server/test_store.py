@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
+import subprocess
 import threading
 
 import pytest
 
-from server.store import IdempotencyConflict, JobStore, QueueFull, Refused
+from server.store import IdempotencyConflict, JobStore, QueueFull, Refused, StoreError
+from tests.system import require
 
 
 @pytest.fixture()
@@ -136,3 +139,33 @@ def test_retention_deletes_oldest_finished_only(store):
 
 def test_writable_probe(store):
     assert store.writable()
+
+
+def test_create_on_a_full_disk_raises_store_error_and_keeps_the_store(tmp_path):
+    """A COMMIT refused for space (SQLite may roll back by itself) is a StoreError; the store recovers."""
+    require(None if os.geteuid() == 0 else "mounting a small tmpfs needs root", "none (run as root, as CI does)")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], check=True)
+    try:
+        store = JobStore(disk)
+        try:
+            made = [_new(store, f"before-{i}")[0].id for i in range(3)]
+            filler = disk / "filler"
+            with filler.open("wb", buffering=0) as f, pytest.raises(OSError):
+                while True:
+                    f.write(b"\0" * 4096)
+            with pytest.raises(StoreError, match="cannot write job store"):
+                for i in range(2000):  # the WAL takes a few pages before the disk refuses one
+                    made.append(_new(store, f"full-{i}" + "x" * 200)[0].id)
+            assert not store._db.in_transaction
+            assert [j.id for j in store.list(limit=5000)] == made[::-1]
+            filler.unlink()
+            assert store.writable()
+            job, created = _new(store, "after")
+            assert created and store.get(job.id).part_id == "after"
+            assert store.integrity_check() == "ok"
+        finally:
+            store.close()
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
