@@ -15,7 +15,8 @@ rewrite). A request for a view before that waits (:meth:`EarlyVerdicts.wait`).
 
 Failure after the verdict (a worker that dies or cannot write): the verdict
 stands, the unwritten views leave the listing and ``error`` says
-``views not written: ...``. A daemon stopped in between finds the job
+``views not written: ...``; a store that cannot take that listing (a full
+disk) leaves the views pending, and waiting requests get what is there. A daemon stopped in between finds the job
 ``done`` with pending views and ``raw/`` on start-up: the pool writes the
 views again (:meth:`EarlyVerdicts.rewrite`), then the frames are archived.
 Analyses and Dask jobs have no early report: they are ``done`` when their
@@ -24,15 +25,19 @@ future completes, listing complete.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from concurrent.futures import Future
 
 from server.job import Job
+from server.store import StoreError
 from server.verdict import evaluate
 from server.workers import BrokenProcessPool
 
 __all__ = ["EarlyVerdicts", "UnknownRecipe", "judge"]
+
+log = logging.getLogger("relief.early")
 
 
 class UnknownRecipe(LookupError):
@@ -123,9 +128,14 @@ class EarlyVerdicts:
             job = r.store.get(job_id)
             fields = {"artifacts": [a for a in job.artifacts if not a.pending] if job is not None else [],
                       "error": f"views not written: {exc or 'cancelled'}"}
-        job = r.store.transition(job_id, ("done",), "done", **fields)
-        with self._lock:
-            self._writing.pop(job_id).set()
+        try:
+            job = r.store.transition(job_id, ("done",), "done", **fields)
+        except StoreError as exc:  # the store cannot take the listing (a full disk): a start-up rewrites it
+            log.error("inspection %s: views' listing not stored: %s", job_id, exc)
+            job = None
+        finally:
+            with self._lock:
+                self._writing.pop(job_id).set()  # a request waiting for the views gets what is there now
         if job is not None:
             r.announce(job)  # same state, now with sizes and ETags
             if r.store.raw_dir(job_id).is_dir():

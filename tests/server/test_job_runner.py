@@ -238,6 +238,35 @@ def test_views_that_fail_after_the_early_verdict_leave_the_listing_and_the_verdi
         assert st.jobs.archived(job.id, 60) and (st.store.frames_dir(job.id) / "meta.json").is_file()
 
 
+def test_a_store_that_refuses_the_views_listing_releases_their_waiters(tmp_path, monkeypatch):
+    """Views and the listing both refused for space: the verdict stands, the views stay pending (a start-up
+    rewrites them), and a request waiting for them is answered at once, not at its timeout."""
+    import server.workers
+    from server.store import StoreError
+
+    with Station(tmp_path) as st:
+        queue = _EarlyQueue(st.jobs)
+        monkeypatch.setattr(server.workers, "_STAGES", queue)
+        real = st.store.transition
+
+        def full(job_id, from_states, to_state, **fields):
+            if tuple(from_states) == ("done",):
+                raise StoreError("cannot write job store: database or disk is full")
+            return real(job_id, from_states, to_state, **fields)
+
+        monkeypatch.setattr(st.store, "transition", full)
+        job = st.inspect("full-store")
+        done = st.wait(job.id)
+        waiter = threading.Thread(target=lambda: st.jobs.written(job.id, 120))
+        waiter.start()
+        queue.views.set()
+        waiter.join(60)
+        assert not waiter.is_alive(), "a request for the views still waits"
+        after = st.store.get(job.id)
+        assert after.state == "done" and after.verdict == done.verdict in ("pass", "fail")
+        assert any(a.pending for a in after.artifacts) and st.store.raw_dir(job.id).is_dir()
+
+
 def test_views_lost_after_the_early_verdict_are_written_again_at_start_up(tmp_path):
     """A daemon that stopped between a part's early verdict and its views: the next start writes them, keeps
     the verdict, then archives the frames."""
