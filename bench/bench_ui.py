@@ -13,9 +13,10 @@ measures:
 - ``first load`` in headless Chromium (Debian's ``chromium`` through
   playwright) at 1366 x 768 and at 390 x 844, each a fresh browser context
   (cold cache): every request the page makes until the ``load`` event
-  (HTML, CSS, JS, the images it shows; lazy images below the fold are not
-  fetched), their transferred bytes and the time to ``load`` from the
-  navigation's start; best and median of :data:`REPEAT_BROWSER` loads;
+  (the HTML, and whatever it links: its style sheet, script, the shown
+  view's preview and the list's made thumbnails are inline), their
+  transferred bytes and the time to ``load`` from the navigation's start;
+  best, median and max of :data:`REPEAT_BROWSER` loads (``--loads``);
   without Chromium's own browser UI (:data:`NO_BROWSER_UI`: its headless
   mode preloads an omnibox WebUI in every new context, during the load);
 - the same with JavaScript off (what an old panel PC gets);
@@ -128,7 +129,8 @@ _RESOURCES = """() => {
 }"""
 
 
-def _browser_loads(url: str, viewport: tuple[int, int], js: bool, browser_ui: bool = False) -> dict:
+def _browser_loads(url: str, viewport: tuple[int, int], js: bool, browser_ui: bool = False,
+                   loads: int = REPEAT_BROWSER) -> dict:
     from playwright.sync_api import sync_playwright
 
     runs = []
@@ -136,7 +138,7 @@ def _browser_loads(url: str, viewport: tuple[int, int], js: bool, browser_ui: bo
         b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS + ([] if browser_ui else [NO_BROWSER_UI]),
                                headless=True)
         try:
-            for _ in range(REPEAT_BROWSER + 1):  # the first warms the daemon's caches and is not kept
+            for _ in range(loads + 1):  # the first warms the daemon's caches and is not kept
                 ctx = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}, java_script_enabled=js)
                 page = ctx.new_page()
                 cdp = page.context.new_cdp_session(page)
@@ -180,7 +182,12 @@ def _options(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--browser-ui", action="store_true",
                     help="also measure 1366x768 with and without JavaScript with Chromium's own browser UI "
                          "preloaded as each context opens (NO_BROWSER_UI: the method of the earlier figures)")
-    return ap.parse_args(argv or [])
+    ap.add_argument("--loads", type=int, default=REPEAT_BROWSER,
+                    help=f"cold loads per case after the warm-up (default {REPEAT_BROWSER})")
+    opts = ap.parse_args(argv or [])
+    if opts.loads < 1:
+        ap.error(f"--loads {opts.loads}: at least 1 load per case")
+    return opts
 
 
 def run(quick: bool = False, argv: list[str] | None = None) -> list[dict]:
@@ -206,10 +213,11 @@ def run(quick: bool = False, argv: list[str] | None = None) -> list[dict]:
         proc = start(profile, data, port, TOKEN, "--workers", "1")
         try:
             url = f"http://127.0.0.1:{port}"
-            rows = [_html(url), _browser_loads(url, (1366, 768), True), _browser_loads(url, (390, 844), True),
-                    _browser_loads(url, (1366, 768), False)]
+            n = opts.loads
+            rows = [_html(url), _browser_loads(url, (1366, 768), True, loads=n),
+                    _browser_loads(url, (390, 844), True, loads=n), _browser_loads(url, (1366, 768), False, loads=n)]
             if opts.browser_ui:
-                rows += [_browser_loads(url, (1366, 768), True, True), _browser_loads(url, (1366, 768), False, True)]
+                rows += [_browser_loads(url, (1366, 768), True, True, n), _browser_loads(url, (1366, 768), False, True, n)]
             for r in rows:
                 r["stored"] = stored
                 r["frame_px"] = size
