@@ -83,6 +83,7 @@ def seed(data: Path, size: int, real: int, defects: dict | None = None) -> Path:
                           timeout=60) as c:
             ids = [c.post("/v1/inspections", json={"part_id": f"real-{i}"}).json()["id"] for i in range(real)]
             wait_final(c, ids, 60 * real)
+            _wait_views(c, ids, 60 * real)  # a station part's views are written after its verdict
             c.get(f"/ui/inspections/{ids[-1]}/frames/0.png")  # the frames archive is written after the verdict
     finally:
         stop(proc)
@@ -101,6 +102,16 @@ def seed(data: Path, size: int, real: int, defects: dict | None = None) -> Path:
     finally:
         store.close()
     return profile
+
+
+def _wait_views(client: httpx.Client, ids: list[str], timeout: float) -> None:
+    """Poll until every artifact of the inspections ``ids`` is written (``bytes`` known): stopping the daemon
+    earlier would leave the last parts without views ("views not written")."""
+    deadline = time.monotonic() + timeout
+    while any(a.get("bytes") is None for i in ids for a in client.get(f"/v1/inspections/{i}").json()["artifacts"]):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the views of {ids} were not all written within {timeout:.0f} s")
+        time.sleep(0.1)
 
 
 def _html(url: str) -> dict:
