@@ -51,6 +51,7 @@ Station states (rig state first, then the pool): ``fault``,
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import shutil
@@ -67,13 +68,15 @@ from server.events import EventBroker, InspectionDeleted, InspectionEvent, Progr
 from server.job import Job
 from server.metrics import Metrics
 from server.rig_runner import CaptureRequest, RigRunner, StationBusy
-from server.store import JobStore
+from server.store import JobStore, StoreError
 from server.workers import BrokenProcessPool, WorkerPool
 
 #: Capture cycle (s) assumed for ``Retry-After`` until one has been measured.
 DEFAULT_CYCLE_S = 2.0
 
 __all__ = ["JobRunner", "save_raw", "prewarm_solver"]
+
+log = logging.getLogger("relief.jobs")
 
 
 def save_raw(store: JobStore, job: Job, stack) -> None:
@@ -129,6 +132,27 @@ def capture_raw(rig: RigRunner, store: JobStore, job: Job, request: CaptureReque
         return None if stack is None else t_captured
     finally:
         shutil.rmtree(store.job_dir(job.id) / "raw.tmp", ignore_errors=True)
+
+
+def settle_unrecorded(runner: "JobRunner", job_id: str, exc: Exception) -> None:
+    """After the store refused a state change of ``job_id`` mid-capture: retry every second until it takes one.
+
+    A part left ``capturing`` fails (as :meth:`JobStore.recover` fails it: present it again), one left
+    ``processing`` but not in the pool is submitted again; a ``queued`` one stays queued. The capture
+    thread waits here: no part is captured while the store cannot record it.
+    """
+    log.error("inspection %s: the job store refused its state (%s); retrying every second", job_id, exc)
+    while not runner._stop.is_set():
+        try:
+            job = runner.store.get(job_id)
+            if job is not None and job.state == "capturing":
+                runner._finish_failed(job_id, f"capture not recorded: {exc}; present the part again",
+                                      state="capturing")
+            elif job is not None and job.state == "processing" and job_id not in runner._inflight:
+                runner.process(job)
+            return
+        except StoreError:
+            runner._stop.wait(1.0)
 
 
 def prewarm_solver(profile, rig: RigRunner | None, pool: WorkerPool) -> None:
@@ -341,7 +365,10 @@ class JobRunner:
                 self._wake.wait(0.2 if self.rig.state == "fault" else 0.5)
                 self._wake.clear()
                 continue
-            self._capture(job)
+            try:
+                self._capture(job)
+            except StoreError as exc:  # a full disk refused the part's next state: settle it once it can
+                settle_unrecorded(self, job.id, exc)
 
     def _capture(self, job: Job) -> None:
         cancel = threading.Event()

@@ -267,6 +267,31 @@ def test_a_store_that_refuses_the_views_listing_releases_their_waiters(tmp_path,
         assert any(a.pending for a in after.artifacts) and st.store.raw_dir(job.id).is_dir()
 
 
+def test_a_store_that_refuses_a_capture_state_fails_that_part_and_the_station_goes_on(tmp_path, monkeypatch):
+    """The store refuses capturing -> processing (a full disk) three times: the capture thread survives, the
+    part fails with the reason once the store takes it, and the next part is inspected."""
+    from server.store import StoreError
+
+    with Station(tmp_path) as st:
+        real, refusals = st.store.transition, []
+
+        def full(job_id, from_states, to_state, **fields):
+            if tuple(from_states) == ("capturing",) and to_state == "processing" and len(refusals) < 3:
+                refusals.append(job_id)
+                raise StoreError("cannot write job store: database or disk is full")
+            if refusals and len(refusals) < 3 and to_state == "failed":
+                refusals.append(job_id)
+                raise StoreError("cannot write job store: database or disk is full")
+            return real(job_id, from_states, to_state, **fields)
+
+        monkeypatch.setattr(st.store, "transition", full)
+        first = st.inspect("refused")
+        failed = st.wait(first.id)
+        assert len(refusals) == 3
+        assert failed.state == "failed" and failed.error.startswith("capture not recorded: cannot write job store")
+        assert st.wait(st.inspect("after").id).state == "done"
+
+
 def test_views_lost_after_the_early_verdict_are_written_again_at_start_up(tmp_path):
     """A daemon that stopped between a part's early verdict and its views: the next start writes them, keeps
     the verdict, then archives the frames."""
