@@ -275,6 +275,8 @@ class Archiver:
                 # map raw/frames.npy (a deleted job's file would then hold its disk space and pages)
                 log.warning("archiving the frames of %s failed: %s", job_id, str(exc))
             finally:
+                if self.store.get(job_id) is None:  # deleted while archived: nothing of it stays on disk
+                    shutil.rmtree(self.store.job_dir(job_id), ignore_errors=True)
                 with self._lock:
                     self._pending.pop(job_id).set()
 

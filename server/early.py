@@ -16,7 +16,9 @@ rewrite). A request for a view before that waits (:meth:`EarlyVerdicts.wait`).
 Failure after the verdict (a worker that dies or cannot write): the verdict
 stands, the unwritten views leave the listing and ``error`` says
 ``views not written: ...``; a store that cannot take that listing (a full
-disk) leaves the views pending, and waiting requests get what is there. A daemon stopped in between finds the job
+disk) leaves the views pending, and waiting requests get what is there. A job
+deleted while its views were written (retention, ``DELETE``) loses the files
+the worker wrote after the deletion here. A daemon stopped in between finds the job
 ``done`` with pending views and ``raw/`` on start-up: the pool writes the
 views again (:meth:`EarlyVerdicts.rewrite`), then the frames are archived.
 Analyses and Dask jobs have no early report: they are ``done`` when their
@@ -26,6 +28,7 @@ future completes, listing complete.
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import time
 from concurrent.futures import Future
@@ -130,6 +133,8 @@ class EarlyVerdicts:
                       "error": f"views not written: {exc or 'cancelled'}"}
         try:
             job = r.store.transition(job_id, ("done",), "done", **fields)
+            if job is None and r.store.get(job_id) is None:  # deleted (retention, DELETE) while being written
+                shutil.rmtree(r.store.job_dir(job_id), ignore_errors=True)  # what the worker wrote since
         except StoreError as exc:  # the store cannot take the listing (a full disk): a start-up rewrites it
             log.error("inspection %s: views' listing not stored: %s", job_id, exc)
             job = None

@@ -141,6 +141,8 @@ def test_retention_deletes_the_oldest_finished_and_says_so(tmp_path):
         b = st.wait(st.inspect("new").id)
         # retention runs right after b's result is stored, and says so when a is gone
         wait_for(lambda: any(isinstance(e, InspectionDeleted) and e.id == a.id for e in st.rec.events))
+        # a's views may still have been written (they follow its verdict): once they are, nothing of a stays
+        assert st.jobs.written(a.id, 60) and st.jobs.archived(a.id, 60)
         assert st.store.get(a.id) is None and not st.store.job_dir(a.id).exists()
         assert st.store.get(b.id).state == "done"
 
@@ -215,6 +217,25 @@ def test_a_capture_is_done_at_its_verdict_and_its_views_follow(tmp_path, monkeyp
         assert st.rec.states(job.id) == ["queued", "capturing", "processing", "done", "done"]
         assert [e.job.artifacts for e in st.rec.events if isinstance(e, InspectionEvent)
                 and e.job.id == job.id][-1] == full.artifacts
+
+
+def test_a_part_deleted_while_its_views_are_written_leaves_nothing_on_disk(tmp_path, monkeypatch):
+    import server.workers
+
+    with Station(tmp_path) as st:
+        queue = _EarlyQueue(st.jobs)
+        monkeypatch.setattr(server.workers, "_STAGES", queue)
+        job = st.inspect("deleted-early")
+        st.wait(job.id)
+        assert not st.jobs.written(job.id, timeout=0)  # done at its verdict, the worker still holds its views
+        assert st.jobs.delete(job.id) and st.store.get(job.id) is None
+        # what a worker writing while the folder was removed leaves (rmtree and the writes raced: CI saw it)
+        st.store.out_dir(job.id).mkdir(parents=True)
+        (st.store.out_dir(job.id) / "normal-l2.png").write_bytes(b"written during the delete")
+        queue.views.set()
+        assert st.jobs.written(job.id, 60) and st.jobs.archived(job.id, 60)
+        assert not st.store.job_dir(job.id).exists()
+        assert st.wait(st.inspect("next").id).state == "done"
 
 
 def test_views_that_fail_after_the_early_verdict_leave_the_listing_and_the_verdict_stands(tmp_path, monkeypatch):
