@@ -7,12 +7,15 @@ installs them all, so there a missing one is a failure, never a silent skip.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import subprocess
+from pathlib import Path
 
 import pytest
 
-__all__ = ["AVR_DEBIAN", "require", "require_executable", "require_simavr"]
+__all__ = ["AVR_DEBIAN", "require", "require_executable", "require_simavr", "small_disk"]
 
 #: the Debian packages the firmware build and its simavr simulation need
 AVR_DEBIAN = "gcc-avr avr-libc simavr libsimavr-dev libsimavrparts1 libelf-dev"
@@ -47,3 +50,16 @@ def require_simavr() -> None:
 def simavr_tools() -> None:
     """A fixture form of :func:`require_simavr` for ``pytest.mark.usefixtures("simavr_tools")``."""
     require_simavr()
+
+
+@contextlib.contextmanager
+def small_disk(folder: Path, size: str):
+    """A tmpfs of ``size`` (``"3m"``) mounted on the new folder ``folder`` while the block runs (needs root:
+    a skip on a developer machine, a failure in CI); lazily unmounted after it."""
+    require(None if os.geteuid() == 0 else "mounting a small tmpfs needs root", "none (run as root, as CI does)")
+    folder.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)], check=True)
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)

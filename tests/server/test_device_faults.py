@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import signal
 import shutil
-import subprocess
 import time
 
 import pytest
@@ -23,7 +22,7 @@ from drivers.lights import simavr
 from drivers.lights.simulated import FaultPlan, SimulatedDevice, SimulatedLightController
 from server.station_factory import build_rig
 from tests.server.conftest import LiveServer
-from tests.system import require
+from tests.system import require, small_disk
 
 
 def _until(predicate, what: str, timeout: float = 60):
@@ -131,11 +130,7 @@ def test_firmware_board_killed_mid_capture_and_powered_again(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_disk_full_while_writing_artifacts(tmp_path):
-    require(None if os.geteuid() == 0 else "mounting a small tmpfs needs root", "none (run as root, as CI does)")
-    data = tmp_path / "small"
-    data.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(data)], check=True)
-    try:
+    with small_disk(tmp_path / "small", "3m") as data:
         board = SimulatedDevice()
         factory = lambda profile: build_rig(profile, lights=SimulatedLightController(sim=board))  # noqa: E731
         with LiveServer(data / "d", profile=str(small_profile(tmp_path, size=96)), workers=1,
@@ -157,5 +152,3 @@ def test_disk_full_while_writing_artifacts(tmp_path):
             held = shutil.disk_usage(data).used - files  # space of deleted files still open or mapped
             assert held < 256 * 1024, f"deleted inspections still hold {held} bytes (a mapped raw/frames.npy?)"
             assert srv.wait(_post(srv, "after-cleanup"))["state"] == "done"
-    finally:
-        subprocess.run(["umount", "-l", str(data)], check=False)

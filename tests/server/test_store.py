@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import sqlite3
-import subprocess
 import threading
 
 import pytest
 
 from server.store import IdempotencyConflict, JobStore, QueueFull, Refused, StoreError
-from tests.system import require
+from tests.system import small_disk
 
 
 @pytest.fixture()
@@ -143,11 +141,7 @@ def test_writable_probe(store):
 
 def test_create_on_a_full_disk_raises_store_error_and_keeps_the_store(tmp_path):
     """A COMMIT refused for space (SQLite may roll back by itself) is a StoreError; the store recovers."""
-    require(None if os.geteuid() == 0 else "mounting a small tmpfs needs root", "none (run as root, as CI does)")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], check=True)
-    try:
+    with small_disk(tmp_path / "disk", "1m") as disk:
         store = JobStore(disk)
         try:
             made = [_new(store, f"before-{i}")[0].id for i in range(3)]
@@ -167,5 +161,3 @@ def test_create_on_a_full_disk_raises_store_error_and_keeps_the_store(tmp_path):
             assert store.integrity_check() == "ok"
         finally:
             store.close()
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], check=False)
