@@ -274,9 +274,12 @@ class Archiver:
                 # the text only: a record kept by a log handler must not keep the traceback, whose frames
                 # map raw/frames.npy (a deleted job's file would then hold its disk space and pages)
                 log.warning("archiving the frames of %s failed: %s", job_id, str(exc))
-            finally:
+            try:
                 if self.store.get(job_id) is None:  # deleted while archived: nothing of it stays on disk
                     shutil.rmtree(self.store.job_dir(job_id), ignore_errors=True)
+            except Exception as exc:  # the store unreadable: the folder stays for the start-up's recovery
+                log.warning("checking whether %s was deleted failed: %s", job_id, str(exc))
+            finally:
                 with self._lock:
                     self._pending.pop(job_id).set()
 
