@@ -62,7 +62,9 @@ References
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -76,6 +78,7 @@ from algorithms.stack import ImageStack
 
 __all__ = [
     "FoilResult",
+    "FrameStats",
     "Misalignment",
     "extract_foil",
     "foil_misalignment",
@@ -86,6 +89,8 @@ __all__ = [
 ]
 
 FOIL_METHODS = ("auto", "seed", "stack")
+#: threads of the ``stack`` method's passes over the frames (row bands; numpy releases the GIL)
+FOIL_WORKERS = min(os.cpu_count() or 1, 4)
 
 
 @dataclass
@@ -296,30 +301,36 @@ def _seed(stack: ImageStack, *, percentile: float = 99.0, light_percentile: floa
 # ----------------------------------------------------------------------------- our stack method
 
 
-def _frame_stats(frames: np.ndarray, drop: int, pixels_per_chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
-    """``(max, mean without the drop largest)`` per pixel, one pass over the frames (``drop`` 1 or 2).
+def _row_bands(h: int, rows: int, workers: int) -> list[tuple[int, int]]:
+    """Split ``h`` rows into at most ``workers`` bands of whole blocks of ``rows`` rows (one per thread)."""
+    blocks = -(-h // rows)
+    n = max(1, min(workers, blocks))
+    edges = [min(h, (blocks * i // n) * rows) for i in range(n + 1)]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
-    Blocks of about ``pixels_per_chunk`` pixels (whole rows) keep the working
-    planes in cache; every operation writes in place: per frame one maximum
-    (and one minimum and maximum for the second largest), the sum by one
-    reduction per block. The brightest frame's index is only needed at the
-    glints, where :func:`_stack` takes it from the gathered values.
-    """
-    if drop not in (1, 2):
-        raise ValueError(f"drop must be 1 or 2, got {drop}")
-    k, h, w = frames.shape
-    mx = np.empty((h, w), np.float32)
-    rest = np.empty((h, w), np.float32)
-    rows = max(1, pixels_per_chunk // max(w, 1))
+
+def _on_bands(fn, bands: list[tuple[int, int]]) -> list:
+    """``fn(r0, r1)`` for every row band, on a thread each when there are several (numpy's array loops
+    release the GIL, so the bands use the cores in parallel); results in band order."""
+    if len(bands) == 1:
+        return [fn(*bands[0])]
+    with ThreadPoolExecutor(max_workers=len(bands)) as pool:
+        return list(pool.map(lambda b: fn(*b), bands))
+
+
+def _frame_stats_band(frames: np.ndarray, drop: int, mx: np.ndarray, rest: np.ndarray, r0: int, r1: int,
+                      rows: int) -> None:
+    """:func:`_frame_stats` of the rows ``r0:r1`` into ``mx`` and ``rest``, blocks of ``rows`` rows."""
+    k, _, w = frames.shape
     t = np.empty((rows, w), np.float32)
     second = np.empty((rows, w), np.float32)
-    for r0 in range(0, h, rows):  # loop over row blocks and frames, vectorised over pixels
-        r1 = min(h, r0 + rows)
-        blk, top, tot = frames[:, r0:r1], mx[r0:r1], rest[r0:r1]
+    for b0 in range(r0, r1, rows):  # loop over row blocks and frames, vectorised over pixels
+        b1 = min(r1, b0 + rows)
+        blk, top, tot = frames[:, b0:b1], mx[b0:b1], rest[b0:b1]
         np.sum(blk, axis=0, dtype=np.float32, out=tot)
         np.copyto(top, blk[0])
         if drop == 2:
-            sec, tt = second[:r1 - r0], t[:r1 - r0]
+            sec, tt = second[:b1 - b0], t[:b1 - b0]
             sec.fill(-np.inf)
         for j in range(1, k):
             if drop == 2:  # the second largest: max(second, min(top, f)), before top takes f
@@ -330,29 +341,94 @@ def _frame_stats(frames: np.ndarray, drop: int, pixels_per_chunk: int = 1 << 16)
         if drop == 2:
             tot -= sec
         tot *= np.float32(1.0 / (k - drop))
+
+
+class FrameStats:
+    """Running :func:`_frame_stats` of frames added one at a time (as a capture lands them).
+
+    ``acc = FrameStats(k, (h, w)); acc.add(frame)`` for the ``k`` grey frames in
+    order, then ``mx, diffuse = acc.result()``: the per-pixel maximum and the mean
+    without the ``drop`` largest values (``drop`` 2 with ``k >= 8`` frames, else
+    1, as the ``stack`` method uses), bit-identical to :func:`_frame_stats` of
+    the stacked frames (the same float32 operations in the same order). Hand the
+    result to ``extract_foil(stack, method="stack", frame_stats=(mx, diffuse))``.
+    Colour frames must be made grey first (``ImageStack.grey``: the channel mean).
+    Memory: three or four ``(h, w)`` float32 planes.
+    """
+
+    def __init__(self, k: int, shape: tuple[int, int]):
+        if k < 3:
+            raise ValueError(f"the stack method needs >= 3 frames, got {k}")
+        self.k, self.shape, self.n = int(k), (int(shape[0]), int(shape[1])), 0
+        self.drop = 2 if k >= 8 else 1
+        self._top = np.empty(self.shape, np.float32)
+        self._sum = np.empty(self.shape, np.float32)
+        self._second = np.full(self.shape, -np.inf, np.float32) if self.drop == 2 else None
+        self._t = np.empty(self.shape, np.float32) if self.drop == 2 else None
+
+    def add(self, frame: np.ndarray) -> None:
+        """Add the next ``(h, w)`` grey frame (any real dtype; taken as float32)."""
+        f = np.asarray(frame)
+        if f.shape != self.shape:
+            raise ValueError(f"frame is {f.shape}, expected {self.shape}")
+        if self.n >= self.k:
+            raise ValueError(f"all {self.k} frames were added already")
+        f = f.astype(np.float32, copy=False)
+        if self.n == 0:
+            np.copyto(self._top, f)
+            np.copyto(self._sum, f)
+        else:
+            self._sum += f
+            if self.drop == 2:  # the second largest: max(second, min(top, f)), before top takes f
+                np.minimum(self._top, f, out=self._t)
+                np.maximum(self._second, self._t, out=self._second)
+            np.maximum(self._top, f, out=self._top)
+        self.n += 1
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(max, mean without the drop largest)``, ``(h, w)`` float32 each, once all ``k`` frames are in."""
+        if self.n != self.k:
+            raise ValueError(f"{self.n} of {self.k} frames added")
+        rest = self._sum - self._top
+        if self.drop == 2:
+            rest -= self._second
+        rest *= np.float32(1.0 / (self.k - self.drop))
+        return self._top, rest
+
+
+def _frame_stats(frames: np.ndarray, drop: int, pixels_per_chunk: int = 1 << 16,
+                 workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(max, mean without the drop largest)`` per pixel, one pass over the frames (``drop`` 1 or 2).
+
+    Blocks of about ``pixels_per_chunk`` pixels (whole rows) keep the working
+    planes in cache; every operation writes in place: per frame one maximum
+    (and one minimum and maximum for the second largest), the sum by one
+    reduction per block. The brightest frame's index is only needed at the
+    glints, where :func:`_stack` takes it from the gathered values. The rows
+    are split into ``workers`` bands (default :data:`FOIL_WORKERS`), one thread
+    each; the result does not depend on the split.
+    """
+    if drop not in (1, 2):
+        raise ValueError(f"drop must be 1 or 2, got {drop}")
+    k, h, w = frames.shape
+    mx = np.empty((h, w), np.float32)
+    rest = np.empty((h, w), np.float32)
+    rows = max(1, pixels_per_chunk // max(w, 1))
+    bands = _row_bands(h, rows, FOIL_WORKERS if workers is None else workers)
+    _on_bands(lambda r0, r1: _frame_stats_band(frames, drop, mx, rest, r0, r1, rows), bands)
     return mx, rest
 
 
-def _glint_geometry(frames: np.ndarray, diffuse: np.ndarray, glint: np.ndarray, lights, normals, geometry: str,
-                    glint_ratio: float, tol_deg: float) -> int:
-    """Drop (in place, from ``glint``) the glints whose normal is not within ``tol_deg`` of the half vector
-    of their brightest light; return how many were dropped (step 3 of the ``stack`` method).
-
-    ``geometry="refit"``: the normal of a glinting pixel from its other frames, per-pixel 3 x 3
-    weighted normal equations with the rig's per-pixel light vectors (a normal map solved with
-    every frame is pulled towards the glinting light: ~40 deg on the renders); ``"normals"``:
-    the given ``(h, w, 3)`` map. The brightest frame is the first maximum of the pixel's values.
-    """
-    k, h, w = frames.shape
-    rows, cols = np.nonzero(glint)
+def _glint_normals(frames: np.ndarray, diffuse: np.ndarray, rows: np.ndarray, cols: np.ndarray, lights,
+                   normals, geometry: str, glint_ratio: float, tol_deg: float) -> np.ndarray:
+    """``(n,)`` bool: the glints at ``rows, cols`` whose normal lies within ``tol_deg`` of the half vector of
+    their brightest light (see :func:`_glint_geometry`)."""
+    h, w = frames.shape[1:]
     vals = frames[:, rows, cols].T  # (n, k) float32, one gather of the stack at the glints
     j = np.argmax(vals, axis=1)
     lv = np.asarray(lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
     if geometry == "normals":
-        n = np.asarray(normals, dtype=np.float64)
-        if n.shape != (h, w, 3):
-            raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {n.shape}")
-        nn = n[rows, cols]
+        nn = np.asarray(normals, dtype=np.float64)[rows, cols]
     else:
         d = diffuse[rows, cols][:, None]
         wts = ((vals < np.float32(1.0 + glint_ratio) * d) & (vals > np.float32(0.05) * d)).astype(np.float64)
@@ -365,52 +441,116 @@ def _glint_geometry(frames: np.ndarray, diffuse: np.ndarray, glint: np.ndarray, 
     l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
     half = l + np.array([0.0, 0.0, 1.0])
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    ok = np.einsum("nc,nc->n", nn, half) >= np.cos(np.radians(tol_deg))
+    return np.einsum("nc,nc->n", nn, half) >= np.cos(np.radians(tol_deg))
+
+
+def _glint_geometry(frames: np.ndarray, diffuse: np.ndarray, glint: np.ndarray, lights, normals, geometry: str,
+                    glint_ratio: float, tol_deg: float, points: tuple[np.ndarray, np.ndarray] | None = None,
+                    workers: int | None = None) -> np.ndarray:
+    """Drop (in place, from ``glint``) the glints whose normal is not within ``tol_deg`` of the half vector
+    of their brightest light (step 3 of the ``stack`` method); return the ``(n,)`` bool of the glints kept,
+    in the order of ``points``.
+
+    ``geometry="refit"``: the normal of a glinting pixel from its other frames, per-pixel 3 x 3
+    weighted normal equations with the rig's per-pixel light vectors (a normal map solved with
+    every frame is pulled towards the glinting light: ~40 deg on the renders); ``"normals"``:
+    the given ``(h, w, 3)`` map. The brightest frame is the first maximum of the pixel's values.
+    ``points``: the glints' ``(rows, cols)`` when the caller has them (else ``np.nonzero(glint)``).
+    Batches of glints go to ``workers`` threads (default :data:`FOIL_WORKERS`).
+    """
+    k, h, w = frames.shape
+    if geometry == "normals" and np.shape(normals) != (h, w, 3):
+        raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {np.shape(normals)}")
+    rows, cols = np.nonzero(glint) if points is None else points
+    batch = 1 << 14  # glints per batch: the (n, k, 3) float64 light vectors stay a few MB
+    starts = range(0, rows.size, batch)
+    workers = min(FOIL_WORKERS if workers is None else workers, len(starts))
+
+    def run(i0: int) -> np.ndarray:
+        sl = slice(i0, i0 + batch)
+        return _glint_normals(frames, diffuse, rows[sl], cols[sl], lights, normals, geometry, glint_ratio, tol_deg)
+
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            ok = np.concatenate(list(pool.map(run, starts)))
+    else:
+        ok = np.concatenate([run(i0) for i0 in starts]) if rows.size else np.zeros(0, bool)
     glint[rows[~ok], cols[~ok]] = False
-    return int((~ok).sum())
+    return ok
+
+
+def _glint_candidates(mx: np.ndarray, diffuse: np.ndarray, floor: np.float32, ratio: float, level: float,
+                      valid: np.ndarray | None, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 2 of the ``stack`` method in threaded row bands: ``glint = (max - D) > ratio max(D, floor)`` and
+    ``max > level`` (``(max - D) / max(D, floor) > ratio`` without the division), within ``valid``;
+    returns the ``(h, w)`` bool plane and its pixels' rows and columns (row-major order)."""
+    h = mx.shape[0]
+    glint = np.empty(mx.shape, bool)
+    ratio32, level32 = np.float32(ratio), np.float32(level)
+
+    def band(r0: int, r1: int) -> tuple[np.ndarray, np.ndarray]:
+        m, d, g = mx[r0:r1], diffuse[r0:r1], glint[r0:r1]
+        t = np.maximum(d, floor)
+        t *= ratio32
+        t += d
+        np.greater(m, t, out=g)  # max - D > ratio max(D, floor)
+        g &= m > level32
+        if valid is not None:
+            g &= valid[r0:r1]
+        r, c = np.nonzero(g)
+        return r + r0, c
+
+    parts = _on_bands(band, _row_bands(h, rows, FOIL_WORKERS))
+    return glint, np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_level: float = 0.5,
            geometry: str = "refit", geometry_tol_deg: float = 20.0, dark_factor: float = 1.6, open_px: int = 2,
-           close_px: int = 1, min_glints: int = 3) -> tuple[np.ndarray, dict]:
+           close_px: int = 1, min_glints: int = 3, frame_stats: tuple | None = None) -> tuple[np.ndarray, dict]:
     frames = _grey_frames(stack)
     k, h, w = frames.shape
     if k < 3:
         raise ValueError(f"the stack method needs >= 3 frames, got {k}")
     drop = 2 if k >= 8 else 1
-    mx, diffuse = _frame_stats(frames, drop)
+    rows = max(1, (1 << 16) // max(w, 1))  # rows per block of the banded passes
+    if frame_stats is None:
+        mx, diffuse = _frame_stats(frames, drop, rows * w)
+    else:  # FrameStats' result, accumulated as the frames landed
+        mx, diffuse = (np.asarray(a, np.float32) for a in frame_stats)
+        if mx.shape != (h, w) or diffuse.shape != (h, w):
+            raise ValueError(f"frame_stats must be two (h, w) = {(h, w)} planes, got {mx.shape} and {diffuse.shape}")
     p50, p90 = (float(v) for v in np.percentile(diffuse, [50, 90]))  # one selection for both
     floor = np.float32(max(p50, 1e-6) * 0.02)
-    score = (mx - diffuse) / np.maximum(diffuse, floor)
     level = glint_level * p90  # "bright": relative to well-lit paper
-    glint = (score > glint_ratio) & (mx > level)
-    if stack.mask is not None:
-        glint &= stack.mask
-    n_raw = int(glint.sum())
+    glint, g_rows, g_cols = _glint_candidates(mx, diffuse, floor, glint_ratio, level, stack.mask, rows)
+    del mx
+    n_raw = int(g_rows.size)
     n_geom_rejected = 0
     if geometry not in ("refit", "normals", "off"):
         raise ValueError(f"geometry must be 'refit', 'normals' or 'off', got {geometry!r}")
     if geometry == "normals" and normals is None:
         raise ValueError("geometry='normals' needs a normal map")
     if geometry != "off" and stack.lights is not None and n_raw:
-        n_geom_rejected = _glint_geometry(frames, diffuse, glint, stack.lights, normals, geometry, glint_ratio,
-                                          geometry_tol_deg)
-    stats = {"glints_raw": n_raw, "glints_geometry_rejected": n_geom_rejected, "glints": int(glint.sum()),
+        ok = _glint_geometry(frames, diffuse, glint, stack.lights, normals, geometry, glint_ratio, geometry_tol_deg,
+                             points=(g_rows, g_cols))
+        g_rows, g_cols = g_rows[ok], g_cols[ok]
+        n_geom_rejected = n_raw - int(g_rows.size)
+    stats = {"glints_raw": n_raw, "glints_geometry_rejected": n_geom_rejected, "glints": int(g_rows.size),
              "params": {"glint_ratio": glint_ratio, "glint_level": glint_level, "geometry": geometry,
                         "geometry_tol_deg": geometry_tol_deg,
                         "dark_factor": dark_factor, "open_px": open_px, "close_px": close_px,
                         "min_glints": min_glints, "drop": drop}}
-    if glint.sum() < min_glints:
+    if g_rows.size < min_glints:
         stats["reason"] = "no foil glints"
         return np.zeros((h, w), bool), stats
-    foil_level = float(np.median(diffuse[glint]))
+    foil_level = float(np.median(diffuse[g_rows, g_cols]))
     like_raw = (diffuse < dark_factor * foil_level) | glint
     like = like_raw
     if open_px > 0:
         like = cv2.morphologyEx(like.astype(np.uint8), cv2.MORPH_OPEN, _disk(open_px)) > 0
     like |= glint
     n_lab, lab = cv2.connectedComponents(like.astype(np.uint8), connectivity=8)
-    counts = np.bincount(lab[glint], minlength=n_lab)
+    counts = np.bincount(lab[g_rows, g_cols], minlength=n_lab)
     keep = counts >= min_glints
     keep[0] = False
     mask = keep[lab]
@@ -443,7 +583,10 @@ def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **par
         light-geometry check of the stack method (ignored by ``seed``).
     **params
         Method parameters (see ``_seed`` / ``_stack`` keyword arguments; the
-        values used are echoed in ``stats["params"]``).
+        values used are echoed in ``stats["params"]``). ``stack`` also takes
+        ``frame_stats=(mx, diffuse)``: its per-pixel frame statistics already
+        accumulated by :class:`FrameStats` as the frames landed (the same
+        result, without the pass over the frames).
 
     Returns
     -------
@@ -517,6 +660,18 @@ def _level_field(relief, window_px: int, min_height: float | None) -> tuple[np.n
     rng = hi - lo
     thr = float(rng.max()) / 3.0 if min_height is None else float(min_height)
     return z - 0.5 * (hi + lo), rng >= thr
+
+
+def _finite_height(z: np.ndarray) -> np.ndarray:
+    """``(h, w)`` float32 copy of a height map with its NaN / infinite values (outside a masked solve) set to
+    the mean of the finite ones."""
+    z = np.array(z, dtype=np.float32)
+    bad = ~np.isfinite(z)
+    if bad.all():
+        raise ValueError("depth has no finite value under the foil")
+    if bad.any():
+        z[bad] = np.float32(z[~bad].mean())
+    return z
 
 
 def emboss_edges(relief, *, window_px: int = 21, min_height: float | None = None) -> np.ndarray:
@@ -780,7 +935,7 @@ MIN_MATCHED_SHARE = 0.5
 
 
 def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shift_mm: float = 1.0,
-                      window_px: int | None = None) -> Misalignment:
+                      window_px: int | None = None, depth: np.ndarray | None = None) -> Misalignment:
     """Shift of the foil against the embossing it should sit on (chamfer matching, then sub-pixel ICP).
 
     The foil outline and the emboss outline are both taken as sub-pixel level
@@ -810,11 +965,25 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         Largest shift searched (1 mm; 20 px when the pixel size is unknown).
     window_px : int, optional
         Local window of :func:`emboss_edges` (default: twice the search range + 1).
+    depth : (h, w) float, optional
+        The height map already integrated from the normal map ``relief`` (the
+        pipeline's depth, :func:`algorithms.integrate.depth_from_normals`; any
+        unit, larger = raised; NaN outside the solved region is allowed and
+        taken as the mean height of the foil's window). Used for the emboss
+        outline instead of integrating ``relief`` again (the local mid-height
+        cancels the boundary's drift: the same shift as from ``relief`` to
+        about 0.01 px); ``relief`` is then only checked for its shape.
 
     Returns
     -------
     Misalignment
         Foil minus emboss, x right, y up.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, a coverage outside [0, 1], a bad pixel size, a ``depth``
+        of another shape than the foil mask or without any finite value.
     """
     fm = np.asarray(foil_mask)
     if fm.ndim != 2:
@@ -823,6 +992,8 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         raise ValueError(f"pixel_size_mm must be > 0 or None, got {pixel_size_mm}")
     if np.asarray(relief).shape[:2] != fm.shape:
         raise ValueError(f"relief is {np.asarray(relief).shape[:2]}, foil mask is {fm.shape}")
+    if depth is not None and np.shape(depth) != fm.shape:
+        raise ValueError(f"depth is {np.shape(depth)}, foil mask is {fm.shape}")
     if fm.dtype != bool and not (np.all(np.isfinite(fm)) and fm.min() >= 0 and fm.max() <= 1):
         raise ValueError("foil_mask must be bool or a coverage in [0, 1]")
     ps = pixel_size_mm
@@ -830,7 +1001,7 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     window = window_px or (2 * smax + 1)
     win = _foil_window(fm, int(np.ceil(3.2 * smax)) + window // 2 + 2)
     gf = fm[win].astype(np.float32) - np.float32(0.5)
-    ge, strong = _level_field(np.asarray(relief)[win], window, None)
+    ge, strong = _level_field(np.asarray(relief)[win] if depth is None else _finite_height(depth[win]), window, None)
     edges = _edge_pixels(ge, strong)
     none = Misalignment(None, None, None, 0.0, 0.0, 0.0, 0.0, True, "nothing to match")
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
