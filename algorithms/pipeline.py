@@ -32,8 +32,8 @@ from algorithms.lights import MAX_LIGHT_CONDITION, light_condition
 from algorithms.stack import ImageStack
 from algorithms.truth import NormalTruth, truth_report
 
-__all__ = ["Options", "Artifact", "PipelineResult", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES", "MIN_SIDE",
-           "STAGES", "Progress"]
+__all__ = ["Options", "Artifact", "PipelineResult", "StackFeed", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES",
+           "MIN_SIDE", "STAGES", "Progress"]
 
 #: artifact kinds a caller can ask for in ``Options.outputs``
 ARTIFACT_KINDS = ("normal", "normal-npy", "sobel", "curvature", "albedo", "depth", "depth-npy", "relief", "gif", "foil")
@@ -225,6 +225,69 @@ class _Collector:
             self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
 
 
+class StackFeed:
+    """The part of :func:`run`'s work that can be done on a stack's frames while they still arrive.
+
+    A station capture's frames land one by one over seconds (:meth:`drivers.rig.Rig.capture`'s
+    ``landed``). Whatever is a sum over the frames is accumulated as each lands (:meth:`add`), so
+    :func:`run` given the feed only does what needs every frame: today the unweighted near-field
+    ``l2`` solve (:class:`algorithms.normals.l2.NearStream`: the normal equations' right-hand side
+    and the sum of squares per pixel; the kept inverse and the outputs follow the last frame). The
+    result is :func:`run`'s without a feed (float32 rounding apart). A feed that does not match the
+    stack :func:`run` gets (another size, light model or frame count: a calibration applied after
+    the capture) is not used: that stack is processed from its frames, as without one.
+
+    Parameters
+    ----------
+    options : Options
+        The run's options (the methods that can stream are found from them).
+    lights : LightModel
+        The light model the stack will carry.
+    shape : (h, w)
+        Frame size.
+
+    Attributes
+    ----------
+    streams : dict
+        ``method -> stream`` of the methods accumulated frame by frame (may be empty: then the
+        feed does nothing and :func:`run` solves from the frames).
+    added : int
+        Frames added so far.
+    seconds : float
+        Time spent in :meth:`add` (s).
+    """
+
+    def __init__(self, options: Options, lights, shape: tuple[int, int]):
+        from algorithms.normals.l2 import stream_l2
+
+        self.lights, self.shape, self.k = lights, tuple(shape), lights.k
+        self.streams = {}
+        if not options.dehighlight and "l2" in options.methods:  # dehighlighting changes the frames first
+            stream = stream_l2(lights, self.shape, **options.params.get("l2", {}))
+            if stream is not None:
+                self.streams["l2"] = stream
+        self.added, self.seconds = 0, 0.0
+
+    def add(self, frame: np.ndarray) -> None:
+        """Add the next grey ``(h, w)`` frame, in light order.
+
+        Raises
+        ------
+        ValueError
+            More than ``k`` frames, or a frame of another size.
+        """
+        t0 = time.perf_counter()
+        for stream in self.streams.values():
+            stream.add(frame)
+        self.added += 1
+        self.seconds += time.perf_counter() - t0
+
+    def matches(self, stack: ImageStack) -> bool:
+        """Whether every frame of ``stack`` was added and it is the stack the feed was made for."""
+        return (self.added == self.k == stack.k and stack.shape == self.shape and not stack.is_colour
+                and stack.lights is not None and stack.lights.to_dict() == self.lights.to_dict())
+
+
 def _angles_summary(normals: np.ndarray, mask: np.ndarray) -> dict:
     """Slope statistics (deg from +z) over the valid pixels: what an inspector reads first."""
     nz = normals[..., 2][mask]
@@ -380,6 +443,7 @@ def run(
     progress: Progress | None = None,
     timings: dict[str, float] | None = None,
     truth: NormalTruth | None = None,
+    feed: StackFeed | None = None,
 ) -> PipelineResult:
     """Solve normals with every method, measure what the verdict needs, then encode every view.
 
@@ -422,6 +486,11 @@ def run(
         Ground-truth normals: ``report["truth"]`` then holds every method's
         mean / median / 90th-percentile angular error over the mask
         (:func:`algorithms.truth.truth_report`).
+    feed : StackFeed, optional
+        The sums accumulated from ``stack``'s frames as they arrived: the methods it streamed are
+        finished from them (``report["stats"][m]["streamed"]`` True, ``timings.solve`` the
+        finish only, ``timings.feed`` the time its frames took to add). Ignored when it does not
+        match ``stack`` (:meth:`StackFeed.matches`).
 
     Returns
     -------
@@ -445,11 +514,26 @@ def run(
     check_stack(stack, options)
     if truth is not None and truth.shape != stack.shape:
         raise SizeMismatchError(f"truth normals are {truth.shape}, frames are {stack.shape}", truth.source)
-    return _run(stack, options, _Collector(), progress or (lambda stage: None), timings, truth, time.perf_counter())
+    streams = feed.streams if feed is not None and feed.matches(stack) else {}
+    col = _Collector()
+    if feed is not None:
+        col.timings["feed"] = feed.seconds
+    return _run(stack, options, col, progress or (lambda stage: None), timings, truth, time.perf_counter(), streams)
+
+
+def _solve(grey: ImageStack, method: str, options: Options, streams: dict):
+    """``method``'s normals of ``grey``: from its stream when :func:`run` has one, else solved from the frames."""
+    stream = streams.get(method)
+    if stream is None:
+        return solve(grey, method, **options.params.get(method, {}))
+    t0 = time.perf_counter()
+    res = stream.finish(grey)
+    res.stats["timings"] = {"solve": time.perf_counter() - t0}
+    return res
 
 
 def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, timings: dict | None,
-         truth: NormalTruth | None, t_start: float) -> PipelineResult:
+         truth: NormalTruth | None, t_start: float, streams: dict) -> PipelineResult:
     """:func:`run` once the inputs are checked: the stages in :data:`STAGES` order."""
     col.timings.update(timings or {})
     report: dict = {
@@ -473,7 +557,7 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
     say("solve")
     results = {}
     for method in options.methods:
-        res = solve(grey, method, **options.params.get(method, {}))
+        res = _solve(grey, method, options, streams)
         col.timings["solve"] = col.timings.get("solve", 0.0) + res.stats["timings"]["solve"]
         col.timings[f"solve_{method}"] = res.stats["timings"]["solve"]
         valid = mask & (res.albedo > 0)

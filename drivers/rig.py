@@ -172,19 +172,49 @@ class _Step:
     index: int | None = None
 
 
-def _into_stack(buf: list[np.ndarray], f: Frame, i: int, n: int,
-                stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> Frame:
-    """``f`` with its pixels moved into slot ``i`` of the ``(n, h, w)`` float32 stack ``buf[0]``
-    (allocated at the first frame, by ``stack_buffer(shape)`` when given), so a capture holds the stack
-    once, not its frames and then their stack. A frame of another shape is kept as it is
-    (:meth:`Rig._assemble` reports the mismatch)."""
-    if not buf:
-        shape = (n,) + f.data.shape
-        buf.append(np.empty(shape, np.float32) if stack_buffer is None else stack_buffer(shape))
-    if f.data.shape != buf[0].shape[1:]:
-        return f
-    buf[0][i] = f.data
-    return replace(f, data=buf[0][i])
+class _Landing:
+    """The lit frames' ``(n, h, w)`` float32 stack, filled and made final one frame at a time.
+
+    Each lit frame is moved into its slot as it arrives (the stack is allocated at the first one, by
+    ``stack_buffer(shape)`` when given: a capture holds the stack once, not its frames and then their
+    stack), and corrected there in place at once: the dark frame (the sequence's first step) subtracted
+    and clipped at 0, then scaled to the first lit frame's exposure (when both exposures are > 0). Then
+    ``landed(i + 1)`` says that slots ``0 .. i`` are final, so a consumer (the station's worker) can start
+    on them during the capture. A frame of another shape than the first, or a dark frame of another shape,
+    stops the corrections and the ``landed`` calls (:meth:`Rig._assemble` then reports the mismatch).
+    """
+
+    def __init__(self, n: int, stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None,
+                 landed: Callable[[int], None] | None):
+        self.n, self.make, self.landed = n, stack_buffer, landed
+        self.buf: np.ndarray | None = None
+        self.lit: list[Frame] = []
+        self.dark: np.ndarray | None = None
+        self.ok = True  # every frame so far is in its slot and final
+
+    def add(self, f: Frame) -> None:
+        """Land lit frame ``f`` in the next slot (see the class docstring)."""
+        i = len(self.lit)
+        if self.buf is None:
+            shape = (self.n,) + f.data.shape
+            self.buf = np.empty(shape, np.float32) if self.make is None else self.make(shape)
+        if f.data.shape != self.buf.shape[1:] or (self.dark is not None and self.dark.shape != f.data.shape):
+            self.ok = False
+            self.lit.append(f)
+            return
+        slot = self.buf[i]
+        slot[...] = f.data
+        self.lit.append(replace(f, data=slot))
+        if not self.ok:
+            return
+        if self.dark is not None:
+            slot -= self.dark
+            np.maximum(slot, 0, out=slot)
+        ref, exp = float(self.lit[0].exposure_ms), float(f.exposure_ms)
+        if ref > 0 and exp > 0 and exp != ref:
+            slot *= np.float32(ref / exp)
+        if self.landed is not None:
+            self.landed(i + 1)
 
 
 class Rig:
@@ -432,7 +462,8 @@ class Rig:
 
     def capture(self, *, cancel: threading.Event | None = None,
                 progress: Callable[[int, int], None] | None = None, target: str | None = None,
-                stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> ImageStack:
+                stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None,
+                landed: Callable[[int], None] | None = None) -> ImageStack:
         """Run the sequence; return the stack (see the module docstring).
 
         Parameters
@@ -451,9 +482,15 @@ class Rig:
             first, and that part's ground truth is ``meta["simulated_part"]``.
         stack_buffer : callable, optional
             ``stack_buffer((k, h, w))`` returns the C-contiguous float32 array the lit frames are
-            written into as they arrive (and dark-corrected in, in place): the returned stack's
-            ``frames`` is that array (e.g. a mapped file, so nothing is copied afterwards). Default:
-            a new array.
+            written into as they arrive (and dark-corrected and exposure-scaled there, in place, as
+            each arrives): the returned stack's ``frames`` is that array (e.g. a mapped file, so
+            nothing is copied afterwards). Default: a new array.
+        landed : callable, optional
+            ``landed(n)`` on the capturing thread as soon as lit frames ``0 .. n - 1`` of the stack
+            buffer are final (dark-corrected, scaled to the first lit frame's exposure: the values the
+            returned stack will hold), ``n`` = 1 .. k in order; a consumer may read those slots from
+            then on (the station's worker starts on them during the capture). A frame whose exposure
+            reads 0 is not scaled.
 
         Raises
         ------
@@ -467,7 +504,7 @@ class Rig:
             if show is not None:
                 show(target)
             try:
-                stack = self._capture(cancel, progress, stack_buffer)
+                stack = self._capture(cancel, progress, _Landing(self.sequence.k, stack_buffer, landed))
             finally:
                 if show is not None:
                     show("part")
@@ -478,7 +515,7 @@ class Rig:
         return stack
 
     def _capture(self, cancel: threading.Event | None, progress: Callable[[int, int], None] | None,
-                 stack_buffer: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> ImageStack:
+                 landing: _Landing) -> ImageStack:
         with self._lock:
             self._ensure_open()
             self._state = "capturing"
@@ -486,16 +523,15 @@ class Rig:
             t_start = time.time()
             deadline = time.monotonic() + self.sequence.timeout_s
             frames: dict[str, Frame] = {}
-            lit: list[Frame] = []
-            buf: list[np.ndarray] = []  # the stack, filled frame by frame (_into_stack)
-            n_lit = sum(s.kind == "light" for s in steps)
             try:
                 for n, step in enumerate(steps, 1):
                     f = self._run_step(step, deadline, cancel)
                     if step.kind == "light":
-                        lit.append(_into_stack(buf, f, len(lit), n_lit, stack_buffer))
+                        landing.add(f)
                     else:
                         frames[step.kind] = f
+                        if step.kind == "dark":  # the first step: every lit frame is corrected as it lands
+                            landing.dark = f.data.astype(np.float32)
                     if progress is not None:
                         progress(n, len(steps))
             except CaptureError as exc:
@@ -511,25 +547,17 @@ class Rig:
                 raise CaptureError("end: all off", kind="lights", lights_off=False, message=self._errors["lights"])
             self._state = "idle"
             self._errors = {"lights": None, "imager": None}
-            return self._assemble(lit, frames, t_start, buf[0] if buf else None)
+            return self._assemble(landing, frames, t_start)
 
-    def _assemble(self, lit: list[Frame], extra: dict[str, Frame], t_start: float,
-                  buf: np.ndarray | None = None) -> ImageStack:
+    def _assemble(self, landing: _Landing, extra: dict[str, Frame], t_start: float) -> ImageStack:
+        """The stack of a finished sequence: ``landing``'s frames (final already) with its meta data."""
+        lit = landing.lit
         shapes = {f.data.shape for f in lit} | {f.data.shape for f in extra.values()}
-        if len(shapes) != 1:
+        if len(shapes) != 1 or not landing.ok:
             raise CaptureError("assemble", kind="imager", message=f"frames of different sizes {sorted(shapes)}")
         exp = np.array([f.exposure_ms for f in lit], np.float64)
         ref = float(exp[0]) if exp[0] > 0 else 1.0
-        if buf is not None and len(buf) == len(lit) and all(f.data.base is buf for f in lit):
-            frames = buf  # the lit frames are its slices already
-        else:
-            frames = np.stack([f.data for f in lit]).astype(np.float32, copy=False)
-        dark = extra["dark"].data.astype(np.float32) if "dark" in extra else None
-        if dark is not None:
-            frames -= dark[None]
-            np.maximum(frames, 0, out=frames)
-        if np.all(exp > 0) and np.ptp(exp) > 0:
-            frames *= (ref / exp).astype(np.float32).reshape((-1,) + (1,) * (frames.ndim - 1))
+        frames, dark = landing.buf, landing.dark
         ambient = None
         if "ambient" in extra:
             ambient = extra["ambient"].data.astype(np.float32)

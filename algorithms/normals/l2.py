@@ -49,7 +49,8 @@ import mmap
 import os
 import shutil
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -422,10 +423,10 @@ def _solve_near(stack: ImageStack, *, shadow_threshold, saturation_threshold, mi
             c *= wts
             e *= e
             e *= wts
-        b = _near_b((bm @ c).reshape(4, *shape), x, y).reshape(3, -1)
         if wts is None:
-            g, ok = apply_sym3_planar(inv_all[:, span], b, np.empty_like(b)), ok_all[span] != 0
+            g, ok, b = _near_unweighted(bm @ c, x, y, shape, inv_all[:, span], ok_all[span])
         else:
+            b = _near_b((bm @ c).reshape(4, *shape), x, y).reshape(3, -1)
             a = _near_a((am @ e).reshape(10, *shape), x, y)
             g, ok = solve_sym3_planar(np.stack(a).reshape(6, -1), b)
         used = None if wts is None else wts.sum(axis=0)
@@ -458,6 +459,138 @@ def _solve_near(stack: ImageStack, *, shadow_threshold, saturation_threshold, mi
     map_blocks(run, starts, workers)
     return NormalResult(normals.reshape(h, w, 3), albedo.reshape(h, w), conf.reshape(h, w), resid.reshape(h, w),
                         {"valid_pixels": int(sum(valid))})
+
+
+def _near_unweighted(g4: np.ndarray, x: np.ndarray, y: np.ndarray, shape: tuple[int, ...], inv: np.ndarray,
+                     ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(g, ok, b)`` of an unweighted near-field block from ``g4 = bm @ (e i)`` (``(4, n)``,
+    :func:`_near_matrices`), the pixels' part coordinates (as :func:`_near_b`, ``shape`` the block's pixel
+    shape) and the block's kept inverse ``inv`` (``(6, n)``) and regular flags ``ok`` (1 / 0)."""
+    b = _near_b(g4.reshape(4, *shape), x, y).reshape(3, -1)
+    return apply_sym3_planar(inv, b, np.empty_like(b)), ok != 0, b
+
+
+class NearStream:
+    """The unweighted near-field ``l2`` solve of a stack whose frames arrive one at a time.
+
+    ``b = sum_j e_j i_j bm_j`` (before its per-pixel correction in ``p``, :func:`_near_matrices`) and
+    ``sum_j i_j^2`` are sums over the frames, so each frame is added to them as it lands
+    (:meth:`add`: its factors ``e_j`` times its intensities, four multiply-adds and a square per
+    pixel, in row blocks that stay in cache); a station capture's frames land over seconds, and this
+    work is done by then. :meth:`finish` then only applies the kept inverse (:func:`_near_inverse`)
+    and writes the outputs: the normals of :func:`solve_l2` (same sums in another order: float32
+    rounding apart). 20 bytes a pixel (the four ``b`` rows and the sum of squares).
+
+    Parameters
+    ----------
+    lights : NearFieldLights
+        The stack's light model (the frames' order is its lights' order).
+    shape : (h, w)
+        Frame size.
+    params : L2Params
+        Unweighted ones (:func:`stream_l2` checks).
+    """
+
+    def __init__(self, lights, shape: tuple[int, int], params: "L2Params"):
+        self.lights, self.shape, self.params = lights, tuple(shape), params
+        self.k = lights.k
+        h, w = self.shape
+        self.geo = lights.plane_geometry(self.shape)
+        self.bm = _near_matrices(self.geo)[0]
+        self.g4 = np.zeros((4, h * w), np.float32)
+        self.wii = np.zeros(h * w, np.float32)
+        self.added = 0
+        self.step = max(1, (params.chunk_pixels or NEAR_CHUNK) // w)
+        self.seconds = 0.0  # time spent in add()
+
+    def _light(self, j: int):
+        g = self.geo
+        one = slice(j, j + 1)
+        return replace(g, u=g.u[one], v=g.v[one], cu=None if g.cu is None else g.cu[one],
+                       cv=None if g.cv is None else g.cv[one], mu=g.mu[one], scale=g.scale[one], q=g.q[one])
+
+    def add(self, frame: np.ndarray) -> None:
+        """Add the next frame (``(h, w)`` grey, in light order) to the sums.
+
+        Raises
+        ------
+        ValueError
+            All ``k`` frames are in already, or ``frame`` is not ``(h, w)``.
+        """
+        t0 = time.perf_counter()
+        h, w = self.shape
+        if self.added >= self.k:
+            raise ValueError(f"all {self.k} frames were added already")
+        if frame.shape != self.shape:
+            raise ValueError(f"frame {self.added} is {frame.shape}, the stream is {self.shape}")
+        j, geo = self.added, self._light(self.added)
+        col = self.bm[:, j : j + 1]
+        flat = frame.reshape(1, h * w)
+        for r0 in range(0, h, self.step):  # row blocks, each in cache for all its passes
+            s, e = r0 * w, min(r0 + self.step, h) * w
+            i = flat[:, s:e]
+            c = geo.factors(slice(r0, min(r0 + self.step, h)), times=i)  # (1, n): e_j i_j
+            self.g4[:, s:e] += col * c
+            self.wii[s:e] += i[0] * i[0]
+        self.added += 1
+        self.seconds += time.perf_counter() - t0
+
+    def finish(self, stack: ImageStack) -> NormalResult:
+        """The normals of ``stack`` (the frames added, its mask and light model) from the sums.
+
+        Raises
+        ------
+        ValueError
+            Not every frame was added, or ``stack`` is not the stream's size, frames or light model.
+        """
+        k, (h, w) = self.k, self.shape
+        if self.added != k:
+            raise ValueError(f"{self.added} of {k} frames were added")
+        if stack.shape != self.shape or stack.k != k or stack.lights.to_dict() != self.lights.to_dict():
+            raise ValueError("the stack is not the one streamed (size, frames or light model differ)")
+        workers = default_workers(self.params.workers)
+        geo, step = self.geo, self.step
+        inv_all, ok_all = _near_inverse(self.lights, geo, _near_matrices(geo)[1], self.shape, step, workers)
+        mask = None if stack.mask is None else stack.mask.ravel()
+        normals, albedo = np.empty((h * w, 3), np.float32), np.empty(h * w, np.float32)
+        conf, resid = np.empty(h * w, np.float32), np.empty(h * w, np.float32)
+        valid: list[int] = []
+
+        def run(r0: int) -> None:
+            r1 = min(r0 + step, h)
+            s, e = r0 * w, r1 * w
+            g, ok, b = _near_unweighted(self.g4[:, s:e], geo.x, geo.y[r0:r1, None], (r1 - r0, w),
+                                        inv_all[:, s:e], ok_all[s:e])
+            valid.append(_finish_block(g, ok, b, self.wii[s:e], None, k, self.params.min_observations,
+                                       None if mask is None else mask[s:e],
+                                       normals[s:e], albedo[s:e], conf[s:e], resid[s:e]))
+
+        map_blocks(run, range(0, h, step), workers)
+        return NormalResult(normals.reshape(h, w, 3), albedo.reshape(h, w), conf.reshape(h, w), resid.reshape(h, w),
+                            {"valid_pixels": int(sum(valid)), **_l2_stats(self.params, workers, self.lights, "near"),
+                             "streamed": True, "frames_added_s": self.seconds})
+
+
+def stream_l2(lights, shape: tuple[int, int], **params) -> NearStream | None:
+    """A :class:`NearStream` for an ``l2`` solve with ``params`` of ``shape`` frames under ``lights``; None when
+    the solve cannot be accumulated frame by frame (distant lights, or weights: a weight needs the pixel's
+    brightest frame).
+
+    Raises
+    ------
+    ValueError
+        ``params`` break :class:`L2Params`.
+    """
+    p = L2Params.parse(params)
+    if lights.is_distant or p.shadow_threshold is not None or p.saturation_threshold is not None:
+        return None
+    return NearStream(lights, shape, p)
+
+
+def _l2_stats(p: "L2Params", workers: int, lights, path: str) -> dict:
+    """The ``stats`` entries every ``l2`` result carries (method, parameters, path)."""
+    return {"method": "l2", "params": {**p.as_dict(), "workers": workers}, "light_model": lights.kind, "path": path,
+            "iterations": 1, "converged_fraction": 1.0}
 
 
 def _finish_block(g: np.ndarray, ok: np.ndarray, b: np.ndarray, wii: np.ndarray, used: np.ndarray | None, k: int,
@@ -562,12 +695,6 @@ def solve_l2(stack: ImageStack, p: L2Params) -> NormalResult:
         )
     else:
         res = _solve_distant(stack, p.chunk_pixels or FAST_CHUNK, workers, gather)
-    res.stats.update({
-        "method": "l2",
-        "params": {**p.as_dict(), "workers": workers},
-        "light_model": lights.kind,
-        "path": "near" if not lights.is_distant else "weighted" if weighted else "distant-pinv",
-        "iterations": 1,
-        "converged_fraction": 1.0,
-    })
+    res.stats.update(_l2_stats(p, workers, lights,
+                               "near" if not lights.is_distant else "weighted" if weighted else "distant-pinv"))
     return res

@@ -128,6 +128,40 @@ def test_near_field_factored_path_matches_explicit_light_vectors(mu, weighted, m
         assert not res.albedo.ravel()[~keep].any() and not res.confidence.ravel()[~keep].any()
 
 
+@pytest.mark.parametrize("mu, masked", [(0.0, None), (2.5, "sparse")])
+def test_near_field_frames_added_one_by_one_match_the_solve(mu, masked):
+    """:class:`l2.NearStream` (a capture's frames summed as they land) gives the least-squares solve's normals,
+    albedo and residual; a stream that is not the stack's, a missing frame or an extra one is refused."""
+    rng = np.random.default_rng(8)
+    h, w = 29, 41
+    lights = NearFieldLights(ring_positions(10, 50.0, 5.0, 10.0), working_distance_mm=90.0, pixel_size_mm=0.9,
+                             intensities=rng.uniform(0.8, 1.2, 10), mu=mu)
+    frames = rng.uniform(0.05, 1.0, (10, h, w)).astype(np.float32)
+    mask = None if masked is None else rng.uniform(size=(h, w)) < 0.3
+    stack = ImageStack(frames, lights, mask=mask)
+    stream = l2.stream_l2(lights, (h, w), chunk_pixels=100)
+    for j, frame in enumerate(frames):
+        with pytest.raises(ValueError, match="frames were added"):
+            stream.finish(stack)
+        stream.add(frame)
+    with pytest.raises(ValueError, match="added already"):
+        stream.add(frames[0])
+    res, ref = stream.finish(stack), solve(stack, "l2")
+    g, resid = _near_reference(frames, lights, mask, None)
+    keep = np.ones(h * w, bool) if mask is None else mask.ravel()
+    got = res.normals.reshape(-1, 3)[keep] * res.albedo.ravel()[keep, None]
+    np.testing.assert_allclose(got, g[keep], rtol=0, atol=2e-5 * np.abs(g).max())
+    np.testing.assert_allclose(res.residual.ravel()[keep], resid[keep], atol=2e-5)
+    for field in ("normals", "albedo", "confidence", "residual"):
+        np.testing.assert_allclose(getattr(res, field), getattr(ref, field), atol=1e-5)
+    assert res.stats["streamed"] and res.stats["valid_pixels"] == ref.stats["valid_pixels"] == keep.sum()
+    other = NearFieldLights(ring_positions(10, 55.0, 5.0, 10.0), working_distance_mm=90.0, pixel_size_mm=0.9)
+    with pytest.raises(ValueError, match="not the one streamed"):
+        stream.finish(ImageStack(frames, other))
+    assert l2.stream_l2(lights, (h, w), shadow_threshold=0.1) is None  # a weight needs every frame
+    assert l2.stream_l2(DistantLights(lights.mean_directions((h, w))), (h, w)) is None
+
+
 def test_near_field_kept_inverse_follows_the_rig():
     """A second stack with other LED positions or another frame size is not solved with the first one's matrices."""
     rng = np.random.default_rng(6)

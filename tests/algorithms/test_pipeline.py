@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,27 @@ def test_foil_beside_the_solve_reports_what_the_foil_functions_give(method):
     assert foil_report["misalignment"] == pytest.approx(mis.to_dict())
     assert foil_report["verdict"] == fres.verdict
     assert {"foil", "foil_extract"} <= set(result.report["timings"])
+
+
+def test_feed_of_frames_as_they_land_gives_the_same_result():
+    """A :class:`StackFeed` (a capture's frames summed as they land) finishes the l2 solve from its sums; the
+    report and normals are those of the run from the frames. A feed made for other lights is not used."""
+    from algorithms.pipeline import StackFeed
+
+    scene = lambertian_sphere(40, rig_lights("ring24", (40, 40), 0.5))
+    options = Options(methods=("l2",), gif=False)
+    feed = StackFeed(options, scene.stack.lights, scene.stack.shape)
+    assert set(feed.streams) == {"l2"}
+    for frame in scene.stack.frames:
+        feed.add(frame)
+    fed, plain = run(scene.stack, options, feed=feed), run(scene.stack, options)
+    assert fed.report["stats"]["l2"]["streamed"] and "streamed" not in plain.report["stats"]["l2"]
+    for key in ("valid_pixels", "slope_deg_mean", "depth_range"):
+        assert fed.report["stats"]["l2"][key] == pytest.approx(plain.report["stats"]["l2"][key], rel=1e-4)
+    got, want = (np.load(io.BytesIO(r.artifacts["normal-l2.npy"].data)) for r in (fed, plain))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    other = StackFeed(options, rig_lights("ring24", (40, 40), 0.4), (40, 40))
+    for frame in scene.stack.frames:
+        other.add(frame)
+    assert "streamed" not in run(scene.stack, options, feed=other).report["stats"]["l2"]
+    assert StackFeed(Options(methods=("robust",)), scene.stack.lights, (40, 40)).streams == {}

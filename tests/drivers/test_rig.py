@@ -125,6 +125,26 @@ def test_per_light_exposure_is_normalised():
     assert np.allclose(stack.frames[1][lit], expected[lit], atol=3e-3)  # scaled back to 10 ms
 
 
+def test_frames_are_final_as_they_land():
+    """``landed(n)``: frames 0 .. n - 1 of the stack buffer hold their final values (dark-corrected, scaled
+    to light 0's exposure) during the capture, in order."""
+    text = SMALL.replace("retries = 1", "retries = 1\nexposure = [10, 5, 10, 10, 10, 10, 10, 20]")
+    rig, _ = _rig(text=text)
+    bufs, seen = [], []
+
+    def landed(n):
+        seen.append((n, bufs[0][n - 1].copy()))
+
+    with rig:
+        stack = rig.capture(stack_buffer=lambda shape: bufs.append(np.zeros(shape, np.float32)) or bufs[0],
+                            landed=landed)
+    assert stack.frames is bufs[0]
+    assert [n for n, _ in seen] == list(range(1, 9))
+    for n, frame in seen:
+        assert np.array_equal(frame, stack.frames[n - 1])
+    assert stack.frames.min() >= 0 and stack.meta["exposure_ms"][7] == 20.0
+
+
 def test_camera_timeout_names_step_lights_off_and_recovers():
     rig, lights = _rig()
     with rig:
