@@ -61,9 +61,8 @@ from algorithms.normals.gloss import (
     clip_level,
     lobe_terms,
     refine,
-    robust_start,
 )
-from algorithms.normals.robust import PIECE, ROBUST_BLOCK, Workspace
+from algorithms.normals.robust import DEFAULT_SCHEDULE, PIECE, ROBUST_BLOCK, Workspace, gated_block
 from algorithms.stack import ImageStack
 
 #: default refit threshold: predicted normal shift (deg) of the lobe test
@@ -126,18 +125,21 @@ def _scaled_half_vectors(lights: PixelLights) -> np.ndarray:
 
 def _lobe_image(lights: PixelLights, sl: slice, f: np.ndarray, g: np.ndarray, irho: np.ndarray, nz: np.ndarray,
                 h8: np.ndarray | None, out: np.ndarray) -> None:
-    """``out (k, m) = e_j max(n.h_j, 0)^8`` for the piece ``sl`` (``f`` its prediction ``l_j . g``).
+    """``out (k, m) = e_j max(n.h_j, 0)^8`` for the piece ``sl`` of the block's ``lights``.
 
-    Shared lights: one product with :func:`_scaled_half_vectors` ``h8``;
-    per-pixel lights: ``n.h_j = alpha_j f_j / |g| + beta_j n_z`` (:func:`_half_factors`).
+    ``f (k, m)`` is the piece's prediction ``l_j . g``; ``g (3, m)``,
+    ``irho = 1 / |g|`` and ``nz = g_z / |g|`` ``(m,)`` are the piece's (``f``
+    may be ``out``). Shared lights: one product with
+    :func:`_scaled_half_vectors` ``h8``; per-pixel lights: ``n.h_j = alpha_j
+    f_j / |g| + beta_j n_z`` (:func:`_half_factors`).
     """
     if h8 is not None:
-        matmul_cols(h8, g[:, sl] * irho[sl], out)
+        matmul_cols(h8, g * irho, out)
     else:
         e, alpha, beta = _half_factors(lights, sl)
-        np.multiply(f, irho[sl], out=out)
+        np.multiply(f, irho, out=out)
         out *= alpha
-        out += beta * nz[sl]  # n.h
+        out += beta * nz  # n.h
     np.maximum(out, 0, out=out)
     for _ in range(TEST_SQUARINGS):  # (n.h)^8 by squaring
         out *= out
@@ -194,7 +196,7 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
         np.greater(f, 0, out=lit)  # attached shadows of the model: no lobe either
         keep &= lit
         np.copyto(w, keep)
-        _lobe_image(lights, sl, f, g, irho, nz, h8, B)
+        _lobe_image(lights, sl, f, g[:, sl], irho[sl], nz[sl], h8, B)
         B *= w
         np.multiply(w, ic, out=t)  # w i
         out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, t)
@@ -202,6 +204,78 @@ def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_thresho
         out["d"][sl], out["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
         out["wii"][sl] = np.einsum("kn,kn->n", t, ic)
     return out
+
+
+class _UnitTest:
+    """The lobe test's moments with every observation kept, computed on the pieces of the plain sweep.
+
+    ``robust``'s gate (:func:`~algorithms.normals.robust.gated_block`) keeps
+    the plain least-squares fit of the pixels whose observations are all
+    lit and close to it. Where, in addition, none is clipped, all are within
+    ``band`` x RMS of the fit and all are predicted lit, every weight of
+    :func:`_lobe_moments` is 1: its moments are then ``A = sum l l^T`` and
+    ``b`` of the plain fit, ``C = L^T B``, ``d = sum B^2``, ``e = sum B i``
+    (lobe image ``B`` at the plain fit), and this callback computes them on
+    the sweep's pieces, while they are in cache (``ok``: those pixels).
+    The other pixels get :func:`_lobe_moments` afterwards.
+    """
+
+    def __init__(self, lights: PixelLights, ws: Workspace, s: np.ndarray, *, saturation: float, band: float):
+        n = s.size
+        self.lights, self.ws, self.s, self.sat, self.band = lights, ws, s, np.float32(saturation), np.float32(band)
+        self.h8 = _scaled_half_vectors(lights) if lights.shared else None
+        self.mo = {"C": np.empty((3, n))}
+        self.mo.update({name: np.empty(n) for name in ("d", "e", "num", "den", "above")})
+        self.ok = np.empty(n, bool)
+
+    def __call__(self, sl: slice, ic: np.ndarray, g: np.ndarray, r: np.ndarray, rabs: np.ndarray,
+                 imin: np.ndarray) -> None:
+        k, m = ic.shape
+        mo, sc = self.mo, self.s[sl]
+        B, t = (a[:, :m] for a in self.ws.pieces(k, m)[:2])  # the plain sweep uses the third plane
+        self.ok[sl] = (rabs <= self.band * sc) & (imin > rabs)  # within the band, predicted lit (f >= i - |r|)
+        if np.isfinite(self.sat):
+            self.ok[sl] &= ic.max(axis=0) < self.sat
+        np.subtract(r, np.float32(EVIDENCE_FLOOR) * sc, out=t)  # residual test: the share above the fit
+        np.maximum(t, 0, out=t)
+        mo["num"][sl], mo["above"][sl], mo["den"][sl] = t.sum(axis=0), np.count_nonzero(t, axis=0), ic.sum(axis=0)
+        rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
+        if self.h8 is None:
+            np.subtract(ic, r, out=B)  # the prediction, for the per-pixel half factors
+        _lobe_image(self.lights, sl, B, g, np.float32(1) / rho, g[2] / rho, self.h8, B)
+        mo["C"][:, sl] = self.lights.take(sl).weighted_sum(B)
+        mo["d"][sl], mo["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
+
+
+def gated_test(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspace, *, shadow_threshold: float,
+               saturation: float, band: float, **shift) -> tuple:
+    """``robust``'s fit and :func:`lobe_shift`'s four outputs at it, the gated way.
+
+    :func:`~algorithms.normals.robust.gated_block` fits every pixel, with
+    the lobe test's moments of the pixels that need no trimming taken on
+    its plain sweep (:class:`_UnitTest`); the trimmed pixels, and those
+    whose test keeps fewer than all observations, get the test's own sweep
+    (:func:`_lobe_moments`) on their columns only. ``s (n,)``: the RMS
+    intensities, 1 where a pixel is dark. Returns ``fit``, ``valid (n,)``
+    (a non-singular, non-zero fit) and the shifts (``shift``: ``z_min``, ``min_count``,
+    ``lobe_observations``).
+    """
+    unit = _UnitTest(lights, ws, s, saturation=saturation, band=band)
+    fit, _, easy = gated_block(i, s, lights, ws, schedule=DEFAULT_SCHEDULE, shadow_threshold=shadow_threshold,
+                               highlight_threshold=1.3, min_observations=4, extra=unit)
+    n = s.size
+    mo = dict(unit.mo, b=fit.b.astype(np.float64), wii=fit.wii.copy(), count=fit.count.astype(np.float64),
+              clipped=np.zeros(n))
+    mo["A"] = np.broadcast_to(lights.o6.sum(axis=1, dtype=np.float64)[:, None], (6, n)).copy() \
+        if lights.shared else lights.o6.sum(axis=1).astype(np.float64)
+    rest = np.flatnonzero(~(easy & unit.ok))
+    if rest.size:
+        sub = _lobe_moments(np.take(i, rest, axis=1), s[rest], fit.g[:, rest], lights.take(rest), ws,
+                            shadow_threshold=shadow_threshold, saturation=saturation, band=band)
+        for name, val in sub.items():
+            mo[name][..., rest] = val
+    valid = fit.ok & (np.einsum("cn,cn->n", fit.g, fit.g) > 0)
+    return (fit, valid) + shifts_from_moments(mo, fit.g, **shift)
 
 
 def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
@@ -231,6 +305,12 @@ def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights,
     them).
     """
     mo = _lobe_moments(i, s, g, lights, ws, shadow_threshold=shadow_threshold, saturation=saturation, band=band)
+    return shifts_from_moments(mo, g, z_min=z_min, min_count=min_count, lobe_observations=lobe_observations)
+
+
+def shifts_from_moments(mo: dict, g: np.ndarray, *, z_min: float, min_count: int,
+                        lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`lobe_shift`'s closed form from the moments ``mo`` of :func:`_lobe_moments` (or :class:`_UnitTest`)."""
     a, b, C, d, e, wii, cnt = (mo[name] for name in ("A", "b", "C", "d", "e", "wii", "count"))
     inv, ok = sym3_inverse(a)
     g0, q = sym3_apply(inv, b), sym3_apply(inv, C)
@@ -322,10 +402,13 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         if not hasattr(local, "ws"):
             local.ws = Workspace()
         i = blk.intensities
-        s, fit, valid = robust_start(i, lights, local.ws, p.shadow_threshold)
-        shift, clip, ev, g1 = lobe_shift(i, s, fit.g, lights, local.ws, shadow_threshold=p.shadow_threshold,
-                                     saturation=sat, band=p.test_band, z_min=p.lobe_z, min_count=min_count,
-                                     lobe_observations=p.lobe_observations)
+        s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(i.shape[0]))
+        lit = s > 0
+        fit, valid, shift, clip, ev, g1 = gated_test(
+            i, np.where(lit, s, np.float32(1)), lights, local.ws, shadow_threshold=p.shadow_threshold,
+            saturation=sat, band=p.test_band, z_min=p.lobe_z, min_count=min_count,
+            lobe_observations=p.lobe_observations)
+        valid &= lit
         hit = (shift > np.float32(max(p.shift_threshold, p.refit_threshold))) | (clip > np.float32(p.clip_threshold))
         hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
         mild = valid & ~hit & (shift > np.float32(p.shift_threshold))  # the one-lobe fit's correction suffices

@@ -84,7 +84,7 @@ from algorithms.normals._robust_common import (
     sym3_inverse,
     solve_blocks,
 )
-from algorithms.normals.robust import DEFAULT_SCHEDULE, Workspace, trimmed_block
+from algorithms.normals.robust import DEFAULT_SCHEDULE, Workspace, gated_block
 from algorithms.stack import ImageStack
 
 #: default lobe exponents of the ``n.h`` dictionary
@@ -700,8 +700,8 @@ def robust_start(i: np.ndarray, lights: PixelLights, ws: Workspace, shadow_thres
     s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(k))
     valid = s > 0
     s = np.where(valid, s, np.float32(1)).astype(np.float32)
-    fit, _ = trimmed_block(i, s, lights, ws, schedule=DEFAULT_SCHEDULE, shadow_threshold=shadow_threshold,
-                           highlight_threshold=1.3, min_observations=4)
+    fit, _, _ = gated_block(i, s, lights, ws, schedule=DEFAULT_SCHEDULE, shadow_threshold=shadow_threshold,
+                            highlight_threshold=1.3, min_observations=4)
     valid &= fit.ok & (np.einsum("cn,cn->n", fit.g, fit.g) > 0)
     return s, fit, valid
 

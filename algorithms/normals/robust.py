@@ -20,6 +20,13 @@ solution explains, all pixels of a block at once:
    pass, 0.2, 0.1, 0.05, gains 0.1-0.15 deg on scenes with strong highlights
    for 25 % more time).
 
+0. **Gate** (before 1.): one sweep fits every pixel by plain least squares;
+   where every observation is lit and within the narrowest band of the
+   schedule of that fit, no pass would drop one, so the plain fit is the
+   result (a fixed point of the passes) and only the other pixels (shadows,
+   glints, lobes: 18 % of the bench carton) are gathered for 1. and 2.
+   (:func:`gated_block`).
+
 This is a hard-redescending (L0-like) M-estimator computed by a fixed number
 of weighted least-squares passes; a pass that would leave a pixel with fewer
 than ``min_observations`` inliers keeps the pixel's previous solution. Each
@@ -44,6 +51,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -53,6 +61,7 @@ from algorithms.normals._registry import NormalResult, register
 from algorithms.normals._robust_common import (
     BlockOut,
     PixelLights,
+    matmul_cols,
     relative_step,
     sym3_apply,
     sym3_inverse,
@@ -219,6 +228,79 @@ def trimmed_block(
     return fit, stable
 
 
+def _plain_sweep(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspace, *, shadow_threshold: float,
+                 tau: float, extra: Callable | None = None) -> tuple[_Fit, np.ndarray]:
+    """The plain least-squares fit of every pixel and the gate of :func:`gated_block`, in one sweep.
+
+    Per piece of ``i (k, n)``: ``g = (L^T L)^-1 L^T i`` (one product for
+    shared lights, the per-pixel 3 x 3 solve for near-field ones), the
+    residuals ``r = i - l . g`` and their extremes, the darkest observation
+    and the exact residual sum of squares. ``extra(sl, i, g, r, |r| max,
+    i min)`` (``auto``'s lobe test; the arguments are the piece's) runs on
+    the same piece while it is in cache. Returns the fit (``count`` = ``k``; ``wii`` set so that
+    :meth:`_Fit.residual_sq` is the exact residual) and ``easy (n,)``: the
+    pixels whose observations are all lit (above ``shadow_threshold`` x
+    ``s``) and all within ``tau`` x ``|g| mean|l|`` of the fit, the
+    narrowest band of the passes, so no pass of :func:`trimmed_block` would
+    drop any: the plain fit is then a fixed point of the passes.
+    """
+    k, n = i.shape
+    g = np.empty((3, n), np.float32)
+    ok = np.ones(n, bool)
+    rabs, imin, rr = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float64)
+    r_ = ws.pieces(k, n)[2]
+    b = None if lights.shared else np.empty((3, n), np.float64)
+    if lights.shared:  # one pseudo-inverse for every pixel
+        a6 = lights.o6.sum(axis=1, dtype=np.float64)[:, None]
+        pinv = sym3_apply(sym3_inverse(a6)[0], lights.l.T.astype(np.float64)).astype(np.float32)
+    for c in range(0, n, PIECE):
+        sl = slice(c, min(c + PIECE, n))
+        ic, r, lc = i[:, sl], r_[:, : sl.stop - c], lights.take(sl)
+        if lights.shared:
+            matmul_cols(pinv, ic, g[:, sl])
+        else:
+            inv, ok[sl] = sym3_inverse(lc.o6.sum(axis=1))
+            b[:, sl] = lc.weighted_sum(ic)
+            g[:, sl] = sym3_apply(inv, b[:, sl])
+        lc.predict(g[:, sl], out=r)
+        np.subtract(ic, r, out=r)
+        rabs[sl] = np.maximum(r.max(axis=0), -r.min(axis=0))
+        imin[sl] = ic.min(axis=0)
+        rr[sl] = np.einsum("kn,kn->n", r, r)
+        if extra is not None:
+            extra(sl, ic, g[:, sl], r, rabs[sl], imin[sl])
+    fit = object.__new__(_Fit)
+    fit.b = sym3_apply(np.broadcast_to(a6, (6, n)), g.astype(np.float64)) if lights.shared else b
+    fit.g, fit.ok, fit.count = g, ok, np.full(n, np.float32(k))
+    fit.wii = rr + np.einsum("cn,cn->n", g.astype(np.float64), fit.b)
+    rho = np.sqrt(np.einsum("cn,cn->n", g, g)) * lights.mean_norm()
+    easy = ok & (imin > np.float32(shadow_threshold) * s) & (rabs <= np.float32(tau) * rho)
+    return fit, easy
+
+
+def gated_block(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspace, *, extra: Callable | None = None,
+                **trim) -> tuple[_Fit, np.ndarray, np.ndarray]:
+    """:func:`trimmed_block` (its keyword arguments ``trim``), run only where a plain fit does not explain every observation.
+
+    One sweep (:func:`_plain_sweep`) fits every pixel by plain least squares
+    and keeps that fit where all observations are lit and within the
+    narrowest band of the schedule (most pixels of a board: Lambertian
+    within noise, no shadow, no glint): there the trimmed passes would keep
+    every observation, so they are skipped. The other pixels are gathered
+    and get the trimmed start and the passes. Returns the fit, ``stable
+    (n,)`` and ``easy (n,)`` (the pixels that kept the plain fit).
+    """
+    fit, easy = _plain_sweep(i, s, lights, ws, shadow_threshold=trim["shadow_threshold"], tau=trim["schedule"][-1],
+                             extra=extra)
+    stable = easy.copy()
+    hard = np.flatnonzero(~easy)
+    if hard.size:
+        sub, stable[hard] = trimmed_block(np.take(i, hard, axis=1), s[hard], lights.take(hard), ws, **trim)
+        for name in _Fit.__slots__:
+            getattr(fit, name)[..., hard] = getattr(sub, name)
+    return fit, stable, easy
+
+
 @dataclass(frozen=True)
 class RobustParams(SolverParams):
     """Parameters of ``robust`` (trimmed start, annealed inlier trimming)."""
@@ -268,7 +350,7 @@ def solve_robust(stack: ImageStack, p: RobustParams) -> NormalResult:
         s = np.sqrt(np.einsum("kn,kn->n", i, i) / k)  # RMS intensity per pixel
         if not hasattr(local, "ws"):
             local.ws = Workspace()
-        fit, stable = trimmed_block(i, s, lights, local.ws, **opts)
+        fit, stable, _ = gated_block(i, s, lights, local.ws, **opts)
         valid = (s > 0) & fit.ok
         resid = np.sqrt(fit.residual_sq() / np.maximum(fit.count, 1))
         g = fit.g.T.copy()
