@@ -29,6 +29,19 @@ move the normal (:func:`lobe_shift`):
   on pixels with at least ``lobe_observations`` (5) such observations (an
   ambient offset or a strong lobe); refit above ``gloss_threshold`` (0.02).
 
+Where the stack's lights spread in every direction (distant rigs, not a
+ring at one elevation: :func:`ambient_separable`), pixels flagged by the
+lobe shift alone with a shift of at most ``linear_threshold`` (4 deg) take
+the **linear correction** instead of the refit
+(:func:`dictionary_correction`: the refit's lobe dictionary held at the
+robust normal, one linear NNLS solve; on a ring the lobes and the diffuse
+term trade against each other and the refit is needed).
+
+The robust fit and the tests run gated (:func:`gated_test`): one plain
+least-squares sweep fits every pixel and takes the test's moments where
+every observation is kept; only the other pixels get the trimmed passes and
+the test's weighted sweep.
+
 Only pixels with enough usable observations for the refit (2 per unknown,
 as ``gloss``) are tested. The rest keep the robust solution; the refit
 starts from the robust normal.
@@ -55,6 +68,10 @@ from algorithms.normals._robust_common import (
 )
 from algorithms.normals.gloss import (
     AMBIENT_SPREAD,
+    RIDGE,
+    LobeGeometry,
+    basis_images,
+    nnls_active_set,
     DEFAULT_EXPONENTS,
     GLOSS_BLOCK,
     OBSERVATIONS_PER_UNKNOWN,
@@ -70,6 +87,11 @@ SHIFT_THRESHOLD = 2.0
 
 #: lobe shift (deg) above which a flagged pixel gets the full sum-of-lobes refit, not the one-lobe correction
 REFIT_THRESHOLD = 0.0
+
+#: lobe shift (deg) up to which a pixel flagged by the shift alone takes the linear sum-of-lobes correction
+#: (:func:`dictionary_correction`) instead of the refit, where the lights separate the lobes (not rings). 4 deg:
+#: the distant zoo rows lose <= 0.05 deg at 128 px (all shifts: <= 0.09), the bench carton refits 2.4 % not 5.1 %
+LINEAR_THRESHOLD = 4.0
 
 #: default refit threshold of pixels with clipped observations: the normal's shift (deg) without them
 CLIP_THRESHOLD = 0.5
@@ -278,6 +300,52 @@ def gated_test(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspace,
     return (fit, valid) + shifts_from_moments(mo, fit.g, **shift)
 
 
+def dictionary_correction(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, *,
+                          exponents: tuple[float, ...], shadow_threshold: float, saturation: float,
+                          band: float) -> np.ndarray:
+    """The Lambertian part of the sum-of-lobes fit with the lobes held at the normals of ``g (3, n)``: ``(3, n)``.
+
+    Per pixel, the linear least-squares fit of ``i_j = l_j . g' + sum_q c_q
+    B_qj``, ``c >= 0``, with the lobe images ``B_q = e_j [n.u_j > 0]
+    (n.h_j)^p_q`` of the dictionary at the current normal ``n = g / |g|``,
+    on the test's observations (lit, unclipped, within ``band`` x RMS of
+    the fit and predicted lit). ``g'`` is unconstrained, so it is solved
+    out (Schur complement of the 3 x 3 Lambertian system); the lobe
+    coefficients are an exact NNLS
+    (:func:`~algorithms.normals.gloss.nnls_active_set`). This is
+    :func:`lobe_shift`'s one-lobe correction with the refit's dictionary:
+    one linear solve instead of the refit's Levenberg-Marquardt iterations
+    (the lobes' dependence on the normal is not followed).
+    """
+    k, n = i.shape
+    f = lights.predict(g)
+    w = (i >= np.float32(shadow_threshold) * s) & (i < np.float32(saturation)) & (f > 0)
+    w &= np.abs(i - f) <= np.float32(band) * s
+    w = w.astype(np.float32)
+    rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
+    geom = LobeGeometry(lights)
+    B, _, _ = basis_images(geom, g / rho, lobe_terms(exponents)[1:])
+    B = B.astype(np.float64) * w
+    wi = w * i
+    a, b, _ = lights.moments(w, wi)
+    inv, ok = sym3_inverse(a.astype(np.float64))
+    m = B.shape[0]
+    C = np.stack([lights.weighted_sum(B[q].astype(np.float32)) for q in range(m)], 1).astype(np.float64)  # (3, m, n)
+    Q = np.stack([sym3_apply(inv, C[:, q]) for q in range(m)], 1)  # A^-1 C
+    g0 = sym3_apply(inv, b.astype(np.float64))
+    M = np.empty((m, m, n))
+    for p_ in range(m):
+        for q in range(p_, m):
+            M[p_, q] = M[q, p_] = np.einsum("kn,kn->n", B[p_], B[q]) - np.einsum("cn,cn->n", C[:, p_], Q[:, q])
+    rhs = np.stack([np.einsum("kn,kn->n", B[q], i) for q in range(m)]) - np.einsum("cqn,cn->qn", C, g0)
+    for q in range(m):
+        M[q, q] = np.maximum(M[q, q], 0) + RIDGE * np.einsum("kn,kn->n", B[q], B[q]) + 1e-30
+    c = nnls_active_set(M, rhs, np.zeros((m, n)), full_start=True)
+    out = g0 - np.einsum("cqn,qn->cn", Q, c)
+    good = ok & np.isfinite(out).all(axis=0) & (np.einsum("cn,cn->n", out, out) > 0)
+    return np.where(good, out, g).astype(np.float32)
+
+
 def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
                shadow_threshold: float, saturation: float, band: float, z_min: float,
                min_count: int, lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -355,6 +423,11 @@ class AutoParams(SolverParams):
         REFIT_THRESHOLD, "Pixels whose lobe shift exceeds ``shift_threshold`` but not this (deg) take the one-lobe "
                          "fit's lobe-corrected normal instead of the sum-of-lobes refit; at most "
                          "``shift_threshold``: every flagged pixel is refitted.", ge=0, le=180)
+    linear_threshold: float = param(
+        LINEAR_THRESHOLD, "Pixels flagged by the lobe shift alone (no clipping, no residual evidence) whose shift is "
+                          "at most this (deg) take the linear sum-of-lobes correction (the dictionary's lobes held "
+                          "at the robust normal) instead of the refit, on stacks whose lights spread in every "
+                          "direction (not rings at one elevation); at most ``shift_threshold``: off.", ge=0, le=180)
     clip_threshold: float = param(
         CLIP_THRESHOLD, "Pixels whose robust normal moves by more than this (deg) when their clipped observations "
                         "are left out are refitted (the refit never uses clipped observations); 180: never.",
@@ -395,6 +468,9 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     sat = clip_level(stack) if p.saturation is None else p.saturation
     flagged: list[np.ndarray] = []
     mild_count: list[int] = []
+    linear_count: list[int] = []
+    ambient = ambient_separable(stack)
+    linear = ambient and p.linear_threshold > p.shift_threshold  # the lights can tell the lobes from the diffuse term
     local = threading.local()
     min_count = OBSERVATIONS_PER_UNKNOWN * (len(p.exponents) + 3)  # what the refit needs (diffuse + lobes + 2)
 
@@ -412,10 +488,20 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         hit = (shift > np.float32(max(p.shift_threshold, p.refit_threshold))) | (clip > np.float32(p.clip_threshold))
         hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
         mild = valid & ~hit & (shift > np.float32(p.shift_threshold))  # the one-lobe fit's correction suffices
+        g = np.where(mild, g1, fit.g)
+        if linear:  # lobe-shift pixels the other tests leave alone: the linear correction, not the refit
+            lin = valid & hit & (shift <= np.float32(p.linear_threshold)) & ~(clip > np.float32(p.clip_threshold))
+            lin &= ~(ev > np.float32(p.gloss_threshold)) if p.gloss_threshold < 1 else True
+            idx = np.flatnonzero(lin)
+            if idx.size:
+                g[:, idx] = dictionary_correction(np.take(i, idx, axis=1), s[idx], fit.g[:, idx], lights.take(idx),
+                                                  exponents=p.exponents, shadow_threshold=p.shadow_threshold,
+                                                  saturation=sat, band=p.test_band)
+                hit &= ~lin
+            linear_count.append(idx.size)
         flagged.append(blk.index[valid & hit])
         mild_count.append(int(mild.sum()))
         resid = np.sqrt(fit.residual_sq() / np.maximum(fit.count, 1))
-        g = np.where(mild, g1, fit.g)
         return BlockOut(np.where(valid, g, 0).T.copy(), np.where(valid, fit.count / np.float32(i.shape[0]), 0),
                         np.where(valid, resid, 0).astype(np.float32), np.full(i.shape[1], 2, np.int32), valid)
 
@@ -424,14 +510,14 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     sel = np.sort(np.concatenate(flagged)) if flagged else np.zeros(0, np.int64)
     if stack.mask is not None:
         sel = sel[stack.mask.ravel()[sel]]
-    ambient = ambient_separable(stack)
     if sel.size:
         _refit(stack, res, sel, p, sat, nw, summary, ambient)
     solved = int(res.stats.get("valid_pixels", 0))
     res.stats.update(method="auto", params={**p.as_dict(), "chunk_pixels": block, "workers": nw},
                      light_model=stack.lights.kind, saturation=None if not np.isfinite(sat) else float(sat),
                      gloss_fraction=sel.size / solved if solved else 0.0, ambient_term=ambient,
-                     corrected_fraction=sum(mild_count) / solved if solved else 0.0, **summary)
+                     corrected_fraction=sum(mild_count) / solved if solved else 0.0,
+                     linear_fraction=sum(linear_count) / solved if solved else 0.0, **summary)
     return res
 
 

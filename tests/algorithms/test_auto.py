@@ -68,13 +68,29 @@ def test_mild_lobe_shifts_take_the_one_lobe_correction():
     instead of the refit (the faster trade-off, not the default): fewer refitted pixels on the coated carton,
     and closer to ``gloss`` than ``robust``."""
     sc = carton(96, rig="distant24", specular=True, cast_shadows=True)
-    every, fast = solve(sc.stack, "auto"), solve(sc.stack, "auto", refit_threshold=4.0)
+    every = solve(sc.stack, "auto", linear_threshold=0.0)  # every flagged pixel refitted
+    fast = solve(sc.stack, "auto", refit_threshold=4.0, linear_threshold=0.0)
     assert every.stats["corrected_fraction"] == 0
     assert fast.stats["corrected_fraction"] > 0.05, fast.stats["corrected_fraction"]
     assert fast.stats["gloss_fraction"] < every.stats["gloss_fraction"] - 0.05
     assert fast.stats["gloss_fraction"] + fast.stats["corrected_fraction"] == pytest.approx(every.stats["gloss_fraction"])
     err = {m: mean_err(r, sc) for m, r in (("every", every), ("fast", fast), ("robust", solve(sc.stack, "robust")))}
     assert err["fast"] < err["every"] + 0.1 and err["fast"] < 0.7 * err["robust"], err
+
+
+def test_linear_correction_where_the_lights_separate_the_lobes():
+    """The default on distant lights: pixels flagged by a lobe shift of at most 4 deg (and by nothing else) take
+    the linear sum-of-lobes correction instead of the refit: a quarter of the coated carton's refits, within
+    0.05 deg of refitting them all (0.340 vs 0.335 at 96 px); rings at one elevation always refit."""
+    sc = carton(96, rig="distant24", specular=True, cast_shadows=True)
+    every, res = solve(sc.stack, "auto", linear_threshold=0.0), solve(sc.stack, "auto")
+    assert every.stats["linear_fraction"] == 0
+    assert res.stats["linear_fraction"] > 0.05, res.stats["linear_fraction"]
+    assert res.stats["gloss_fraction"] + res.stats["linear_fraction"] == pytest.approx(every.stats["gloss_fraction"])
+    assert res.stats["gloss_fraction"] < 0.5 * every.stats["gloss_fraction"], res.stats["gloss_fraction"]
+    assert mean_err(res, sc) < mean_err(every, sc) + 0.05, (mean_err(res, sc), mean_err(every, sc))
+    ring = render_family("print-gradient", 48, seed=0)
+    assert solve(ring.stack, "auto").stats["linear_fraction"] == 0
 
 
 @pytest.mark.parametrize("family, rig", [("print-gradient", None), ("ggx-r0.5-sphere", None),
@@ -151,6 +167,7 @@ def test_bad_input():
                      ({"lobe_observations": 0}, "lobe_observations"), ({"exponents": (0.0,)}, "exponents"),
                      ({"shift_threshold": -1.0}, "shift_threshold"), ({"lobe_z": -1.0}, "lobe_z"),
                      ({"test_band": 0.0}, "test_band"), ({"clip_threshold": 181.0}, "clip_threshold"),
-                     ({"refit_threshold": -1.0}, "refit_threshold"), ({"workers": 0}, "workers")]:
+                     ({"refit_threshold": -1.0}, "refit_threshold"), ({"linear_threshold": 181.0}, "linear_threshold"),
+                     ({"workers": 0}, "workers")]:
         with pytest.raises(ParamError, match=name):
             solve(st, "auto", **kw)
