@@ -230,10 +230,12 @@ class StackFeed:
 
     A station capture's frames land one by one over seconds (:meth:`drivers.rig.Rig.capture`'s
     ``landed``). Whatever is a sum over the frames is accumulated as each lands (:meth:`add`), so
-    :func:`run` given the feed only does what needs every frame: today the unweighted near-field
-    ``l2`` solve (:class:`algorithms.normals.l2.NearStream`: the normal equations' right-hand side
-    and the sum of squares per pixel; the kept inverse and the outputs follow the last frame). The
-    result is :func:`run`'s without a feed (float32 rounding apart). A feed that does not match the
+    :func:`run` given the feed only does what needs every frame: the unweighted near-field ``l2``
+    solve (:class:`algorithms.normals.l2.NearStream`: the normal equations' right-hand side and the
+    sum of squares per pixel; the kept inverse and the outputs follow the last frame) and the
+    ``stack`` foil method's frame statistics (:class:`algorithms.foil.FrameStats`: maximum, second
+    largest and sum per pixel; the glints, their refit and the mask follow). The result is
+    :func:`run`'s without a feed (the l2 sums: float32 rounding apart; the foil's: bit-identical). A feed that does not match the
     stack :func:`run` gets (another size, light model or frame count: a calibration applied after
     the capture) is not used: that stack is processed from its frames, as without one.
 
@@ -249,8 +251,10 @@ class StackFeed:
     Attributes
     ----------
     streams : dict
-        ``method -> stream`` of the methods accumulated frame by frame (may be empty: then the
-        feed does nothing and :func:`run` solves from the frames).
+        ``method -> stream`` of the methods accumulated frame by frame (may be empty: then
+        :func:`run` solves from the frames).
+    foil_stats : algorithms.foil.FrameStats or None
+        The foil's frame statistics, when the options ask for the ``stack`` foil method.
     added : int
         Frames added so far.
     seconds : float
@@ -266,6 +270,8 @@ class StackFeed:
             stream = stream_l2(lights, self.shape, **options.params.get("l2", {}))
             if stream is not None:
                 self.streams["l2"] = stream
+        stats = options.foil and options.wants("foil") and options.foil_method == "stack"
+        self.foil_stats = foil.FrameStats(self.k, self.shape) if stats and not options.dehighlight else None
         self.added, self.seconds = 0, 0.0
 
     def add(self, frame: np.ndarray) -> None:
@@ -279,6 +285,8 @@ class StackFeed:
         t0 = time.perf_counter()
         for stream in self.streams.values():
             stream.add(frame)
+        if self.foil_stats is not None:
+            self.foil_stats.add(frame)
         self.added += 1
         self.seconds += time.perf_counter() - t0
 
@@ -391,29 +399,33 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
             "depth_unit": "mm" if pixel_size else "px"}, depth
 
 
-def _start_foil(col: _Collector, stack: ImageStack, options: Options) -> "Future[foil.FoilResult]":
+def _start_foil(col: _Collector, stack: ImageStack, options: Options,
+                frame_stats: tuple | None = None) -> "Future[foil.FoilResult]":
     """Start the foil extraction on a thread of its own, to run while the normals are solved.
 
     None of the foil methods reads a normal map with the parameters the pipeline calls them with
     (``stack``'s default light-geometry check refits each glint's normal from its own frames;
     ``auto`` and ``seed`` take none), so the extraction does not wait for the solve. Its time is
-    ``timings["foil_extract"]``.
+    ``timings["foil_extract"]``. ``frame_stats``: the ``stack`` method's frame statistics, summed
+    as the frames landed (:class:`StackFeed`).
     """
-    return col.on_thread("foil_extract", lambda: foil.extract_foil(stack, method=options.foil_method))
+    params = {} if frame_stats is None else {"frame_stats": frame_stats}
+    return col.on_thread("foil_extract", lambda: foil.extract_foil(stack, method=options.foil_method, **params))
 
 
 def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Options, primary,
                 valid: np.ndarray, pixel_size: float | None,
                 depth: np.ndarray | None) -> tuple[dict, dict | None]:
     """Wait for the foil extraction (:func:`_start_foil`), measure its misalignment with the primary
-    normals and, with the primary ``depth`` and a pixel size, the deepest dent of the embossing under
+    normals (on the primary ``depth`` when there is one: the normals are not integrated twice) and,
+    with that ``depth`` and a pixel size, the deepest dent of the embossing under
     the foil (on a thread beside the misalignment: both only read), add the mask and overlay views;
     return ``report["foil"]`` and ``report["dent"]`` (None without depth or pixel size)."""
     with col.timed("foil"):
         fres = pending.result()
         dent = _start_dent(col, depth, fres.mask & valid, pixel_size) if depth is not None and pixel_size else None
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
-        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size)
+        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size, depth=depth)
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
     col.later("foil-overlay.png",
               lambda: _png(foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)))
@@ -514,16 +526,16 @@ def run(
     check_stack(stack, options)
     if truth is not None and truth.shape != stack.shape:
         raise SizeMismatchError(f"truth normals are {truth.shape}, frames are {stack.shape}", truth.source)
-    streams = feed.streams if feed is not None and feed.matches(stack) else {}
+    feed = feed if feed is not None and feed.matches(stack) else None
     col = _Collector()
     if feed is not None:
         col.timings["feed"] = feed.seconds
-    return _run(stack, options, col, progress or (lambda stage: None), timings, truth, time.perf_counter(), streams)
+    return _run(stack, options, col, progress or (lambda stage: None), timings, truth, time.perf_counter(), feed)
 
 
-def _solve(grey: ImageStack, method: str, options: Options, streams: dict):
+def _solve(grey: ImageStack, method: str, options: Options, feed: StackFeed | None):
     """``method``'s normals of ``grey``: from its stream when :func:`run` has one, else solved from the frames."""
-    stream = streams.get(method)
+    stream = None if feed is None else feed.streams.get(method)
     if stream is None:
         return solve(grey, method, **options.params.get(method, {}))
     t0 = time.perf_counter()
@@ -533,7 +545,7 @@ def _solve(grey: ImageStack, method: str, options: Options, streams: dict):
 
 
 def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, timings: dict | None,
-         truth: NormalTruth | None, t_start: float, streams: dict) -> PipelineResult:
+         truth: NormalTruth | None, t_start: float, feed: StackFeed | None) -> PipelineResult:
     """:func:`run` once the inputs are checked: the stages in :data:`STAGES` order."""
     col.timings.update(timings or {})
     report: dict = {
@@ -550,14 +562,15 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         with col.timed("dehighlight"):
             stack = dehighlight_stack(stack)
     wants_foil = options.foil and options.wants("foil")
-    foil_job = _start_foil(col, stack, options) if wants_foil else None  # runs beside the solve
+    foil_stats = None if feed is None or feed.foil_stats is None else feed.foil_stats.result()
+    foil_job = _start_foil(col, stack, options, foil_stats) if wants_foil else None  # runs beside the solve
     grey = stack.as_grey()
     mask = grey.solve_mask()
     pixel_size = grey.pixel_size_mm
     say("solve")
     results = {}
     for method in options.methods:
-        res = _solve(grey, method, options, streams)
+        res = _solve(grey, method, options, feed)
         col.timings["solve"] = col.timings.get("solve", 0.0) + res.stats["timings"]["solve"]
         col.timings[f"solve_{method}"] = res.stats["timings"]["solve"]
         valid = mask & (res.albedo > 0)

@@ -126,9 +126,9 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
     from algorithms.pipeline import StackFeed
 
     scene = lambertian_sphere(40, rig_lights("ring24", (40, 40), 0.5))
-    options = Options(methods=("l2",), gif=False)
+    options = Options(methods=("l2",), gif=False, foil=True, foil_method="stack")
     feed = StackFeed(options, scene.stack.lights, scene.stack.shape)
-    assert set(feed.streams) == {"l2"}
+    assert set(feed.streams) == {"l2"} and feed.foil_stats is not None
     for frame in scene.stack.frames:
         feed.add(frame)
     fed, plain = run(scene.stack, options, feed=feed), run(scene.stack, options)
@@ -137,8 +137,12 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
         assert fed.report["stats"]["l2"][key] == pytest.approx(plain.report["stats"]["l2"][key], rel=1e-4)
     got, want = (np.load(io.BytesIO(r.artifacts["normal-l2.npy"].data)) for r in (fed, plain))
     np.testing.assert_allclose(got, want, atol=1e-5)
+    for r in (fed, plain):
+        r.report["foil"]["stats"].pop("seconds")
+    assert fed.report["foil"] == plain.report["foil"]
     other = StackFeed(options, rig_lights("ring24", (40, 40), 0.4), (40, 40))
     for frame in scene.stack.frames:
         other.add(frame)
     assert "streamed" not in run(scene.stack, options, feed=other).report["stats"]["l2"]
-    assert StackFeed(Options(methods=("robust",)), scene.stack.lights, (40, 40)).streams == {}
+    none = StackFeed(Options(methods=("robust",), foil=True, foil_method="auto"), scene.stack.lights, (40, 40))
+    assert none.streams == {} and none.foil_stats is None
