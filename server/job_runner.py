@@ -63,6 +63,7 @@ from dataclasses import replace
 import numpy as np
 
 from server.archive import RAW_FRAMES, Archiver, raw_buffer, write_raw
+from server.capture_stream import CaptureStream
 from server.early import EarlyVerdicts, UnknownRecipe, judge
 from server.events import EventBroker, InspectionDeleted, InspectionEvent, ProgressEvent, StationEvent
 from server.job import Job
@@ -94,19 +95,23 @@ def save_raw(store: JobStore, job: Job, stack) -> None:
         raise
 
 
-def raw_tmp_buffer(store: JobStore, job: Job):
+def raw_tmp_buffer(store: JobStore, job: Job, stream: CaptureStream | None = None):
     """``stack_buffer`` of ``job``'s capture (:class:`server.rig_runner.CaptureRequest`): the rig writes the
     frames into a fresh ``raw.tmp/frames.npy`` mapping (:func:`server.archive.raw_buffer`), which
-    :func:`save_raw` then renames to ``raw/`` without copying them."""
+    :func:`save_raw` then renames to ``raw/`` without copying them. With ``stream``, the worker that
+    follows the frames is started as soon as that file exists (:meth:`CaptureStream.start`)."""
     tmp = store.job_dir(job.id) / "raw.tmp"
 
     def make(shape: tuple[int, ...]):
         shutil.rmtree(tmp, ignore_errors=True)
         try:
-            return raw_buffer(tmp, shape)
+            buf = raw_buffer(tmp, shape)
         except OSError:  # no room for it (a full disk): capture into memory, and let save_raw fail the part
             shutil.rmtree(tmp, ignore_errors=True)
             return np.empty(shape, np.float32)
+        if stream is not None:
+            stream.start(shape)
+        return buf
 
     return make
 
@@ -116,16 +121,19 @@ def _smoothed(previous: float | None, value: float, weight: float = 0.2) -> floa
     return value if previous is None else (1.0 - weight) * previous + weight * value
 
 
-def capture_raw(rig: RigRunner, store: JobStore, job: Job, request: CaptureRequest) -> float | None:
+def capture_raw(rig: RigRunner, store: JobStore, job: Job, request: CaptureRequest,
+                stream: CaptureStream | None = None) -> float | None:
     """Capture ``job`` into its mapped ``raw.tmp/`` (:func:`raw_tmp_buffer`) and hand it off as ``raw/``
     (:func:`save_raw`) unless cancelled meanwhile; returns the time the capture ended, None when nothing
     was captured. The daemon keeps no copy of the stack (the workers map ``raw/frames.npy``), and a
-    ``raw.tmp/`` that was not handed off (cancelled, failed) is removed.
+    ``raw.tmp/`` that was not handed off (cancelled, failed) is removed. With ``stream``, a worker
+    follows the frames as they land (:class:`server.capture_stream.CaptureStream`).
 
     Raises what :meth:`RigRunner.capture`'s future or :func:`save_raw` raise.
     """
+    landed = None if stream is None else stream.landed
     try:
-        stack = rig.capture(replace(request, stack_buffer=raw_tmp_buffer(store, job))).result()
+        stack = rig.capture(replace(request, stack_buffer=raw_tmp_buffer(store, job, stream), landed=landed)).result()
         t_captured = time.time()
         if stack is not None and not request.cancel.is_set():
             save_raw(store, job, stack)
@@ -155,6 +163,12 @@ def settle_unrecorded(runner: "JobRunner", job_id: str, exc: Exception) -> None:
             runner._stop.wait(1.0)
 
 
+def capture_lights(profile, rig: RigRunner):
+    """The light model the rig's captures carry: the profile's, or the calibration's when it has one."""
+    lights = profile.geometry.light_model()
+    return lights if rig.calibration is None else rig.calibration.light_model(lights)
+
+
 def prewarm_solver(profile, rig: RigRunner | None, pool: WorkerPool) -> None:
     """Have the pool prepare the solve of this station's captures (:meth:`WorkerPool.prewarm`): the rig's
     lights (the calibration's, when it has any) at the imager's frame size (its ROI's, when set). Nothing
@@ -162,10 +176,23 @@ def prewarm_solver(profile, rig: RigRunner | None, pool: WorkerPool) -> None:
     size = profile.imager.size if profile.imager.roi is None else profile.imager.roi[2:]
     if rig is None or size is None:
         return
-    lights = profile.geometry.light_model()
-    if rig.calibration is not None:
-        lights = rig.calibration.light_model(lights)
-    pool.prewarm(lights.to_dict(), (int(size[1]), int(size[0])))
+    pool.prewarm(capture_lights(profile, rig).to_dict(), (int(size[1]), int(size[0])))
+
+
+#: seconds a following worker waits beyond the sequence's timeout for the next frame or the hand-off
+STREAM_MARGIN_S = 30.0
+
+
+def capture_stream(runner: "JobRunner", job: Job) -> CaptureStream | None:
+    """The :class:`CaptureStream` of ``job``'s capture: a local pool's worker starts on it with the first
+    frame. None when the frames stored will not be the frames captured (a flat field makes new ones)."""
+    rig, submit = runner.rig, getattr(runner.pool, "submit_capture", None)
+    if submit is None or (rig.calibration is not None and rig.calibration.flat is not None):
+        return None
+    lights = capture_lights(runner.profile, rig).to_dict()
+    folder = runner.store.job_dir(job.id)
+    timeout = runner.profile.sequence.timeout_s + STREAM_MARGIN_S
+    return CaptureStream(lambda shape: submit(folder, job.pipeline_options, lights, shape, timeout), folder / "raw.tmp")
 
 
 class JobRunner:
@@ -339,14 +366,16 @@ class JobRunner:
         self.broker.publish(InspectionDeleted(job_id))
         return True
 
-    def process(self, job: Job) -> None:
-        """Submit a job whose frames are on disk to the pool (state ``processing``)."""
+    def process(self, job: Job, stream: CaptureStream | None = None) -> None:
+        """Submit a job whose frames are on disk to the pool (state ``processing``); with ``stream``, hand
+        the capture over to the worker that followed it instead (:meth:`CaptureStream.go`)."""
         upd = self.store.transition(job.id, ("processing", "capturing", "queued"), "processing",
                                     process_started=time.time(), attempts=job.attempts + 1)
         if upd is None:
             return
         try:
-            fut = self.pool.submit(self.store.job_dir(job.id), job.pipeline_options)
+            fut = None if stream is None else stream.go(self.store.raw_dir(job.id))
+            fut = fut or self.pool.submit(self.store.job_dir(job.id), job.pipeline_options)
         except Exception as exc:  # pool cannot accept work at all
             self._finish_failed(job.id, f"worker pool unavailable: {exc}")
             return
@@ -389,18 +418,27 @@ class JobRunner:
                 self._publish_progress(job, "capture", done, total)
 
         self._capturing = (job.id, cancel)
+        stream = capture_stream(self, job)  # a worker follows the frames as they land
         try:
-            t_captured = capture_raw(self.rig, self.store, job, CaptureRequest(cancel, on_start, progress))
-            captured = t_captured is not None
-        except StationBusy:  # the rig never ran it (faulted or stopping): the job stays queued
-            return
-        except Exception as exc:  # a failed capture (or frames that cannot be stored) fails this part
-            if not cancel.is_set():
-                self._finish_failed(job.id, f"capture failed: {exc}", state="capturing")
-            return
-        finally:
-            self._capturing = self._capture_t0 = None
-        if not captured or cancel.is_set():
+            try:
+                t_captured = capture_raw(self.rig, self.store, job, CaptureRequest(cancel, on_start, progress), stream)
+            except StationBusy:  # the rig never ran it (faulted or stopping): the job stays queued
+                return
+            except Exception as exc:  # a failed capture (or frames that cannot be stored) fails this part
+                if not cancel.is_set():
+                    self._finish_failed(job.id, f"capture failed: {exc}", state="capturing")
+                return
+            finally:
+                self._capturing = self._capture_t0 = None
+            self._captured(job, started, t_captured, cancel, stream)
+        finally:  # not handed over to the worker that followed it (failed, cancelled, refused): stop it
+            if stream is not None:
+                stream.abandon(self.store.raw_dir(job.id))
+
+    def _captured(self, job: Job, started: list[float], t_captured: float | None, cancel: threading.Event,
+                  stream: CaptureStream | None) -> None:
+        """``job``'s capture is stored (``t_captured``: its end; None: nothing captured): submit it."""
+        if t_captured is None or cancel.is_set():
             return
         t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
         self._cycle_s = _smoothed(self._cycle_s, t1 - started[0])
@@ -408,7 +446,7 @@ class JobRunner:
         upd = self.store.transition(job.id, ("capturing",), "processing", capture_ended=t_captured)
         if upd is None:
             return
-        self.process(upd)
+        self.process(upd, stream)
         if not self.pipelined:
             self._wait_processed(job.id)
 

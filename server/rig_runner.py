@@ -63,12 +63,17 @@ class CaptureRequest:
         ``stack_buffer((k, h, w))``: the float32 array the rig writes the
         lit frames into (:meth:`drivers.rig.Rig.capture`), e.g. the mapped
         raw hand-off file (:func:`server.archive.raw_buffer`).
+    landed : callable, optional
+        ``landed(n)`` on the rig thread once frames ``0 .. n - 1`` of the
+        stack buffer are final (:meth:`drivers.rig.Rig.capture`): a worker
+        may start on them (:mod:`server.capture_stream`).
     """
 
     cancel: threading.Event
     on_start: Callable[[], bool] = lambda: True
     progress: Callable[[int, int], None] | None = None
     stack_buffer: Callable[[tuple[int, ...]], object] | None = None
+    landed: Callable[[int], None] | None = None
 
 
 def _device_dict(d) -> dict:
@@ -199,7 +204,8 @@ class RigRunner:
             return None
         self._set_activity("capturing")
         try:
-            stack = rig.capture(cancel=request.cancel, progress=request.progress, stack_buffer=request.stack_buffer)
+            stack = rig.capture(cancel=request.cancel, progress=request.progress, stack_buffer=request.stack_buffer,
+                                landed=request.landed)
         except Exception as exc:  # a failed capture fails the part, and may fault the rig
             if request.cancel.is_set():  # stopped on request (drivers.rig.CaptureCancelled ...)
                 return None

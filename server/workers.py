@@ -46,8 +46,10 @@ from pathlib import Path
 from typing import Callable
 
 from server.archive import RAW_FRAMES, archive_listing, read_raw
+from server.capture_stream import follow
 
-__all__ = ["process_job", "WorkerPool", "BrokenProcessPool", "JobFolderBusy", "PARENT_POLL_S", "WRITER_WAIT_S"]
+__all__ = ["process_job", "process_capture", "WorkerPool", "BrokenProcessPool", "JobFolderBusy", "PARENT_POLL_S",
+           "WRITER_WAIT_S"]
 
 log = logging.getLogger("relief.workers")
 
@@ -178,8 +180,55 @@ def process_job(job_dir: str, options: dict, *, writer_wait_s: float = WRITER_WA
         return _process(job, options)
 
 
-def _process(job: Path, options: dict) -> dict:
-    """:func:`process_job` once the folder is this process's alone."""
+def process_capture(job_dir: str, options: dict, lights: dict, shape: tuple[int, ...], *, timeout_s: float,
+                    writer_wait_s: float = WRITER_WAIT_S) -> dict:
+    """:func:`process_job` of a station capture that is still being captured (runs in a worker process).
+
+    The worker follows the capture's frames as they land (:func:`server.capture_stream.follow`) and
+    adds each to an :class:`algorithms.pipeline.StackFeed` of ``options`` for ``lights``; once the
+    job runner hands the stored capture over (``go``), the pipeline runs on ``raw/`` with that feed:
+    what the feed summed is not computed again. The feed is not used when the stored frames or
+    lights are not the ones followed (a calibration applied after the capture).
+
+    Parameters
+    ----------
+    job_dir : str
+        The job folder; its ``raw.tmp/frames.npy`` is being captured.
+    options : dict
+        Keyword arguments of :class:`algorithms.pipeline.Options`.
+    lights : dict
+        The light model the capture will carry (``to_dict()``).
+    shape : (k, h, w)
+        The stack's shape.
+    timeout_s : float
+        Longest wait for the next frame, or for the hand-off after the last one (s).
+    writer_wait_s : float
+        As :func:`process_job`.
+
+    Returns
+    -------
+    dict
+        As :func:`process_job`; ``report.timings.feed``: seconds spent adding the frames (during the capture).
+
+    Raises
+    ------
+    server.capture_stream.CaptureAbandoned
+        The capture was not handed over (failed, cancelled, not stored) or nothing came for ``timeout_s``.
+    algorithms.errors.ReliefError, ValueError, JobFolderBusy
+        As :func:`process_job`.
+    """
+    from algorithms.lights import light_model_from_dict
+    from algorithms.pipeline import Options, StackFeed
+
+    job = Path(job_dir)
+    with _sole_writer(job, writer_wait_s):
+        feed = StackFeed(Options(**options), light_model_from_dict(lights), tuple(shape[1:]))
+        same = follow(job, feed.add, timeout_s)
+        return _process(job, options, feed if same else None)
+
+
+def _process(job: Path, options: dict, feed=None) -> dict:
+    """:func:`process_job` once the folder is this process's alone (``feed``: the frames summed as they landed)."""
     from algorithms.pipeline import Options, run
     from algorithms.stack import load_stack
 
@@ -188,7 +237,7 @@ def _process(job: Path, options: dict) -> dict:
     mapped = (raw / RAW_FRAMES).is_file()
     stack = read_raw(raw) if mapped else load_stack(job / "frames")
     t_load = time.perf_counter() - t0
-    result = run(stack, Options(**options), timings={"load": t_load}, progress=_stage_reporter(job.name))
+    result = run(stack, Options(**options), timings={"load": t_load}, progress=_stage_reporter(job.name), feed=feed)
     result.report["frames_from"] = "raw" if mapped else "files"
     # the station's calibration of this capture (server.calibration); a simulated line's part truth
     result.report.update({key: stack.meta[key] for key in ("calibration", "simulated_part") if key in stack.meta})
@@ -380,6 +429,18 @@ class WorkerPool:
         except BrokenProcessPool:
             self.restart()
             return self._pool.submit(process_job, str(job_dir), options)
+
+    def submit_capture(self, job_dir: Path, options: dict, lights: dict, shape: tuple[int, ...],
+                       timeout_s: float) -> Future | None:
+        """Queue :func:`process_capture` of a capture that has just started; None on a Dask cluster (its
+        workers cannot follow a file being written here) or a broken pool (the job is submitted after
+        its capture instead)."""
+        if self._pool is None:
+            return None
+        try:
+            return self._pool.submit(process_capture, str(job_dir), options, lights, tuple(shape), timeout_s=timeout_s)
+        except BrokenProcessPool:
+            return None
 
     def restart(self) -> None:
         """Replace a broken local pool."""
