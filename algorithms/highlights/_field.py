@@ -290,7 +290,8 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
     first pass from the field of the *other* inks around its pixels
     (:func:`_cross_ratios`; the next pass then takes every pure pixel again,
     since the old field no longer judges the new estimates), after later
-    passes as the median of ``(g - field) / m`` over its own inliers. ``cap`` (optional, ``(h, w)``, inf: none) bounds the
+    passes as the median of ``(g - field) / m`` over its own inliers; the voters are the well-exposed
+    inliers, or every inlier of an ink with too few of those (:func:`_ratio_voters`). ``cap`` (optional, ``(h, w)``, inf: none) bounds the
     interval of pixels without an estimate of their own from above (:func:`_faint_ink_caps`).
     """
     field = sd = None
@@ -308,13 +309,39 @@ def _refine(g, m, hb, q, b, sig, known, bright, p: HighlightParams, mixed, cap=N
             inl = pure & (dev < HI_SD) & (dev > -p.outlier_sd)
         field, sd = _ici_mean(s_pix, inl.astype(np.float32), var_pix, p.ici_gamma, cap, dens if k <= 1 else None)
         if k + 1 < p.refine_rounds:
+            voters = _ratio_voters(hb, bright & inl, inl, p.n_hues)
             if k == 0:  # the inks' ratios made consistent with the field of the other inks around them
-                b = _cross_ratios(g, m, hb, b, field, bright & inl, inl, p.n_hues)
+                b = _cross_ratios(g, m, hb, b, field, voters, inl, p.n_hues)
             else:  # then with their own inliers' field
-                b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), bright & inl,
+                b = np.where(np.isfinite(b), _bin_medians(hb, (g - field) / np.maximum(m, 1e-6), voters,
                                                       p.n_hues, fallback=b), b)
             s_pix, var_pix = _per_pixel(g, m, hb, q, b, sig)
     return field, sd
+
+
+def _ratio_voters(hb: np.ndarray, bright_inl: np.ndarray, inl: np.ndarray, n_hues: int) -> np.ndarray:
+    """``(h, w)`` bool: the pixels whose ``(g - field) / m`` re-estimate their ink's ratio between passes.
+
+    The well-exposed inliers (``bright_inl``: range above 12 noise deviations, the least noisy
+    ratios), and every inlier of a hue bin with fewer than ``MIN_VOTERS`` of those. An ink whose
+    chroma sits near the per-pixel threshold (at sigma 0.02 under a warm LED the violet ink,
+    range about 0.24 in ``J`` against 8 deviations of its blue channel, 0.32) has inliers but
+    almost no well-exposed pixel; before, its ratio was then never re-estimated and kept its
+    start (the deconvolved low percentile, biased by the weakest glow over the ink: 1.77 against
+    1.64 on ``print_warm_n020`` seed 3), and the field that its pixels gave was 0.05 short over
+    every cell of that ink and, by the ICI means, around them (35 % of that image's error;
+    29.9 dB). Its inliers are chosen by their noisy range, so their chroma ``m`` is biased high
+    and the re-estimated ratio low (1.44), but the ratio is fitted on the same pixels whose
+    estimates ``g - b m`` make the field, so the field there is unbiased (0.166 against the true
+    0.170 on those pixels).
+    """
+    counts = np.bincount(hb.ravel()[_at(bright_inl)], minlength=n_hues)
+    return bright_inl | (inl & (counts < MIN_VOTERS)[hb])
+
+
+#: fewest well-exposed inliers of a hue bin that re-estimate its ratio alone (:func:`_ratio_voters`;
+#: :func:`_cross_ratios` and :func:`_bin_medians` need as many voters)
+MIN_VOTERS = 20
 
 
 def _cross_ratios(g, m, hb, b, field, voters, inl, n_hues: int) -> np.ndarray:

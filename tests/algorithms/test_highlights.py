@@ -390,6 +390,34 @@ def test_faint_ink_sphere_keeps_its_body():
     assert rms < 0.09
 
 
+def test_an_ink_near_the_chroma_threshold_gets_its_ratio_from_the_field():
+    """Warm LED, sigma 0.02, seed 3, 640 x 480 (the extra-seed row under 30 dB; ~2 s).
+
+    The violet ink's range in the normalised image (about 0.24) is under 8 deviations of its blue
+    channel (0.32): 14 % of its board pixels have an estimate of their own, almost none is well
+    exposed, so its ratio was never re-estimated between passes and kept its start (1.77 against
+    1.64), and the field was 0.05 short over every violet cell (35 % of the image's error, 29.9
+    dB). Its inliers now vote (:func:`algorithms.highlights._field._ratio_voters`): measured 31.8
+    dB, the violet cells' error within 0.004 per channel on average (rms 0.023 with the noise,
+    0.058 before).
+    """
+    from algorithms.render.dichromatic import PRINT_INKS
+
+    s = zoo_scene("print_warm_n020", (480, 640), seed=3)
+    res = remove_highlights(s.image)
+    assert psnr(res.diffuse, s.diffuse) >= 31.0
+    # the board's violet cells: the true diffuse colour (in the LED's normalisation) has the violet ink's chromaticity
+    e = np.asarray(s.illuminant, float) / max(s.illuminant)
+    rho = s.diffuse / e
+    chroma = rho / np.maximum(rho.sum(-1, keepdims=True), 1e-6)
+    violet_ink = PRINT_INKS[6] / PRINT_INKS[6].sum()
+    violet = (s.normals[..., 2] > 0.9999) & (np.linalg.norm(chroma - violet_ink, axis=-1) < 0.02)
+    assert violet.sum() > 15000
+    err = res.diffuse[violet] - s.diffuse[violet]
+    assert np.all(np.abs(err.mean(0)) < 0.015), err.mean(0)
+    assert float(np.sqrt(np.mean(np.square(err)))) < 0.035
+
+
 @pytest.mark.parametrize("family, bound", [
     ("print_warm_n005", 33.3), ("print_warm_n010", 32.5), ("print_cool_n010", 31.8), ("print_white_n010", 31.2),
 ])
