@@ -301,12 +301,26 @@ def _angles_summary(normals: np.ndarray, mask: np.ndarray) -> dict:
     nz = normals[..., 2][mask]
     if nz.size == 0:
         return {"valid_pixels": 0}
-    slope = np.degrees(np.arccos(np.clip(nz, -1, 1)))
+    slope = np.clip(nz, -1, 1, out=nz)
+    np.arccos(slope, out=slope)
+    np.degrees(slope, out=slope)
     return {
         "valid_pixels": int(nz.size),
         "slope_deg_mean": float(slope.mean()),
-        "slope_deg_p95": float(np.percentile(slope, 95)),
+        "slope_deg_p95": _percentile(slope, 95.0),
     }
+
+
+def _percentile(a: np.ndarray, q: float) -> float:
+    """``numpy.percentile(a, q)`` (its default linear interpolation) of a 1-d array, by one partition of
+    ``a`` in place (numpy's own makes copies and costs 5x as much at 5 MP)."""
+    pos = q / 100.0 * (a.size - 1)
+    lo = int(np.floor(pos))
+    a.partition(lo)  # one kth: a list of two costs several times as much
+    low = float(a[lo])
+    if lo + 1 >= a.size or pos == lo:
+        return low
+    return low + (pos - lo) * (float(a[lo + 1:].min()) - low)  # the next order statistic: the least above
 
 
 def _inputs_report(stack: ImageStack) -> dict:

@@ -72,6 +72,11 @@ NEAR_CHUNK = 1 << 14
 #: pixels per block of the weighted path (3 x k x 32768 float32 light vectors = 9.4 MB
 #: for k = 24): the best of 8192 ... 65536 with two threads
 WEIGHTED_CHUNK = 1 << 15
+#: pixels per block of :meth:`NearStream.finish` (whole rows): a few long numpy calls per block, as
+#: :data:`FAST_CHUNK`, so the threads overlap instead of handing the GIL back and forth
+FINISH_CHUNK = 1 << 16
+#: float32 values in a 4 kB memory page
+PAGE_FLOATS = 1024
 
 
 def observation_weights(
@@ -499,6 +504,11 @@ class NearStream:
         self.bm = _near_matrices(self.geo)[0]
         self.g4 = np.zeros((4, h * w), np.float32)
         self.wii = np.zeros(h * w, np.float32)
+        # the outputs, their pages mapped now: first-touching 16 bytes a pixel of fresh memory costs as much as
+        # the rest of the finish (page faults), and the frames still take seconds to land
+        self._out = (np.empty((h * w, 3), np.float32),) + tuple(np.empty(h * w, np.float32) for _ in range(3))
+        for arr in self._out:
+            arr.reshape(-1)[:: PAGE_FLOATS] = 0
         self.added = 0
         self.step = max(1, (params.chunk_pixels or NEAR_CHUNK) // w)
         self.seconds = 0.0  # time spent in add()
@@ -548,12 +558,13 @@ class NearStream:
             raise ValueError(f"{self.added} of {k} frames were added")
         if stack.shape != self.shape or stack.k != k or stack.lights.to_dict() != self.lights.to_dict():
             raise ValueError("the stack is not the one streamed (size, frames or light model differ)")
+        if self._out is None:
+            raise ValueError("the stream was finished already (its outputs are that result's)")
         workers = default_workers(self.params.workers)
-        geo, step = self.geo, self.step
-        inv_all, ok_all = _near_inverse(self.lights, geo, _near_matrices(geo)[1], self.shape, step, workers)
+        geo, step = self.geo, max(1, FINISH_CHUNK // w)  # long calls: the threads overlap (FAST_CHUNK)
+        inv_all, ok_all = _near_inverse(self.lights, geo, _near_matrices(geo)[1], self.shape, self.step, workers)
         mask = None if stack.mask is None else stack.mask.ravel()
-        normals, albedo = np.empty((h * w, 3), np.float32), np.empty(h * w, np.float32)
-        conf, resid = np.empty(h * w, np.float32), np.empty(h * w, np.float32)
+        (normals, albedo, conf, resid), self._out = self._out, None
         valid: list[int] = []
 
         def run(r0: int) -> None:
@@ -593,6 +604,14 @@ def _l2_stats(p: "L2Params", workers: int, lights, path: str) -> dict:
             "iterations": 1, "converged_fraction": 1.0}
 
 
+def _dot3(a: np.ndarray, b: np.ndarray, out: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``out = sum_c a[c] b[c]`` of two ``(3, n)`` arrays, in place (``t``: an ``(n,)`` scratch row)."""
+    np.multiply(a[0], b[0], out=out)
+    for c in (1, 2):
+        out += np.multiply(a[c], b[c], out=t)
+    return out
+
+
 def _finish_block(g: np.ndarray, ok: np.ndarray, b: np.ndarray, wii: np.ndarray, used: np.ndarray | None, k: int,
                   min_observations: int, keep: np.ndarray | None, normals: np.ndarray, albedo: np.ndarray,
                   conf: np.ndarray, resid: np.ndarray) -> int:
@@ -608,20 +627,29 @@ def _finish_block(g: np.ndarray, ok: np.ndarray, b: np.ndarray, wii: np.ndarray,
     if keep is not None:
         ok &= keep
     g *= ok
-    np.subtract(wii, np.einsum("cn,cn->n", b, g), out=resid)
-    np.einsum("cn,cn->n", g, g, out=albedo)
+    t = np.empty_like(albedo)  # one scratch row: every step below writes in place
+    _dot3(b, g, resid, t)
+    np.subtract(wii, resid, out=resid)
+    _dot3(g, g, albedo, t)
     np.sqrt(albedo, out=albedo)
-    g *= np.divide(1, albedo, out=np.zeros_like(albedo), where=albedo > 0)
-    interleave3(g, normals)
-    n_used = np.float32(k) if used is None else np.maximum(used, 1)
-    np.maximum(resid, 0, out=resid)
-    resid /= n_used
-    np.sqrt(resid, out=resid)
-    rms = np.sqrt(wii / n_used)
-    fit = 1 - np.minimum(resid / np.maximum(rms, np.float32(1e-30)), 1)
-    frac = np.float32(1) if used is None else used / np.float32(k)
-    np.multiply(fit, frac, out=conf)
     good = albedo > 0
+    np.maximum(albedo, np.float32(1e-30), out=t)  # g = 0 where the albedo is: it stays 0
+    np.divide(1, t, out=t)
+    g *= t
+    interleave3(g, normals)
+    inv_n = np.float32(1 / k) if used is None else 1 / np.maximum(used, np.float32(1))
+    np.maximum(resid, 0, out=resid)
+    resid *= inv_n
+    np.sqrt(resid, out=resid)
+    rms = np.multiply(wii, inv_n, out=t)
+    np.sqrt(rms, out=rms)
+    # confidence 1 - min(resid / rms, 1), written so an all-dark pixel (rms = 0) gets 0
+    np.minimum(resid, rms, out=conf)
+    np.subtract(rms, conf, out=conf)
+    np.maximum(rms, np.float32(1e-30), out=rms)
+    conf /= rms
+    if used is not None:
+        conf *= used / np.float32(k)
     conf *= good
     resid *= good
     return int(np.count_nonzero(good))

@@ -146,3 +146,12 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
     assert "streamed" not in run(scene.stack, options, feed=other).report["stats"]["l2"]
     none = StackFeed(Options(methods=("robust",), foil=True, foil_method="auto"), scene.stack.lights, (40, 40))
     assert none.streams == {} and none.foil_stats is None
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000])
+def test_percentile_by_one_partition_is_numpys(n):
+    from algorithms.pipeline import _percentile
+
+    a = np.random.default_rng(n).normal(size=n).astype(np.float32)
+    for q in (0.0, 5.0, 50.0, 95.0, 100.0):
+        assert _percentile(a.copy(), q) == pytest.approx(float(np.percentile(a, q)), rel=1e-6, abs=1e-6)
