@@ -123,6 +123,11 @@ class FoilResult:
         Sub-pixel foil coverage (:func:`algorithms.foil_subpixel.outline_coverage`):
         1 inside, 0 outside, the unmixed foil share on the outline pixels;
         what :func:`foil_misalignment` should be given. None with an empty mask.
+    support : (h, w) float32 or None
+        :func:`algorithms.foil_subpixel.outline_support`: 0 at the outline pixels
+        whose two sides have the same body level (nothing in the frames locates
+        the edge there), 1 elsewhere; pass it to :func:`foil_misalignment`
+        (``support=``). None with an empty mask.
     """
 
     mask: np.ndarray
@@ -135,6 +140,7 @@ class FoilResult:
     reason: str | None = None
     candidate: np.ndarray | None = None
     coverage: np.ndarray | None = None
+    support: np.ndarray | None = None
 
     @property
     def uncertain(self) -> bool:
@@ -216,10 +222,10 @@ def _finish(mask: np.ndarray, stack: ImageStack, stats: dict, t0: float) -> Foil
     area = int(mask.sum())
     ps = stack.pixel_size_mm
     candidate = stats.pop("candidate", None)
-    coverage = outline_coverage(stack.frames, mask) if area else None
+    coverage, support = outline_coverage(stack.frames, mask, support=True) if area else (None, None)
     stats["seconds"] = time.perf_counter() - t0
     return FoilResult(mask, area, None if ps is None else area * ps * ps, [c.reshape(-1, 2) for c in cs], stats,
-                      stats.get("confidence"), stats["verdict"], stats.get("reason"), candidate, coverage)
+                      stats.get("confidence"), stats["verdict"], stats.get("reason"), candidate, coverage, support)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -886,6 +892,16 @@ def _sector_stderr(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, 
     return float(np.sqrt((len(f) - 1) / len(f) * ((f - f.mean(axis=0)) ** 2).sum(axis=0)).max())
 
 
+def _matched_share(p: np.ndarray, q: np.ndarray, nq: np.ndarray, s: np.ndarray, b: float, tree,
+                   tol: float = 1.5, reach: float = 3.0) -> float:
+    """Share of the foil outline points ``p`` within ``tol`` px of the emboss outline along its normal after the
+    shift ``s`` and the offset ``b`` (points with no emboss point within ``reach + |b|`` px: unmatched)."""
+    dist, j = tree.query(p - s, distance_upper_bound=reach + abs(b))
+    ok = np.isfinite(dist)
+    resid = np.abs(np.einsum("ij,ij->i", nq[j[ok]], p[ok] - s - q[j[ok]]) + b)
+    return float(np.count_nonzero(resid <= tol) / max(p.shape[0], 1))
+
+
 def _fit_cost(resid: np.ndarray, tol: float = 3.0) -> float:
     """Mean residual (px) of the foil outline points after a match, truncated at ``tol`` (unmatched: ``tol``)."""
     return float(np.minimum(resid, tol).mean())
@@ -935,7 +951,8 @@ MIN_MATCHED_SHARE = 0.5
 
 
 def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shift_mm: float = 1.0,
-                      window_px: int | None = None, depth: np.ndarray | None = None) -> Misalignment:
+                      window_px: int | None = None, depth: np.ndarray | None = None,
+                      support: np.ndarray | None = None) -> Misalignment:
     """Shift of the foil against the embossing it should sit on (chamfer matching, then sub-pixel ICP).
 
     The foil outline and the emboss outline are both taken as sub-pixel level
@@ -973,6 +990,13 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         outline instead of integrating ``relief`` again (the local mid-height
         cancels the boundary's drift: the same shift as from ``relief`` to
         about 0.01 px); ``relief`` is then only checked for its shape.
+    support : (h, w) float, optional
+        :attr:`FoilResult.support` of the extraction: foil outline points where
+        it is below 0.5 (the outline crosses a region of one body level, so its
+        position there rests on where the glints end, not on an edge) are left
+        out of the fits (ICP, second match, jackknife) and count against the
+        matched share only by their distance after the shift (``confidence``
+        is over the whole outline).
 
     Returns
     -------
@@ -994,6 +1018,8 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         raise ValueError(f"relief is {np.asarray(relief).shape[:2]}, foil mask is {fm.shape}")
     if depth is not None and np.shape(depth) != fm.shape:
         raise ValueError(f"depth is {np.shape(depth)}, foil mask is {fm.shape}")
+    if support is not None and np.shape(support) != fm.shape:
+        raise ValueError(f"support is {np.shape(support)}, foil mask is {fm.shape}")
     if fm.dtype != bool and not (np.all(np.isfinite(fm)) and fm.min() >= 0 and fm.max() <= 1):
         raise ValueError("foil_mask must be bool or a coverage in [0, 1]")
     ps = pixel_size_mm
@@ -1007,26 +1033,29 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
     if np.count_nonzero(gf > 0) < 5 or not edges.any():
         return none
     s, c1, s2, c2 = _coarse_shift(gf, edges, smax)
-    p, _ = _crossings(gf, area=True, normals=False)
+    p_all, _ = _crossings(gf, area=True, normals=False)
+    if p_all.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
+        p_all = p_all[:: p_all.shape[0] // MAX_ICP_POINTS + 1]
+    p = p_all
+    if support is not None:  # the fits use the outline points that an edge locates
+        p = p_all[_bilinear(np.ascontiguousarray(np.asarray(support)[win], np.float32), p_all[:, 1], p_all[:, 0]) >= 0.5]
     q, nq = _crossings(ge, strong)
     if p.shape[0] < 5 or q.shape[0] < 5:
         return none
-    if p.shape[0] > MAX_ICP_POINTS:  # subsample the outline evenly (cost only: the shift is a mean over them)
-        p = p[:: p.shape[0] // MAX_ICP_POINTS + 1]
     from scipy.spatial import cKDTree
 
     tree = cKDTree(q)  # one tree of the emboss points for every refit below
     fit, reason = _icp_shift(p, q, nq, s, tree=tree), None
     if s2 is not None and c1 >= AMBIGUOUS_COST_RATIO * c2:  # a second chamfer basin nearly as good: refine it too
         fit, s, reason = _second_match(p, q, nq, fit, s, s2, tree=tree)
-    sub, offset, resid, cond = fit
+    sub, offset, _, cond = fit
     if cond < MIN_SHIFT_CONDITIONING:
         reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
     elif np.abs(s).max() >= smax:
         reason = f"best shift at the search limit ({max_shift_mm} mm)"
     if np.abs(sub - s).max() > 1.5 + abs(offset):  # ICP left the chamfer basin (as wide as the offset): keep s
         sub = s
-    conf = float((resid <= 1.5).mean())
+    conf = _matched_share(p_all, q, nq, sub, offset, tree)
     if reason is None and conf < MIN_MATCHED_SHARE:
         reason = f"only {conf:.0%} of the foil outline lies within 1.5 px of the emboss outline"
     se = _sector_stderr(p, q, nq, sub, offset, tree=tree)

@@ -45,12 +45,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["REFERENCE_PX", "SPREAD_PX", "outline_coverage"]
+__all__ = ["REFERENCE_PX", "SPREAD_PX", "SUPPORT_PX", "SUPPORT_LOG_STEP", "outline_coverage", "outline_support"]
 
 #: distances (px) along the outline normal of the pure foil / print references (their mean is the endmember)
 REFERENCE_PX = (2.0, 3.0)
 #: distances (px) of the samples whose variance weights each value (2 degrees of freedom per endmember)
 SPREAD_PX = (2.0, 3.0, 4.0)
+#: distance (px) either side of the outline at which :func:`outline_support` compares the body levels: the
+#: nearest pixels wholly on each side (the outline pixel itself is mixed)
+SUPPORT_PX = 1.0
+#: smallest log ratio of the body levels either side for the outline to be located there (log 1.3: a 30 %
+#: step; noise and the shading of a shoulder stay below, a foil next to other print well above)
+SUPPORT_LOG_STEP = float(np.log(1.3))
 
 
 def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: int = 2) -> np.ndarray:
@@ -66,7 +72,29 @@ def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: in
     return acc / np.maximum(norm, 1e-6)
 
 
-def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None = None) -> np.ndarray:
+def _outline_band(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The outline pixels of ``mask`` (inside or outside, 8-neighbours of the other side): rows, cols, unit
+    outward normals (row, col) and the outline location each one stands for (half a pixel towards its side)."""
+    u8 = mask.astype(np.uint8)
+    ker = np.ones((3, 3), np.uint8)
+    band = cv2.dilate(u8, ker) != cv2.erode(u8, ker, borderType=cv2.BORDER_REPLICATE)
+    rows, cols = np.nonzero(band)
+    n = _outline_normals(mask, rows, cols)
+    # the pixel's own side: inner outline pixels sit half a pixel inside the outline, outer ones outside
+    sd = np.where(mask[rows, cols], -0.5, 0.5).astype(np.float32)
+    orig = np.stack([rows, cols], 1).astype(np.float32) - sd[:, None] * n
+    return rows, cols, n, orig
+
+
+def _flat_index(orig: np.ndarray, n: np.ndarray, t: float, shape: tuple[int, int]) -> np.ndarray:
+    """Flat indices of the pixels ``t`` px from ``orig`` along ``n`` (clipped to the frame)."""
+    h, w = shape
+    p = np.rint(orig + t * n).astype(np.intp)
+    return np.clip(p[:, 0], 0, h - 1) * w + np.clip(p[:, 1], 0, w - 1)
+
+
+def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None = None,
+                     support: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """``(h, w)`` float32 foil coverage: 1 inside, 0 outside, the unmixed share on the outline.
 
     Parameters
@@ -80,34 +108,26 @@ def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None =
         Per-value noise level below which ``|F - P|`` means no contrast, and the
         floor of each value's variance in the weights (default: 1 % of the frames'
         99th percentile at the references, from at most 200 000 of them).
+    support : bool
+        Also return :func:`outline_support`'s map (from the same gathers' noise level).
 
     Returns
     -------
     (h, w) float32 in [0, 1]; ``cov > 0.5`` is the sub-pixel outline's inside.
+    With ``support``: ``(coverage, support)``.
     """
     mask = np.asarray(mask, bool)
     if frames.shape[1:3] != mask.shape:
         raise ValueError(f"frames are {frames.shape[1:3]}, mask is {mask.shape}")
     cov = mask.astype(np.float32)
     if not mask.any() or mask.all():
-        return cov
-    u8 = mask.astype(np.uint8)
-    ker = np.ones((3, 3), np.uint8)
-    band = cv2.dilate(u8, ker) != cv2.erode(u8, ker, borderType=cv2.BORDER_REPLICATE)
-    rows, cols = np.nonzero(band)
-    n = _outline_normals(mask, rows, cols)
-    # the pixel's own side: inner outline pixels sit half a pixel inside the outline, outer ones outside
-    sd = np.where(mask[rows, cols], -0.5, 0.5).astype(np.float32)
-    orig = np.stack([rows, cols], 1).astype(np.float32) - sd[:, None] * n
+        return (cov, np.ones(mask.shape, np.float32)) if support else cov
+    rows, cols, n, orig = _outline_band(mask)
     h, w = mask.shape
 
     # one gather of the stack for the pixels and every reference (fancy indexing of the flattened frames)
     dist = sorted(set(REFERENCE_PX) | set(SPREAD_PX))
-    at = [rows * w + cols]
-    for sign in (-1.0, 1.0):
-        for t in dist:
-            p = np.rint(orig + sign * t * n).astype(np.intp)
-            at.append(np.clip(p[:, 0], 0, h - 1) * w + np.clip(p[:, 1], 0, w - 1))
+    at = [rows * w + cols] + [_flat_index(orig, n, sign * t, (h, w)) for sign in (-1.0, 1.0) for t in dist]
     flat = np.asarray(frames).reshape(frames.shape[0], h * w, *frames.shape[3:])
     g = np.take(flat, np.concatenate(at), axis=1).astype(np.float32)
     g = np.moveaxis(g, -1, 1).reshape(-1, g.shape[-2]) if g.ndim == 3 else g
@@ -130,4 +150,40 @@ def outline_coverage(frames: np.ndarray, mask: np.ndarray, noise: float | None =
     wdfp = dfp / var
     c = np.einsum("kn,kn->n", val - pr, wdfp) / np.maximum(np.einsum("kn,kn->n", dfp, wdfp), 1e-20)
     cov[rows[ok], cols[ok]] = np.clip(c[ok], 0.0, 1.0)
-    return cov
+    if not support:
+        return cov
+    return cov, _support(flat, rows, cols, n, orig, (h, w), noise)
+
+
+def _support(flat: np.ndarray, rows: np.ndarray, cols: np.ndarray, n: np.ndarray, orig: np.ndarray,
+             shape: tuple[int, int], noise: float) -> np.ndarray:
+    """:func:`outline_support` of the outline pixels given by :func:`_outline_band` (``flat``: the frames as
+    ``(k, h w[, 3])``), ``noise`` the floor of the levels."""
+    sup = np.ones(shape, np.float32)
+    level = []
+    for sign in (-1.0, 1.0):  # the robust body level (median over the frames of the grey value) 1 px either side
+        v = np.take(flat, _flat_index(orig, n, sign * SUPPORT_PX, shape), axis=1).astype(np.float32)
+        level.append(np.median(v.mean(axis=-1) if v.ndim == 3 else v, axis=0))
+    step = np.abs(np.log((level[0] + noise) / (level[1] + noise)))
+    sup[rows, cols] = (step >= SUPPORT_LOG_STEP).astype(np.float32)
+    return sup
+
+
+def outline_support(frames: np.ndarray, mask: np.ndarray, noise: float | None = None) -> np.ndarray:
+    """``(h, w)`` float32: 0 at the outline pixels of ``mask`` where nothing in the frames locates the outline, else 1.
+
+    An outline locates the foil's edge where the two sides differ in their body
+    (diffuse) level: the robust level of a pixel is the median of its grey value
+    over the frames (a glint is one or two frames of many: it does not move the
+    median), compared :data:`SUPPORT_PX` px inside and outside the outline. Where
+    the two levels differ by less than a factor ``exp(SUPPORT_LOG_STEP)`` (1.3)
+    the outline runs through one uniform region (dark foil on the flat ground next
+    to ink of its level, the dark shoulder of a brushed foil): its position there
+    was set by where the foil's glints end or by the region classifier, not by an
+    edge, and :func:`algorithms.foil.foil_misalignment` does not fit it (it still
+    counts in the matched share). ``noise``: the level floor (default as
+    :func:`outline_coverage`'s).
+    """
+    return outline_coverage(frames, mask, noise, support=True)[1]
+
+

@@ -73,7 +73,7 @@ def _cell(spec: tuple) -> dict:
     err, unsure, err_mask, mis_conf, offset, reason, stderr = (None,) * 7
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
-        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
+        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
         reason, stderr = mis.reason, round(mis.stderr_mm, 3)
         err = _offset_error(mis, sc.foil_offset_mm)
@@ -255,21 +255,28 @@ def station_scene(shape: tuple[int, int] = (2048, 2448), up: int = 4, seed: int 
 
 def station_rows(repeat: int = 3, methods=("stack", "auto")) -> list[dict]:
     """The foil stage of the station path at 2448 x 2048 (issue #15): per method, median wall and CPU
-    seconds of ``extract_foil`` and of ``foil_misalignment`` (from the extraction's ``coverage`` and the
-    L2 normal map, as ``algorithms.pipeline`` calls it), IoU and misalignment error (mm)."""
+    seconds of ``extract_foil``, of ``foil_misalignment`` from its ``coverage`` and ``support`` and the L2
+    normal map (integrating the foil's box), and of the same from the depth the pipeline has already
+    integrated (``depth=``, ``misalignment_depth``); IoU and misalignment error (mm)."""
+    from algorithms.integrate import depth_from_normals
+
     stack, truth, ps, offset = station_scene()
     normals = solve(stack, "l2").normals
+    depth = depth_from_normals(normals, pixel_size_mm=ps)
     rows = []
     for method in methods:
-        times = {"extract": ([], []), "misalignment": ([], [])}
+        times = {"extract": ([], []), "misalignment": ([], []), "misalignment_depth": ([], [])}
         for i in range(repeat + 1):  # the first run warms up
             t0, c0 = time.perf_counter(), time.process_time()
             res = extract_foil(stack, method=method)
             t1, c1 = time.perf_counter(), time.process_time()
-            mis = foil_misalignment(res.coverage, normals, pixel_size_mm=ps)
+            mis = foil_misalignment(res.coverage, normals, pixel_size_mm=ps, support=res.support)
             t2, c2 = time.perf_counter(), time.process_time()
+            foil_misalignment(res.coverage, normals, pixel_size_mm=ps, support=res.support, depth=depth)
+            t3, c3 = time.perf_counter(), time.process_time()
             if i:
-                for key, (wall, cpu) in (("extract", (t1 - t0, c1 - c0)), ("misalignment", (t2 - t1, c2 - c1))):
+                for key, (wall, cpu) in (("extract", (t1 - t0, c1 - c0)), ("misalignment", (t2 - t1, c2 - c1)),
+                                         ("misalignment_depth", (t3 - t2, c3 - c2))):
                     times[key][0].append(wall)
                     times[key][1].append(cpu)
         err = None if mis.dx_mm is None else round(float(np.hypot(mis.dx_mm - offset[0], mis.dy_mm - offset[1])), 4)
@@ -302,7 +309,8 @@ def run(quick: bool = False) -> list[dict]:
             normals = solve(sc.stack, "l2").normals
             ours = extract_foil(sc.stack, normals=normals)
             seed = extract_foil(sc.stack, method="seed")
-            mis = foil_misalignment(ours.mask if ours.coverage is None else ours.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
+            mis = foil_misalignment(ours.mask if ours.coverage is None else ours.coverage, normals, pixel_size_mm=sc.pixel_size_mm,
+                                    support=ours.support)
             err = None if mis.dx_mm is None else float(np.hypot(mis.dx_mm - truth[0], mis.dy_mm - truth[1]))
             rows.append({"case": "accuracy", "rig": rig, "shape": shape, "size": f"{sc.stack.k}x384x384",
                          "iou": round(iou(ours.mask, sc.foil_mask), 3), "iou_seed": round(iou(seed.mask, sc.foil_mask), 3),

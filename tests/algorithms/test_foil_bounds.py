@@ -218,3 +218,55 @@ def test_misalignment_uncertain_when_the_sides_disagree():
     biased = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1] - 1.25), (25.0, 36.25)), 0, 1)
     mis = foil_misalignment(biased.astype(np.float32), height, pixel_size_mm=0.05)
     assert mis.uncertain and "sides of the foil disagree" in mis.reason and mis.stderr_px >= 0.6
+
+
+def test_outline_support_marks_the_outline_where_both_sides_look_alike():
+    """A dark foil (0.03 in every frame but its glints) next to print of its level on the left and bright print
+    elsewhere: the outline pixels on the left get support 0 (nothing locates the edge there), the others 1;
+    off the outline the map is 1."""
+    from algorithms.foil_subpixel import outline_support
+
+    rng = np.random.default_rng(5)
+    shape, k = (96, 96), 12
+    foil = _rect_sdf(shape, (48.0, 48.0), (20.0, 28.0)) < 0
+    dark_print = np.zeros(shape, bool)
+    dark_print[:, :24] = True  # the foil's left edge (cols 20 | 21) borders print of its own level
+    frames = np.where(foil | dark_print, 0.03, 0.5)[None].repeat(k, axis=0).astype(np.float32)
+    frames += rng.normal(0, 0.002, frames.shape).astype(np.float32)
+    frames[rng.integers(0, k, foil.sum()), *np.nonzero(foil)] = 1.0  # one glinting frame per foil pixel
+    sup = outline_support(frames, foil)
+    left, right = sup[30:66, 18:22], sup[30:66, 75:79]
+    assert left.min() == 0.0 and (left == 0).mean() >= 0.45  # the two outline columns of the left side
+    assert right.min() == 1.0 and sup[:, 40:60].min() == 1.0 and sup[48, 48] == 1.0
+
+
+def test_misalignment_leaves_out_the_outline_no_edge_locates():
+    """The left side of the foil outline 2 px inside (a dark overhang lost next to ink of its level) biases the
+    shift by ~1 px; with that side's support 0 the shift is recovered to 0.05 px, the match trusted, and the
+    side still counts in the confidence."""
+    shape, shift = (128, 128), (-1.4, 1.68)  # (row, col) px
+    height = _shoulder(_rect_sdf(shape, (64.0, 64.0), (25.0, 35.0)))
+    biased = np.clip(0.5 - _rect_sdf(shape, (64.0 + shift[0], 64.0 + shift[1] + 1.0), (25.0, 34.0)), 0, 1)
+    plain = foil_misalignment(biased.astype(np.float32), height, pixel_size_mm=0.05)
+    assert abs(plain.dx_px - shift[1]) >= 0.5
+    support = np.ones(shape, np.float32)
+    support[:, :36] = 0.0  # the left side's outline (at col 32.7) and its neighbours
+    mis = foil_misalignment(biased.astype(np.float32), height, pixel_size_mm=0.05, support=support)
+    assert not mis.uncertain
+    assert mis.dx_px == pytest.approx(shift[1], abs=0.05) and mis.dy_px == pytest.approx(-shift[0], abs=0.05)
+    assert 0.7 < mis.confidence < 0.95  # the left side (2 px off) is in the outline but not within 1.5 px
+    with pytest.raises(ValueError, match="support is"):
+        foil_misalignment(biased.astype(np.float32), height, pixel_size_mm=0.05, support=support[1:])
+
+
+def test_misalignment_of_dark_holographic_foil_on_checker_with_support():
+    """scanner4, dark holographic foil on checker: 0.085 mm confidently wrong from the whole outline (session 6);
+    0.016 mm when the outline where foil and print have one body level is left out of the fit."""
+    sc = _zoo("holographic", "scanner4", "checker", "dark")
+    res = extract_foil(sc.stack)
+    assert iou(res.mask, sc.foil_mask) >= 0.85 and res.support.shape == res.mask.shape
+    assert 0 < (res.support == 0).sum() < (res.coverage % 1 > 0).sum() + 4 * np.sqrt(res.area_px) * 4
+    normals = solve(sc.stack, "l2").normals
+    mis = foil_misalignment(res.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=res.support)
+    assert not mis.uncertain
+    assert np.hypot(mis.dx_mm - sc.foil_offset_mm[0], mis.dy_mm - sc.foil_offset_mm[1]) <= 0.04
