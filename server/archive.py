@@ -128,8 +128,9 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
         fh.write(memoryview(arr).cast("B"))
 
 
-def read_raw(folder: Path):
-    """The :class:`~algorithms.stack.ImageStack` of a raw hand-off, its frames mapped (copy-on-write).
+def read_raw(folder: Path, frames: np.ndarray | None = None):
+    """The :class:`~algorithms.stack.ImageStack` of a raw hand-off, its frames mapped (copy-on-write);
+    ``frames``: that mapping already (a worker that followed the capture, :mod:`server.capture_stream`).
 
     Raises
     ------
@@ -139,7 +140,7 @@ def read_raw(folder: Path):
     from algorithms.lights import light_model_from_dict
     from algorithms.stack import ImageStack
 
-    frames = np.load(folder / RAW_FRAMES, mmap_mode="c")
+    frames = np.load(folder / RAW_FRAMES, mmap_mode="c") if frames is None else frames
     meta = json.loads((folder / "meta.json").read_text())
     lights = meta.pop("lights", None)
     meta.pop("recorded_keys", None)

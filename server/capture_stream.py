@@ -75,7 +75,8 @@ def _status(job: Path) -> tuple[str | None, Path | None]:
 
 
 def _open_frames(job: Path) -> tuple[np.ndarray, int]:
-    """The streamed ``(k, h, w)`` float32 frames (a read-only mapping) and their file's inode."""
+    """The streamed ``(k, h, w)`` float32 frames (a copy-on-write mapping, as
+    :func:`server.archive.read_raw`'s) and their file's inode."""
     for name in ("raw.tmp", "raw"):
         try:
             fh = open(job / name / RAW_FRAMES, "rb")
@@ -87,18 +88,19 @@ def _open_frames(job: Path) -> tuple[np.ndarray, int]:
             shape, fortran, dtype = (fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0)(fh)
             if fortran or dtype != np.float32 or len(shape) != 3:
                 raise CaptureAbandoned(f"{job.name}: {name}/{RAW_FRAMES} is not a (k, h, w) float32 stack")
-            return np.memmap(fh, np.float32, "r", offset=fh.tell(), shape=shape), os.fstat(fh.fileno()).st_ino
+            return np.memmap(fh, np.float32, "c", offset=fh.tell(), shape=shape), os.fstat(fh.fileno()).st_ino
     raise CaptureAbandoned(f"{job.name}: the capture ended before it was handed over (no raw frames)")
 
 
-def follow(job: Path, add: Callable[[np.ndarray], None], timeout_s: float) -> bool:
+def follow(job: Path, add: Callable[[np.ndarray], None], timeout_s: float) -> np.ndarray | None:
     """Call ``add(frame)`` with each frame of ``job``'s capture as it lands, in order, then wait for ``go``.
 
     Returns
     -------
-    bool
-        Whether ``raw/frames.npy`` is the file that was followed (False: the stored frames were written
-        anew after the capture, e.g. with a flat field applied, so what was added is not what is stored).
+    ndarray or None
+        The followed ``(k, h, w)`` frames (their pages mapped in this process already) when
+        ``raw/frames.npy`` is the file that was followed; None when the stored frames were written
+        anew after the capture (e.g. with a flat field applied: what was added is not what is stored).
 
     Raises
     ------
@@ -121,7 +123,7 @@ def follow(job: Path, add: Callable[[np.ndarray], None], timeout_s: float) -> bo
             fed += 1
         if text == "go":
             try:
-                return os.stat(folder / RAW_FRAMES).st_ino == inode
+                return frames if os.stat(folder / RAW_FRAMES).st_ino == inode else None
             except FileNotFoundError:
                 raise CaptureAbandoned(f"{job.name}: raw/{RAW_FRAMES} is gone") from None
         if time.monotonic() > deadline:

@@ -223,19 +223,20 @@ def process_capture(job_dir: str, options: dict, lights: dict, shape: tuple[int,
     job = Path(job_dir)
     with _sole_writer(job, writer_wait_s):
         feed = StackFeed(Options(**options), light_model_from_dict(lights), tuple(shape[1:]))
-        same = follow(job, feed.add, timeout_s)
-        return _process(job, options, feed if same else None)
+        frames = follow(job, feed.add, timeout_s)
+        return _process(job, options, None if frames is None else feed, frames)
 
 
-def _process(job: Path, options: dict, feed=None) -> dict:
-    """:func:`process_job` once the folder is this process's alone (``feed``: the frames summed as they landed)."""
+def _process(job: Path, options: dict, feed=None, frames=None) -> dict:
+    """:func:`process_job` once the folder is this process's alone (``feed``: the frames summed as they landed;
+    ``frames``: the mapping of ``raw/frames.npy`` they were read from)."""
     from algorithms.pipeline import Options, run
     from algorithms.stack import load_stack
 
     t0 = time.perf_counter()
     raw = job / "raw"
     mapped = (raw / RAW_FRAMES).is_file()
-    stack = read_raw(raw) if mapped else load_stack(job / "frames")
+    stack = read_raw(raw, frames) if mapped else load_stack(job / "frames")
     t_load = time.perf_counter() - t0
     result = run(stack, Options(**options), timings={"load": t_load}, progress=_stage_reporter(job.name), feed=feed)
     result.report["frames_from"] = "raw" if mapped else "files"

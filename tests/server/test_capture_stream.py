@@ -46,7 +46,8 @@ def test_follow_adds_the_frames_that_landed_then_waits_for_go(tmp_path):
             (job / "raw.tmp").rename(job / "raw")
             write_status(job / "raw", "go")
 
-    assert follow(job, add, timeout_s=5) is True and got == [0.0, 1.0, 2.0]
+    frames = follow(job, add, timeout_s=5)
+    assert got == [0.0, 1.0, 2.0] and frames.shape == (3, 4, 5) and float(frames[2, 0, 0]) == 2.0
 
 
 @pytest.mark.parametrize("end", ["abandoned", "removed", "replaced", "silent"])
@@ -67,7 +68,7 @@ def test_follow_ends_on_an_abandoned_capture(tmp_path, end):
             np.save(job / "raw" / RAW_FRAMES, np.zeros((3, 4, 5), np.float32))
             write_status(job / "raw", "go")
 
-        assert follow(job, store_anew, timeout_s=5) is False
+        assert follow(job, store_anew, timeout_s=5) is None
         return
     with pytest.raises(CaptureAbandoned):
         follow(job, lambda f: None, timeout_s=0.2)
