@@ -257,6 +257,8 @@ class StackFeed:
         The foil's frame statistics, when the options ask for the ``stack`` foil method.
     added : int
         Frames added so far.
+    used : bool
+        A run has used the feed (another run of the same stack solves from the frames).
     seconds : float
         Time spent in :meth:`add` (s).
     """
@@ -272,7 +274,7 @@ class StackFeed:
                 self.streams["l2"] = stream
         stats = options.foil and options.wants("foil") and options.foil_method == "stack"
         self.foil_stats = foil.FrameStats(self.k, self.shape) if stats and not options.dehighlight else None
-        self.added, self.seconds = 0, 0.0
+        self.added, self.seconds, self.used = 0, 0.0, False
 
     def add(self, frame: np.ndarray) -> None:
         """Add the next grey ``(h, w)`` frame, in light order.
@@ -291,8 +293,9 @@ class StackFeed:
         self.seconds += time.perf_counter() - t0
 
     def matches(self, stack: ImageStack) -> bool:
-        """Whether every frame of ``stack`` was added and it is the stack the feed was made for."""
-        return (self.added == self.k == stack.k and stack.shape == self.shape and not stack.is_colour
+        """Whether every frame of ``stack`` was added, it is the stack the feed was made for, and no run used
+        the feed yet (a feed is used once: its sums become that run's outputs)."""
+        return (not self.used and self.added == self.k == stack.k and stack.shape == self.shape and not stack.is_colour
                 and stack.lights is not None and stack.lights.to_dict() == self.lights.to_dict())
 
 
@@ -543,6 +546,7 @@ def run(
     feed = feed if feed is not None and feed.matches(stack) else None
     col = _Collector()
     if feed is not None:
+        feed.used = True
         col.timings["feed"] = feed.seconds
     return _run(stack, options, col, progress or (lambda stage: None), timings, truth, time.perf_counter(), feed)
 

@@ -133,6 +133,7 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
         feed.add(frame)
     fed, plain = run(scene.stack, options, feed=feed), run(scene.stack, options)
     assert fed.report["stats"]["l2"]["streamed"] and "streamed" not in plain.report["stats"]["l2"]
+    assert "streamed" not in run(scene.stack, options, feed=feed).report["stats"]["l2"]  # used once
     for key in ("valid_pixels", "slope_deg_mean", "depth_range"):
         assert fed.report["stats"]["l2"][key] == pytest.approx(plain.report["stats"]["l2"][key], rel=1e-4)
     got, want = (np.load(io.BytesIO(r.artifacts["normal-l2.npy"].data)) for r in (fed, plain))
