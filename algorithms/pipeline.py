@@ -442,7 +442,8 @@ def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Op
         fres = pending.result()
         dent = _start_dent(col, depth, fres.mask & valid, pixel_size) if depth is not None and pixel_size else None
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
-        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size, depth=depth)
+        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size, depth=depth,
+                                     support=fres.support)  # the outline pixels no edge locates are left out
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
     col.later("foil-overlay.png",
               lambda: _png(foil.foil_overlay(views.normal_rgb(primary.normals, mask=valid), fres.mask)))

@@ -101,18 +101,22 @@ def test_views_encoded_in_the_background_are_the_views(sphere):
 @pytest.mark.parametrize("method", ["stack", "auto"])
 def test_foil_beside_the_solve_reports_what_the_foil_functions_give(method):
     """The foil extraction runs on its own thread while the normals are solved; the report is the one
-    the foil functions give with the solved normals (``foil_extract``: the extraction's own time)."""
+    the foil functions give with the solved normals, the depth integrated from them (the normals are not
+    integrated again) and the outline support (``foil_extract``: the extraction's own time)."""
     from algorithms.foil import extract_foil, foil_misalignment
+    from algorithms.integrate import depth_from_normals
     from algorithms.normals import solve
     from algorithms.render import carton
 
     scene = carton(128, rig="ring24", foil_shape="rect", foil_offset_mm=(0.3, 0.0), seed=2, noise_sigma=0.002,
                    bits=12)
     result = run(scene.stack, Options(methods=("l2",), foil=True, foil_method=method, gif=False))
-    normals = solve(scene.stack, "l2").normals
+    solved = solve(scene.stack, "l2")
+    normals, ps = solved.normals, scene.stack.pixel_size_mm
+    depth = depth_from_normals(normals, mask=scene.stack.solve_mask() & (solved.albedo > 0), pixel_size_mm=ps)
     fres = extract_foil(scene.stack, method=method, normals=normals)
-    mis = foil_misalignment(fres.mask if fres.coverage is None else fres.coverage, normals,
-                            pixel_size_mm=scene.stack.pixel_size_mm)
+    mis = foil_misalignment(fres.mask if fres.coverage is None else fres.coverage, normals, pixel_size_mm=ps,
+                            depth=depth, support=fres.support)
     foil_report = result.report["foil"]
     assert foil_report["area_px"] == fres.area_px > 0
     assert foil_report["misalignment"] == pytest.approx(mis.to_dict())
