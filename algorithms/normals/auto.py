@@ -537,6 +537,13 @@ def ambient_separable(stack: ImageStack) -> bool:
     return bool(np.linalg.eigvalsh(np.cov(d.T, bias=True))[0] >= AMBIENT_SPREAD)
 
 
+def refit_blocks(n: int, workers: int) -> int:
+    """How many equal blocks the refit of ``n`` pixels takes: at most :data:`GLOSS_BLOCK` pixels each, a multiple
+    of ``workers`` (so no thread refits a last odd block alone while the others wait)."""
+    per = -(-n // (GLOSS_BLOCK * workers))
+    return max(1, min(n, per * workers))
+
+
 def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams, sat: float, nw: int,
            summary: dict, ambient: bool) -> None:
     """Refit the flat pixels ``sel`` of ``res`` with the sum-of-lobes model from their robust normals, in place.
@@ -546,9 +553,10 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     (:func:`ambient_separable`) the model has a constant (ambient) term
     too, on the pixels whose usable lights separate it.
 
-    The flagged pixels of all blocks are gathered into blocks of
-    :data:`~algorithms.normals.gloss.GLOSS_BLOCK` (a refit's cost is then the
-    pixels', not the numpy calls'); ``summary`` gets the refit iterations.
+    The flagged pixels of all blocks are gathered into equal blocks of at
+    most :data:`~algorithms.normals.gloss.GLOSS_BLOCK` (a refit's cost is
+    then the pixels', not the numpy calls'), as many per worker
+    (:func:`refit_blocks`); ``summary`` gets the refit iterations.
     """
     opts = dict(terms=lobe_terms(p.exponents, ambient=ambient), max_iter=p.max_iter, outlier_band=p.outlier_band,
                 shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
@@ -569,7 +577,7 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
         albedo[idx], conf[idx], resid[idx] = rho, out.confidence, out.residual
         its.append(out.iterations)
 
-    map_blocks(run, (sel[c : c + GLOSS_BLOCK] for c in range(0, sel.size, GLOSS_BLOCK)), nw)
+    map_blocks(run, np.array_split(sel, refit_blocks(sel.size, nw)), nw)
     extra = np.concatenate(its)
     summary["iterations"] += int(extra.max(initial=0))
     n_pix = int(res.stats.get("valid_pixels", sel.size)) or 1
