@@ -377,9 +377,11 @@ def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int
     act[0] = True
     cols = np.arange(npx)
     Gw, cw, xw = G, c, x.copy()
-    for _ in range(passes):
-        z = solve_spd(Gw, np.where(act, cw, 0.0)[:, None], act)[:, 0]
-        z[~act] = 0
+    diag = np.stack([G[q, q] for q in range(a)])
+    for it in range(passes):
+        full = it == 0 and full_start  # every coefficient in the support: no masking
+        z = solve_spd(Gw, (cw if full else cw * act)[:, None], None if full else act)[:, 0]
+        z *= act
         bad = act & ~(z > 0)  # infeasible (or not finite) on the support
         infeasible = bad.any(axis=0)
         out = np.flatnonzero(infeasible)
@@ -388,24 +390,26 @@ def nnls_active_set(G: np.ndarray, c: np.ndarray, x: np.ndarray, max_passes: int
             zo = np.where(np.isfinite(zo), zo, xo)
             ratio = np.where(bo, xo / np.maximum(xo - zo, 1e-300), np.inf)
             alpha = np.clip(ratio.min(axis=0), 0, 1)
-            z[:, out] = np.maximum(xo + alpha * (zo - xo), 0)
             hit = bo & (ratio <= alpha)
-            z[:, out] *= ~hit
+            z[:, out] = np.maximum(xo + alpha * (zo - xo), 0) * ~hit
             act[:, out] &= ~hit
         xw = z
-        # feasible: add the most violated coefficient, or stop
-        grad = cw - np.einsum("abn,bn->an", Gw, xw)
-        limit = NNLS_KKT * np.sqrt(np.maximum(np.einsum("aan->an", Gw) * np.maximum(np.einsum("an,an->n", cw, xw), 0), 0))
-        viol = np.where(act, -np.inf, grad - limit)
-        best = viol.argmax(axis=0)
-        grow = ~infeasible & (viol[best, np.arange(best.size)] > 0)
+        # feasible: add the most violated coefficient, or stop (gradient by multiply-adds, not a generic einsum)
+        grad = cw.copy()
+        for q in range(a):
+            grad -= Gw[:, q] * xw[q]
+        grad -= NNLS_KKT * np.sqrt(diag * np.maximum(np.einsum("an,an->n", cw, xw), 0))
+        grad[act] = -np.inf
+        best = grad.argmax(axis=0)
+        grow = ~infeasible & (grad[best, np.arange(best.size)] > 0)
         act[best[grow], np.flatnonzero(grow)] = True
         done = ~infeasible & ~grow
         x[:, cols[done]] = xw[:, done]
         if done.all():
             return x
         keep = np.flatnonzero(~done)
-        cols, Gw, cw, xw, act = cols[keep], Gw[:, :, keep], cw[:, keep], xw[:, keep], act[:, keep]
+        cols, Gw = cols[keep], np.take(Gw, keep, axis=2)
+        cw, xw, act, diag = (np.take(v, keep, axis=1) for v in (cw, xw, act, diag))
     x[:, cols] = xw
     return x
 
@@ -463,6 +467,25 @@ class _State:
     def subset(self, keep: np.ndarray) -> "_State":
         """The state of the pixels ``keep`` (index array)."""
         return _State(**{name: np.take(getattr(self, name), keep, axis=-1) for name in self.__slots__})
+
+
+class FitSummary:
+    """What :func:`refine` needs of a finished fit, per pixel: ``n (3, n)``, ``theta (a, n)``, residuals ``r (k, n)``,
+    ``cost (n,)``, ``b0sum (n,)`` (the diffuse basis image summed over the lights) and ``total (n,)`` (the model
+    summed over the lights)."""
+
+    __slots__ = ("n", "theta", "r", "cost", "b0sum", "total")
+
+    def __init__(self, st: _State, cols: np.ndarray | slice = slice(None)):
+        self.n, self.theta, self.r, self.cost = st.n[:, cols], st.theta[:, cols], st.r[:, cols], st.cost[cols]
+        self.b0sum = st.B[0][:, cols].sum(axis=0)
+        self.total = np.einsum("akn,an->n", st.B[:, :, cols], st.theta[:, cols].astype(np.float32))
+
+    def put(self, at: np.ndarray, st: _State, cols: np.ndarray) -> None:
+        """Write the state ``st``'s columns ``cols`` at the pixels ``at``."""
+        part = FitSummary(st, cols)
+        for name in self.__slots__:
+            getattr(self, name)[..., at] = getattr(part, name)
 
 
 def _evaluate(geom: LobeGeometry, y, w, n, theta, terms, sweeps: int | None, cold: bool = False) -> _State:
@@ -533,7 +556,7 @@ def gloss_fit(
     tol: float = STABLE_STEP,
     damping: tuple[float, float, float] = DAMPING,
     exact: bool = False,
-) -> tuple[_State, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[FitSummary, np.ndarray, np.ndarray, np.ndarray]:
     """Fit the sum-of-lobes model to normalised intensities ``y (k, n)`` from unit normals ``n0 (3, n)``.
 
     ``usable (k, n)`` marks the observations allowed in the fit (not
@@ -545,7 +568,8 @@ def gloss_fit(
     once half of them have stopped. ``exact``: the coefficients come from the exact
     :func:`nnls_active_set` instead of :data:`NNLS_SWEEPS` coordinate-descent sweeps, so the
     reduced objective is the same function at every step (the sweeps' inexact minima made half
-    the steps look like ascents); a pixel then also stops when a rejected step is below ``tol``. Returns the final state (all pixels),
+    the steps look like ascents); a pixel then also stops when a rejected step is below ``tol``, and each pixel's summary is taken from its
+    state when it finishes (no last evaluation). Returns the final :class:`FitSummary` (all pixels),
     the weights used, the iterations per pixel and ``converged (n,)``.
     """
     npx = y.shape[1]
@@ -559,6 +583,8 @@ def gloss_fit(
     yw, gw, ww, uw = y, geom, W, usable
     sweeps = None if exact else NNLS_SWEEPS
     st = _evaluate(gw, yw, ww, N.copy(), theta, terms, None if exact else 4 * NNLS_SWEEPS, cold=True)
+    # exact coefficients: a finished pixel's state is final (its last evaluation would repeat it), so it is kept
+    final = FitSummary(st, np.arange(npx)) if exact else None  # an index: copies, not views of the state
     start, grow, shrink = damping
     lam = np.full(npx, start)
     live = np.ones(npx, bool)
@@ -575,6 +601,8 @@ def gloss_fit(
         done = live & (((better | exact) & (step < tol)) | (lam >= 1e7))
         fin = np.flatnonzero(done)
         converged[idx[fin]] = True
+        if final is not None:
+            final.put(idx[fin], st, fin)
         N[:, idx[fin]], theta[:, idx[fin]], W[:, idx[fin]] = st.n[:, fin], st.theta[:, fin], ww[:, fin]
         live &= ~done
         if not live.any():
@@ -585,7 +613,10 @@ def gloss_fit(
             yw, gw, ww, uw = yw[:, keep], gw.take(keep), ww[:, keep], uw[:, keep]
     rest = np.flatnonzero(live)
     N[:, idx[rest]], theta[:, idx[rest]], W[:, idx[rest]] = st.n[:, rest], st.theta[:, rest], ww[:, rest]
-    return _evaluate(geom, y, W, N, theta, terms, sweeps), W, iters, converged
+    if final is not None:
+        final.put(idx[rest], st, rest)
+        return final, W, iters, converged
+    return FitSummary(_evaluate(geom, y, W, N, theta, terms, sweeps)), W, iters, converged
 
 
 @dataclass(frozen=True)
@@ -793,8 +824,7 @@ def refine(
         resid[cols] = np.sqrt(st.cost / np.maximum(w.sum(axis=0), 1)) * s[cols]
         scale = (np.maximum(st.theta[0], 1e-6) * s[cols]).astype(np.float32)  # a pure lobe keeps its normal
         g[cols] = (st.n * scale).T
-        total = np.einsum("akn,an->n", st.B, st.theta.astype(np.float32))
-        share[cols] = np.where(total > 0, 1 - st.B[0].sum(axis=0) * st.theta[0] / np.maximum(total, 1e-30), 0)
+        share[cols] = np.where(st.total > 0, 1 - st.b0sum * st.theta[0] / np.maximum(st.total, 1e-30), 0)
         iters[cols], conv[cols] = it, cv
     conf = np.where(valid, conf, 0).astype(np.float32)
     return BlockOut(g, conf, np.where(valid, resid, 0).astype(np.float32), iters, conv | (valid & ~fitted)), share, fitted
