@@ -11,7 +11,8 @@ size: 24 lit frames + dark + ambient, L2 + foil + depth + GIF) and measures
   frame size against the capture alone, and where the rest goes: queue
   (post -> capture start), hand-off (``raw/`` written), the worker's load
   (mapping the raw frames), each pipeline stage (``solve``, ``views``,
-  ``depth``, ``foil``, ``gif``), writing the artifacts, and what is left
+  ``depth``, ``foil``, ``gif``; ``feed``: the worker adding the frames as
+  they land, during the capture), writing the artifacts, and what is left
   (pool hand-over, store updates, the client's 20 ms polls); plus the
   daemon's peak anonymous memory (``RssAnon``, sampled every 20 ms) against
   the float32 stack.
@@ -92,8 +93,10 @@ def _latency(tmp: Path, size: int, repeat: int, workers: int, foil: bool = True)
             "capture_s": _mean(jobs, "capture_s"), "process_s": _mean(jobs, "process_s")}
 
 
-#: worker stages broken out by the overhead rows (the worker's report timings, s)
-STAGES = ("load", "solve", "views", "depth", "foil", "gif", "write")
+#: worker stages broken out by the overhead rows (the worker's report timings, s); ``feed``: the frames added
+#: as they landed, during the capture (not in the overhead); ``foil_extract``: the foil extraction's own time,
+#: on its thread from the pipeline's start (``foil`` is the wait for it plus the misalignment)
+STAGES = ("load", "solve", "views", "depth", "foil", "gif", "write", "feed", "foil_extract")
 
 
 def _rss_anon_mb(pid: int) -> float:
