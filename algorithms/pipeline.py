@@ -259,6 +259,9 @@ class StackFeed:
         Frames added so far.
     used : bool
         A run has used the feed (another run of the same stack solves from the frames).
+    finite : bool
+        Every frame added was finite (checked as each was added, while the capture goes on: the stack
+        built from the same frames may skip its own check, ``ImageStack(finite=True)``).
     seconds : float
         Time spent in :meth:`add` (s).
     """
@@ -274,7 +277,7 @@ class StackFeed:
                 self.streams["l2"] = stream
         stats = options.foil and options.wants("foil") and options.foil_method == "stack"
         self.foil_stats = foil.FrameStats(self.k, self.shape) if stats and not options.dehighlight else None
-        self.added, self.seconds, self.used = 0, 0.0, False
+        self.added, self.seconds, self.used, self.finite = 0, 0.0, False, True
 
     def add(self, frame: np.ndarray) -> None:
         """Add the next grey ``(h, w)`` frame, in light order.
@@ -285,6 +288,7 @@ class StackFeed:
             More than ``k`` frames, or a frame of another size.
         """
         t0 = time.perf_counter()
+        self.finite = self.finite and bool(np.isfinite(frame.min()) and np.isfinite(frame.max()))
         for stream in self.streams.values():
             stream.add(frame)
         if self.foil_stats is not None:

@@ -47,7 +47,7 @@ import os
 import re
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +103,13 @@ class ImageStack:
         General-lighting frame.
     meta : dict
         ``pixel_size_mm``, exposure, rig, capture times, source paths.
+
+    Parameters
+    ----------
+    finite : bool, optional
+        Construction only (not kept: a ``dataclasses.replace`` checks again): the caller has found every
+        frame finite already (the station's worker, frame by frame as they landed), so the stack-wide
+        NaN / inf check (a pass over the whole stack) is skipped.
     """
 
     frames: np.ndarray
@@ -111,8 +118,9 @@ class ImageStack:
     dark: np.ndarray | None = None
     ambient: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    finite: InitVar[bool] = False
 
-    def __post_init__(self):
+    def __post_init__(self, finite: bool = False):
         f = np.asarray(self.frames)
         if f.ndim not in (3, 4) or (f.ndim == 4 and f.shape[-1] != 3):
             raise StackError(f"frames must be (k, h, w) or (k, h, w, 3), got shape {f.shape}")
@@ -120,7 +128,7 @@ class ImageStack:
             raise StackError(f"frames must be non-empty, got shape {f.shape}")
         self.frames = f.astype(np.float32, copy=False)
         # no (k, h, w) temporary: min and max propagate NaN, and are finite iff every value is
-        if not (np.isfinite(self.frames.min()) and np.isfinite(self.frames.max())):
+        if not finite and not (np.isfinite(self.frames.min()) and np.isfinite(self.frames.max())):
             raise StackError("frames contain NaN or infinite values")
         if self.lights is not None and self.lights.k != self.k:
             raise CountMismatchError(f"{self.lights.k} lights for {self.k} frames")

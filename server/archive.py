@@ -128,9 +128,10 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
         fh.write(memoryview(arr).cast("B"))
 
 
-def read_raw(folder: Path, frames: np.ndarray | None = None):
+def read_raw(folder: Path, frames: np.ndarray | None = None, finite: bool = False):
     """The :class:`~algorithms.stack.ImageStack` of a raw hand-off, its frames mapped (copy-on-write);
-    ``frames``: that mapping already (a worker that followed the capture, :mod:`server.capture_stream`).
+    ``frames``: that mapping already (a worker that followed the capture, :mod:`server.capture_stream`),
+    ``finite``: found finite frame by frame meanwhile (the stack's own check is skipped).
 
     Raises
     ------
@@ -146,7 +147,7 @@ def read_raw(folder: Path, frames: np.ndarray | None = None):
     meta.pop("recorded_keys", None)
     mask = np.load(folder / "mask.npy") if (folder / "mask.npy").is_file() else None
     meta.update(source=str(folder), layout="raw", files=[RAW_FRAMES], light_source="capture", warnings=[])
-    return ImageStack(frames, light_model_from_dict(lights) if lights else None, mask, None, None, meta)
+    return ImageStack(frames, light_model_from_dict(lights) if lights else None, mask, None, None, meta, finite=finite)
 
 
 def raw_readable(folder: Path) -> bool:

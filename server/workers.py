@@ -236,7 +236,7 @@ def _process(job: Path, options: dict, feed=None, frames=None) -> dict:
     t0 = time.perf_counter()
     raw = job / "raw"
     mapped = (raw / RAW_FRAMES).is_file()
-    stack = read_raw(raw, frames) if mapped else load_stack(job / "frames")
+    stack = read_raw(raw, frames, feed is not None and feed.finite) if mapped else load_stack(job / "frames")
     t_load = time.perf_counter() - t0
     result = run(stack, Options(**options), timings={"load": t_load}, progress=_stage_reporter(job.name), feed=feed)
     result.report["frames_from"] = "raw" if mapped else "files"

@@ -151,6 +151,24 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
     assert "streamed" not in run(scene.stack, options, feed=other).report["stats"]["l2"]
     none = StackFeed(Options(methods=("robust",), foil=True, foil_method="auto"), scene.stack.lights, (40, 40))
     assert none.streams == {} and none.foil_stats is None
+    assert feed.finite and none.finite
+    none.add(np.full((40, 40), np.nan, np.float32))  # frames found finite as they land: a NaN says so
+    assert not none.finite
+
+
+def test_a_stack_found_finite_frame_by_frame_skips_its_check_but_not_a_replace():
+    import dataclasses
+
+    from algorithms.errors import StackError
+    from algorithms.stack import ImageStack
+
+    frames = np.ones((3, 4, 5), np.float32)
+    frames[1, 2, 3] = np.inf
+    with pytest.raises(StackError, match="NaN or infinite"):
+        ImageStack(frames)
+    stack = ImageStack(frames, finite=True)  # the caller's word (the station worker's feed)
+    with pytest.raises(StackError, match="NaN or infinite"):
+        dataclasses.replace(stack, meta={"x": 1})
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 1000])
