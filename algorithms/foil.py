@@ -1053,9 +1053,9 @@ def foil_misalignment(foil_mask, relief, *, pixel_size_mm: float | None, max_shi
         reason = f"the matched edges pin one direction only (conditioning {cond:.3f})"
     elif np.abs(s).max() >= smax:
         reason = f"best shift at the search limit ({max_shift_mm} mm)"
+    conf = _matched_share(p_all, q, nq, sub, offset, tree)  # of the fit (shift and offset together)
     if np.abs(sub - s).max() > 1.5 + abs(offset):  # ICP left the chamfer basin (as wide as the offset): keep s
         sub = s
-    conf = _matched_share(p_all, q, nq, sub, offset, tree)
     if reason is None and conf < MIN_MATCHED_SHARE:
         reason = f"only {conf:.0%} of the foil outline lies within 1.5 px of the emboss outline"
     se = _sector_stderr(p, q, nq, sub, offset, tree=tree)
