@@ -17,7 +17,6 @@ from html import escape
 from pathlib import Path
 from string import Template
 
-from algorithms.pipeline import Options
 from server import ui_overlay, ui_style, ui_thumbs
 from server.models import InspectionPublic
 
@@ -246,7 +245,12 @@ def thumb_view(job: InspectionPublic) -> str | None:
     """The PNG view a list row shows: the foil overlay (its outline says the most), else the first method's
     normal map, else the albedo; ``None`` when the inspection has none of them."""
     names = {a.name for a in job.artifacts}
-    method = (job.options.get("methods") or list(Options().methods))[0]
+    if job.options.get("methods"):
+        method = job.options["methods"][0]
+    else:  # (the pipeline's default; imported here: the daemon's main process needs no solver code to boot)
+        from algorithms.pipeline import Options
+
+        method = Options().methods[0]
     return next((n for n in ("foil-overlay.png", f"normal-{method}.png", "albedo.png") if n in names), None)
 
 

@@ -9,8 +9,15 @@ is complete or absent), and returns a small summary (report + artifact list,
 with the frames the capture's archive will hold: :func:`server.archive.archive_listing`).
 Nothing big crosses the process boundary.
 
-The pool is a local :class:`concurrent.futures.ProcessPoolExecutor` (spawned
-processes: the daemon has threads, so no ``fork``). Workers never outlive the
+The pool is a local :class:`concurrent.futures.ProcessPoolExecutor` whose
+processes come from multiprocessing's **fork server** (:func:`_context`): the
+daemon has threads, so it never forks itself; the fork server is a fresh
+single-threaded process, started once per daemon process, that imports the
+pipeline once (:data:`PRELOAD`) and forks each worker from that state, so a
+worker is ready in milliseconds instead of the ~2 s (1.5 CPU-s) a spawned
+interpreter takes to import numpy, scipy and the solvers; a pool restarted after
+a worker died, and every pool of a process after the first (the test suite's
+daemons), costs no import at all. Workers never outlive the
 daemon: each watches its parent (:func:`_watch_parent`) and exits within
 :data:`PARENT_POLL_S` of the parent's death, even a ``kill -9`` of the main
 process alone. A job folder has one writer at a time: :func:`process_job`
@@ -102,19 +109,70 @@ def _report_early(job_id: str, report: dict, artifacts: list[dict]) -> None:
 def _watch_parent(parent_pid: int) -> None:
     """Worker initializer: exit at once when the daemon process ``parent_pid`` is gone.
 
-    A thread polls ``os.getppid()`` (the worker is re-parented when the daemon
-    dies); ``PR_SET_PDEATHSIG`` is not used because it fires when the parent
-    *thread* that spawned the worker exits, and pool threads come and go.
+    A thread polls the parent's sentinel (:func:`multiprocessing.parent_process`: the read end
+    of a pipe whose write end only the daemon holds, so it reads EOF once the daemon is dead,
+    however it died). ``os.getppid()`` cannot tell: a worker's parent is the fork server
+    (:func:`_context`), which stays up while any of its workers holds its "alive" pipe, i.e.
+    until they exit; ``PR_SET_PDEATHSIG`` is not used because it fires when the parent *thread*
+    that started the worker exits, and pool threads come and go. A process that multiprocessing
+    did not start from ``parent_pid`` (no such parent recorded) polls ``os.getppid()`` instead.
     """
+    parent = multiprocessing.parent_process()
+    if parent is not None and parent.pid == parent_pid:
+        def alive() -> bool:
+            return parent.is_alive()
+    else:
+        def alive() -> bool:
+            return os.getppid() == parent_pid
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
+        while alive():
             time.sleep(PARENT_POLL_S)
         os._exit(1)
 
-    if os.getppid() != parent_pid:
+    if not alive():
         os._exit(1)
     threading.Thread(target=watch, name="relief-parent-watch", daemon=True).start()
+
+
+def _submit_in_background(pool: ProcessPoolExecutor, fn, *args) -> Future:
+    """``pool.submit(fn, *args)`` from a thread; the returned future follows the pool's.
+
+    The first submit of a process starts its fork server, which imports :data:`PRELOAD` before it
+    forks the first worker (seconds): the daemon's start does not wait for it (with ``spawn`` the
+    workers imported as much, beside the start). A pool shut down or broken meanwhile fails the future.
+    """
+    out: Future = Future()
+
+    def hand_over() -> None:
+        try:
+            inner = pool.submit(fn, *args)
+        except (BrokenProcessPool, RuntimeError) as exc:  # (RuntimeError: the pool was shut down meanwhile)
+            out.set_exception(exc)
+            return
+        inner.add_done_callback(lambda f: out.cancel() if f.cancelled() else (
+            out.set_exception(f.exception()) if f.exception() is not None else out.set_result(f.result())))
+
+    threading.Thread(target=hand_over, name="relief-pool-start", daemon=True).start()
+    return out
+
+
+#: Modules the fork server imports once, before it forks the workers (``__main__``: the daemon's own
+#: script, which each worker would otherwise import again; the pipeline: numpy, scipy, OpenCV, the solvers)
+PRELOAD = ["__main__", "algorithms.pipeline", "server.workers"]
+
+
+def _context():
+    """The multiprocessing context of the local pool: the fork server, preloaded with :data:`PRELOAD`.
+
+    One fork server serves every pool of the process (it is started by the first); ``spawn``
+    where the platform has no fork server.
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
 
 
 @contextlib.contextmanager
@@ -366,14 +424,14 @@ class WorkerPool:
             self._start_local()
 
     def _start_local(self) -> None:
-        ctx = multiprocessing.get_context("spawn")
+        ctx = _context()
         self._end_stages()
         self._stages = ctx.Queue()  # a new one per pool: a worker killed mid-put may leave the old one locked
         threading.Thread(target=self._read_stages, args=(self._stages,), name="relief-stages", daemon=True).start()
         self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init_worker,
                                          initargs=(os.getpid(), self._stages, self.cache_dir))
         for _ in range(self.size):
-            self._pool.submit(_warm)
+            _submit_in_background(self._pool, _warm)
 
     def prewarm(self, lights: dict, shape: tuple[int, int]) -> Future | None:
         """Have a worker prepare the solve of ``shape`` (h, w) captures under ``lights`` (a light model's
@@ -382,10 +440,7 @@ class WorkerPool:
         the lights need nothing prepared. None on a Dask cluster (its workers keep their own)."""
         if self._pool is None:
             return None
-        try:
-            fut = self._pool.submit(_prewarm, lights, tuple(shape))
-        except BrokenProcessPool:
-            return None
+        fut = _submit_in_background(self._pool, _prewarm, lights, tuple(shape))
         fut.add_done_callback(_log_prewarm_error)
         return fut
 

@@ -47,6 +47,24 @@ def _one_ast_parse_at_a_time():
         yield
 
 
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """The daemon of ``tests/server/conftest.py``'s ``live`` with 64 x 64 frames instead of 128 x 128.
+
+    Every accepted ``POST /v1/inspections`` here is a real capture and solve with the fuzzed options
+    (any method, depth, GIF), and they queue up behind each other while the other operations are
+    fuzzed; nothing here looks at the images (the foil test of ``live`` is elsewhere), so quarter-size
+    frames do the same HTTP work at a quarter of the solving.
+    """
+    from bench._daemon import small_profile
+    from tests.server.conftest import LiveServer
+
+    tmp = tmp_path_factory.mktemp("fuzz")
+    with LiveServer(tmp / "data", profile=str(small_profile(tmp, size=64)), workers=1,
+                    max_upload_bytes=3 * 2**20, max_upload_files=40) as srv:
+        yield srv
+
+
 CALLS: list[str] = []
 
 
