@@ -195,6 +195,23 @@ def capture_stream(runner: "JobRunner", job: Job) -> CaptureStream | None:
     return CaptureStream(lambda shape: submit(folder, job.pipeline_options, lights, shape, timeout), folder / "raw.tmp")
 
 
+def submit_captured(runner: "JobRunner", job: Job, started: list[float], t_captured: float | None,
+                    cancel: threading.Event, stream: CaptureStream | None) -> None:
+    """``job``'s capture is stored (``t_captured``: its end; None: nothing captured): record it and submit it,
+    to the worker that followed it with ``stream`` (the capture thread; ``started``: the capture's start)."""
+    if t_captured is None or cancel.is_set():
+        return
+    t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
+    runner._cycle_s = _smoothed(runner._cycle_s, t1 - started[0])
+    runner._handoff_s[job.id] = t1 - t_captured
+    upd = runner.store.transition(job.id, ("capturing",), "processing", capture_ended=t_captured)
+    if upd is None:
+        return
+    runner.process(upd, stream)
+    if not runner.pipelined:
+        runner._wait_processed(job.id)
+
+
 class JobRunner:
     """Runs jobs from the store to a verdict.
 
@@ -430,25 +447,10 @@ class JobRunner:
                 return
             finally:
                 self._capturing = self._capture_t0 = None
-            self._captured(job, started, t_captured, cancel, stream)
+            submit_captured(self, job, started, t_captured, cancel, stream)
         finally:  # not handed over to the worker that followed it (failed, cancelled, refused): stop it
             if stream is not None:
                 stream.abandon(self.store.raw_dir(job.id))
-
-    def _captured(self, job: Job, started: list[float], t_captured: float | None, cancel: threading.Event,
-                  stream: CaptureStream | None) -> None:
-        """``job``'s capture is stored (``t_captured``: its end; None: nothing captured): submit it."""
-        if t_captured is None or cancel.is_set():
-            return
-        t1 = time.time()  # capture_s: the rig's sequence; then raw/ (metrics.timings.handoff), then the pool
-        self._cycle_s = _smoothed(self._cycle_s, t1 - started[0])
-        self._handoff_s[job.id] = t1 - t_captured
-        upd = self.store.transition(job.id, ("capturing",), "processing", capture_ended=t_captured)
-        if upd is None:
-            return
-        self.process(upd, stream)
-        if not self.pipelined:
-            self._wait_processed(job.id)
 
     def _wait_processed(self, job_id: str) -> None:
         while job_id in self._inflight and not self._stop.is_set():
