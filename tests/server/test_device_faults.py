@@ -32,6 +32,17 @@ def _until(predicate, what: str, timeout: float = 60):
         time.sleep(0.05)
 
 
+def _held(folder) -> int:
+    """Bytes of ``folder``'s file system used by files no longer in it (deleted, still open or mapped)."""
+    files = 0
+    for f in folder.rglob("*"):
+        try:
+            files += f.stat().st_blocks * 512 if f.is_file() else 0
+        except FileNotFoundError:  # removed while we walk
+            pass
+    return shutil.disk_usage(folder).used - files
+
+
 def _post(srv, part: str) -> str:
     r = srv.client.post("/v1/inspections", json={"part_id": part})
     assert r.status_code == 202, r.text
@@ -148,7 +159,9 @@ def test_disk_full_while_writing_artifacts(tmp_path):
             for j in ids[:-1]:
                 srv.client.delete(f"/v1/inspections/{j}")
             _until(lambda: srv.anon.get("/readyz").status_code == 200, "store not writable again")
-            files = sum(f.stat().st_blocks * 512 for f in data.rglob("*") if f.is_file())
-            held = shutil.disk_usage(data).used - files  # space of deleted files still open or mapped
-            assert held < 256 * 1024, f"deleted inspections still hold {held} bytes (a mapped raw/frames.npy?)"
+
+            # a writer that still has the last parts' frames mapped (the archiver, a worker that followed a
+            # capture) releases them once it finishes: within seconds, never left behind
+            _until(lambda: _held(data) < 256 * 1024, "deleted inspections still hold space (a mapped raw/frames.npy?)",
+                   timeout=30)
             assert srv.wait(_post(srv, "after-cleanup"))["state"] == "done"
