@@ -20,7 +20,10 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   an uncertain match never counts as within 0.05 mm), its jackknife standard error over the outline's sides
   (``mis_stderr_mm``), its ``mis_confidence``, uniform outline
   offset ``mis_offset_px``, the same
-  error measured from the binary mask (``mis_err_mask_mm``, for comparison), the confidence,
+  error measured from the binary mask (``mis_err_mask_mm``, for comparison), how far the shift moves
+  when the outline support is not used (``mis_move_support_mm``) and when the binary mask replaces the
+  coverage (``mis_move_mask_mm``: two candidate signals of an untrustworthy outline, recorded so that
+  their separation of right and wrong cells can be read off the matrix; docs/foil.md), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
 * ``resolution_rows()``: seconds (wall and CPU) of ``auto`` at 24 x 1500 x 1500, 24 x 2048 x 2448 and
@@ -60,6 +63,13 @@ def _offset_error(mis, truth) -> float | None:
     return round(float(np.hypot(mis.dx_mm - truth[0], mis.dy_mm - truth[1])), 3)
 
 
+def _shift_gap(a, b) -> float | None:
+    """Distance (mm) between two measured shifts of the same foil (None without a pixel size or a shift)."""
+    if a.dx_mm is None or b.dx_mm is None:
+        return None
+    return round(float(np.hypot(a.dx_mm - b.dx_mm, a.dy_mm - b.dy_mm)), 3)
+
+
 def _cell(spec: tuple) -> dict:
     """One cell of the accuracy matrix (see the module docstring); ``spec`` = (foil, rig, print, contrast, metal, size)."""
     foil, rig, print_name, contrast, metal, size = spec
@@ -71,13 +81,17 @@ def _cell(spec: tuple) -> dict:
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
     err, unsure, err_mask, mis_conf, offset, reason, stderr = (None,) * 7
+    moves = (None, None)
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
         reason, stderr = mis.reason, round(mis.stderr_mm, 3)
         err = _offset_error(mis, sc.foil_offset_mm)
-        err_mask = _offset_error(foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm)
+        by_mask = foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm)
+        err_mask = _offset_error(by_mask, sc.foil_offset_mm)
+        unsupported = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
+        moves = (_shift_gap(mis, unsupported), _shift_gap(mis, by_mask))
     candidate = auto.mask if auto.candidate is None else auto.candidate
     return {"family": f"foil-{foil}", "rig": rig, "print": print_name, "contrast": contrast, "metal": metal,
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
@@ -85,6 +99,7 @@ def _cell(spec: tuple) -> dict:
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
             "mis_reason": reason, "mis_stderr_mm": stderr,
+            "mis_move_support_mm": moves[0], "mis_move_mask_mm": moves[1],
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
@@ -333,7 +348,8 @@ def markdown(doc: dict) -> str:
                      f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "mis_stderr_mm", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "confidence", "verdict", "seconds")
+            "mis_uncertain", "mis_stderr_mm", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "mis_move_support_mm",
+            "mis_move_mask_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":
