@@ -121,8 +121,9 @@ def budget_rows(side: int = 1500, repeat: int = 2) -> list[dict]:
     """Wall and CPU seconds (best of ``repeat``) of :data:`BUDGET_VARIANTS` on the 24 x ``side`` x ``side`` carton.
 
     The issue #10 budget of the default is 1.0 s wall at ``side`` 1500;
-    ``gloss_fraction`` / ``corrected_fraction`` are the shares of the pixels
-    refitted / given the one-lobe correction.
+    ``gloss_fraction`` / ``corrected_fraction`` / ``linear_fraction`` are the
+    shares of the pixels refitted / given the one-lobe correction / given the
+    linear sum-of-lobes correction.
     """
     import time
 
@@ -137,7 +138,8 @@ def budget_rows(side: int = 1500, repeat: int = 2) -> list[dict]:
             cpus.append(time.process_time() - c0)
         row = {"case": f"24x{side}x{side}", "variant": label, "params": params, "wall_s": round(min(walls), 3),
                "cpu_s": round(min(cpus), 3), "gloss_fraction": res.stats.get("gloss_fraction"),
-               "corrected_fraction": res.stats.get("corrected_fraction")}
+               "corrected_fraction": res.stats.get("corrected_fraction"),
+               "linear_fraction": res.stats.get("linear_fraction")}
         rows.append(row)
         print(row, flush=True)
     return rows

@@ -31,11 +31,12 @@ move the normal (:func:`lobe_shift`):
 
 Where the stack's lights spread in every direction (distant rigs, not a
 ring at one elevation: :func:`ambient_separable`), pixels flagged by the
-lobe shift alone with a shift of at most ``linear_threshold`` (4 deg) take
-the **linear correction** instead of the refit
-(:func:`dictionary_correction`: the refit's lobe dictionary held at the
-robust normal, one linear NNLS solve; on a ring the lobes and the diffuse
-term trade against each other and the refit is needed).
+lobe shift or the clipping shift (not the residual test) with a lobe shift
+of at most ``linear_threshold`` (4 deg) take the **linear correction**
+instead of the refit (:func:`dictionary_correction`: the refit's lobe
+dictionary held at the robust normal, clipped observations left out, one
+linear NNLS solve; on a ring the lobes and the diffuse term trade against
+each other and the refit is needed).
 
 The robust fit and the tests run gated (:func:`gated_test`): one plain
 least-squares sweep fits every pixel and takes the test's moments where
@@ -88,9 +89,10 @@ SHIFT_THRESHOLD = 2.0
 #: lobe shift (deg) above which a flagged pixel gets the full sum-of-lobes refit, not the one-lobe correction
 REFIT_THRESHOLD = 0.0
 
-#: lobe shift (deg) up to which a pixel flagged by the shift alone takes the linear sum-of-lobes correction
-#: (:func:`dictionary_correction`) instead of the refit, where the lights separate the lobes (not rings). 4 deg:
-#: the distant zoo rows lose <= 0.05 deg at 128 px (all shifts: <= 0.09), the bench carton refits 2.4 % not 5.1 %
+#: lobe shift (deg) up to which a pixel flagged by the lobe or clipping shift (not the residual test) takes the linear
+#: sum-of-lobes correction (:func:`dictionary_correction`) instead of the refit, where the lights separate the lobes
+#: (not rings). 4 deg: the distant zoo rows lose <= 0.05 deg at 128 px (all shifts: <= 0.09), the bench carton
+#: refits 1.7 % instead of 5.1 %
 LINEAR_THRESHOLD = 4.0
 
 #: default refit threshold of pixels with clipped observations: the normal's shift (deg) without them
@@ -424,10 +426,11 @@ class AutoParams(SolverParams):
                          "fit's lobe-corrected normal instead of the sum-of-lobes refit; at most "
                          "``shift_threshold``: every flagged pixel is refitted.", ge=0, le=180)
     linear_threshold: float = param(
-        LINEAR_THRESHOLD, "Pixels flagged by the lobe shift alone (no clipping, no residual evidence) whose shift is "
-                          "at most this (deg) take the linear sum-of-lobes correction (the dictionary's lobes held "
-                          "at the robust normal) instead of the refit, on stacks whose lights spread in every "
-                          "direction (not rings at one elevation); at most ``shift_threshold``: off.", ge=0, le=180)
+        LINEAR_THRESHOLD, "Pixels flagged by the lobe shift or the clipping shift, without residual evidence, whose "
+                          "lobe shift is at most this (deg) take the linear sum-of-lobes correction (the dictionary's "
+                          "lobes held at the robust normal, clipped observations left out) instead of the refit, on "
+                          "stacks whose lights spread in every direction (not rings at one elevation); at most "
+                          "``shift_threshold``: off.", ge=0, le=180)
     clip_threshold: float = param(
         CLIP_THRESHOLD, "Pixels whose robust normal moves by more than this (deg) when their clipped observations "
                         "are left out are refitted (the refit never uses clipped observations); 180: never.",
@@ -461,7 +464,8 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         ``confidence`` / ``residual``: those of ``robust`` (inlier fraction,
         RMS inlier residual) on the pixels it kept, those of ``gloss`` on the
         refitted ones; ``stats['gloss_fraction']`` is the share of the
-        solved pixels refitted, ``iterations`` the robust passes plus the
+        solved pixels refitted, ``linear_fraction`` the share given the
+        linear sum-of-lobes correction (:func:`dictionary_correction`), ``iterations`` the robust passes plus the
         refit's Levenberg-Marquardt iterations.
     """
     nw = default_workers(p.workers)
@@ -489,8 +493,8 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
         mild = valid & ~hit & (shift > np.float32(p.shift_threshold))  # the one-lobe fit's correction suffices
         g = np.where(mild, g1, fit.g)
-        if linear:  # lobe-shift pixels the other tests leave alone: the linear correction, not the refit
-            lin = valid & hit & (shift <= np.float32(p.linear_threshold)) & ~(clip > np.float32(p.clip_threshold))
+        if linear:  # lobe-shift and clipping pixels without residual evidence: the linear correction, not the refit
+            lin = valid & hit & (shift <= np.float32(p.linear_threshold))  # clipped ones too: it leaves them out
             lin &= ~(ev > np.float32(p.gloss_threshold)) if p.gloss_threshold < 1 else True
             idx = np.flatnonzero(lin)
             if idx.size:

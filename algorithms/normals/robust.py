@@ -252,7 +252,8 @@ def _plain_sweep(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspac
     b = None if lights.shared else np.empty((3, n), np.float64)
     if lights.shared:  # one pseudo-inverse for every pixel
         a6 = lights.o6.sum(axis=1, dtype=np.float64)[:, None]
-        pinv = sym3_apply(sym3_inverse(a6)[0], lights.l.T.astype(np.float64)).astype(np.float32)
+        inv6, ok[:] = sym3_inverse(a6)  # coplanar lights: no pixel passes the gate (the passes flag them)
+        pinv = sym3_apply(inv6, lights.l.T.astype(np.float64)).astype(np.float32)
     for c in range(0, n, PIECE):
         sl = slice(c, min(c + PIECE, n))
         ic, r, lc = i[:, sl], r_[:, : sl.stop - c], lights.take(sl)

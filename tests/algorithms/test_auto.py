@@ -79,9 +79,9 @@ def test_mild_lobe_shifts_take_the_one_lobe_correction():
 
 
 def test_linear_correction_where_the_lights_separate_the_lobes():
-    """The default on distant lights: pixels flagged by a lobe shift of at most 4 deg (and by nothing else) take
-    the linear sum-of-lobes correction instead of the refit: a quarter of the coated carton's refits, within
-    0.05 deg of refitting them all (0.340 vs 0.335 at 96 px); rings at one elevation always refit."""
+    """The default on distant lights: pixels flagged by a lobe shift of at most 4 deg or by clipping (not by the
+    residual test) take the linear sum-of-lobes correction instead of the refit: a fifth of the coated carton's
+    refits, within 0.05 deg of refitting them all (0.337 vs 0.335 at 96 px); rings at one elevation always refit."""
     sc = carton(96, rig="distant24", specular=True, cast_shadows=True)
     every, res = solve(sc.stack, "auto", linear_threshold=0.0), solve(sc.stack, "auto")
     assert every.stats["linear_fraction"] == 0
