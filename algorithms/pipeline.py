@@ -260,8 +260,10 @@ class StackFeed:
     used : bool
         A run has used the feed (another run of the same stack solves from the frames).
     finite : bool
-        Every frame added was finite (checked as each was added, while the capture goes on: the stack
-        built from the same frames may skip its own check, ``ImageStack(finite=True)``).
+        Every frame added was finite (while the capture goes on: the stack built from the same frames
+        may skip its own check, ``ImageStack(finite=True)``). With the l2 stream, its per-pixel sum of
+        squares says so at no extra pass over the frames (NaN or inf in any frame make it so; a finite
+        overflow only makes it False, and the stack checks itself); else each frame's min and max.
     seconds : float
         Time spent in :meth:`add` (s).
     """
@@ -277,7 +279,7 @@ class StackFeed:
                 self.streams["l2"] = stream
         stats = options.foil and options.wants("foil") and options.foil_method == "stack"
         self.foil_stats = foil.FrameStats(self.k, self.shape) if stats and not options.dehighlight else None
-        self.added, self.seconds, self.used, self.finite = 0, 0.0, False, True
+        self.added, self.seconds, self.used, self._finite = 0, 0.0, False, True
 
     def add(self, frame: np.ndarray) -> None:
         """Add the next grey ``(h, w)`` frame, in light order.
@@ -288,13 +290,20 @@ class StackFeed:
             More than ``k`` frames, or a frame of another size.
         """
         t0 = time.perf_counter()
-        self.finite = self.finite and bool(np.isfinite(frame.min()) and np.isfinite(frame.max()))
+        if "l2" not in self.streams:
+            self._finite = self._finite and bool(np.isfinite(frame.min()) and np.isfinite(frame.max()))
         for stream in self.streams.values():
             stream.add(frame)
         if self.foil_stats is not None:
             self.foil_stats.add(frame)
         self.added += 1
         self.seconds += time.perf_counter() - t0
+
+    @property
+    def finite(self) -> bool:
+        if "l2" in self.streams:
+            return bool(np.isfinite(self.streams["l2"].wii.max()))  # max propagates NaN
+        return self._finite
 
     def matches(self, stack: ImageStack) -> bool:
         """Whether every frame of ``stack`` was added, it is the stack the feed was made for, and no run used

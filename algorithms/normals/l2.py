@@ -536,12 +536,13 @@ class NearStream:
         j, geo = self.added, self._light(self.added)
         col = self.bm[:, j : j + 1]
         flat = frame.reshape(1, h * w)
-        for r0 in range(0, h, self.step):  # row blocks, each in cache for all its passes
-            s, e = r0 * w, min(r0 + self.step, h) * w
-            i = flat[:, s:e]
-            c = geo.factors(slice(r0, min(r0 + self.step, h)), times=i)  # (1, n): e_j i_j
-            self.g4[:, s:e] += col * c
-            self.wii[s:e] += i[0] * i[0]
+        with np.errstate(invalid="ignore", over="ignore"):  # a NaN / inf frame: the stack's own check refuses it
+            for r0 in range(0, h, self.step):  # row blocks, each in cache for all its passes
+                s, e = r0 * w, min(r0 + self.step, h) * w
+                i = flat[:, s:e]
+                c = geo.factors(slice(r0, min(r0 + self.step, h)), times=i)  # (1, n): e_j i_j
+                self.g4[:, s:e] += col * c
+                self.wii[s:e] += i[0] * i[0]
         self.added += 1
         self.seconds += time.perf_counter() - t0
 

@@ -154,6 +154,11 @@ def test_feed_of_frames_as_they_land_gives_the_same_result():
     assert feed.finite and none.finite
     none.add(np.full((40, 40), np.nan, np.float32))  # frames found finite as they land: a NaN says so
     assert not none.finite
+    inf = StackFeed(options, scene.stack.lights, scene.stack.shape)  # with the l2 stream: its sum of squares
+    frame = scene.stack.frames[0].copy()
+    frame[3, 4] = -np.inf
+    inf.add(frame)
+    assert not inf.finite
 
 
 def test_a_stack_found_finite_frame_by_frame_skips_its_check_but_not_a_replace():
