@@ -74,6 +74,9 @@ from algorithms.foil_auto import auto_foil
 from algorithms.foil_morph import disk as _disk
 from algorithms.foil_morph import fill_holes as _fill_holes
 from algorithms.foil_subpixel import outline_coverage
+from algorithms.normals._common import BlockPool
+from algorithms.normals._linalg import solve_sym3_planar
+from algorithms.normals.l2 import _near_a, _near_b, _near_matrices
 from algorithms.stack import ImageStack
 
 __all__ = [
@@ -425,25 +428,84 @@ def _frame_stats(frames: np.ndarray, drop: int, pixels_per_chunk: int = 1 << 16,
     return mx, rest
 
 
+def _near_glints(vals: np.ndarray, rows: np.ndarray, cols: np.ndarray, near: tuple, j: np.ndarray,
+                 wts: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray]:
+    """The refit normals and the brightest light's vectors of a batch of glints under near-field lights,
+    from the rig's plane geometry instead of per-pixel light vectors (:func:`_glint_normals`).
+
+    With ``l_j = s_j e_j (q_j - p)`` on the flat part (``p = (x, y, 0)`` mm, x right, y up, z to the
+    camera; ``e_j = |q_j - p|^-3 cos^mu``, mm^-3, :meth:`~algorithms.lights.PlaneGeometry.factors`),
+    ``b = sum_j w i l`` and ``A = sum_j w l l^T`` are two small float32 products with the rig's
+    ``(4, k)`` and ``(10, k)`` matrices (:func:`algorithms.normals.l2._near_matrices`, as the l2
+    near-field solver), and the ``3 x 3`` systems are solved in closed form.
+
+    Parameters
+    ----------
+    vals : (k, n) float32
+        The glints' grey values, one row per frame.
+    rows, cols : (n,) int
+        Pixel rows and columns (row 0 at the top).
+    near : tuple
+        ``(geo, bm, am)``: ``lights.plane_geometry((h, w))`` and its ``_near_matrices``.
+    j : (n,) int
+        Index of each glint's brightest frame.
+    wts : (k, n) bool or None
+        The frames each glint's refit uses (``geometry="refit"``); None: no refit, the light vectors only.
+
+    Returns
+    -------
+    nn : (3, n) float32 or None
+        Refit normals (unnormalised; zero where the system is singular), None without ``wts``.
+    l : (3, n) float32
+        Scaled vector of each glint's brightest light ``s e (q - p)`` (unitless, ~ the light's intensity).
+    """
+    geo, bm, am = near
+    e = geo.factors(rows, cols)  # (k, n) float32, mm^-3
+    x, y = geo.x[cols], geo.y[rows]
+    nn = None
+    if wts is not None:
+        we = e * wts
+        b = _near_b(bm @ (we * vals), x, y)  # sum_j w i l
+        a = _near_a(am @ (we * e), x, y)  # sum_j w l l^T, upper triangle
+        for i in (0, 3, 5):  # the explicit path's 1e-9 ridge
+            a[i] = a[i] + np.float32(1e-9)
+        nn, _ = solve_sym3_planar(np.stack(a), b)
+    qj = geo.q[j]  # (n, 3) mm
+    l = np.stack([qj[:, 0] - x, qj[:, 1] - y, qj[:, 2]]) * (geo.scale[j] * e[j, np.arange(rows.size)])
+    return nn, l
+
+
 def _glint_normals(frames: np.ndarray, diffuse: np.ndarray, rows: np.ndarray, cols: np.ndarray, lights,
-                   normals, geometry: str, glint_ratio: float, tol_deg: float) -> np.ndarray:
-    """``(n,)`` bool: the glints at ``rows, cols`` whose normal lies within ``tol_deg`` of the half vector of
-    their brightest light (see :func:`_glint_geometry`)."""
+                   normals, geometry: str, glint_ratio: float, tol_deg: float, near: tuple | None = None) -> np.ndarray:
+    """``(n,)`` bool: the glints at ``rows, cols`` whose normal lies within ``tol_deg`` (degrees) of the half
+    vector of their brightest light (see :func:`_glint_geometry`).
+
+    ``near``: ``(geo, bm, am)`` of near-field lights (:func:`_near_glints`: the normal equations from
+    the plane geometry, float32); None: the explicit per-pixel ``(n, k, 3)`` float64 light vectors
+    (``lights.pixel_vectors``), the path of distant lights.
+    """
     h, w = frames.shape[1:]
-    vals = frames[:, rows, cols].T  # (n, k) float32, one gather of the stack at the glints
-    j = np.argmax(vals, axis=1)
-    lv = np.asarray(lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
-    if geometry == "normals":
-        nn = np.asarray(normals, dtype=np.float64)[rows, cols]
+    vals = frames[:, rows, cols]  # (k, n) float32, one gather of the stack at the glints
+    j = np.argmax(vals, axis=0)
+    refit = geometry != "normals"
+    wts = None
+    if refit:
+        d = diffuse[rows, cols][None]
+        wts = (vals < np.float32(1.0 + glint_ratio) * d) & (vals > np.float32(0.05) * d)  # (k, n)
+    if near is not None:
+        nn, l = _near_glints(vals, rows, cols, near, j, wts)
+        nn, l = (None if nn is None else nn.T), l.T
     else:
-        d = diffuse[rows, cols][:, None]
-        wts = ((vals < np.float32(1.0 + glint_ratio) * d) & (vals > np.float32(0.05) * d)).astype(np.float64)
-        wl = lv * wts[..., None]  # (n, k, 3)
-        m3 = np.matmul(wl.transpose(0, 2, 1), lv) + 1e-9 * np.eye(3)
-        b3 = np.matmul(vals.astype(np.float64)[:, None, :], wl)[:, 0]
-        nn = np.linalg.solve(m3, b3[..., None])[..., 0]
+        lv = np.asarray(lights.pixel_vectors(rows, cols, (h, w)), dtype=np.float64)  # (n, k, 3)
+        if refit:
+            wl = lv * wts.T[..., None]  # (n, k, 3)
+            m3 = np.matmul(wl.transpose(0, 2, 1), lv) + 1e-9 * np.eye(3)
+            b3 = np.matmul(vals.T.astype(np.float64)[:, None, :], wl)[:, 0]
+            nn = np.linalg.solve(m3, b3[..., None])[..., 0]
+        l = lv[np.arange(rows.size), j]
+    if not refit:
+        nn = np.asarray(normals, dtype=np.float64)[rows, cols]
     nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
-    l = lv[np.arange(rows.size), j]
     l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
     half = l + np.array([0.0, 0.0, 1.0])
     half /= np.linalg.norm(half, axis=1, keepdims=True)
@@ -452,35 +514,42 @@ def _glint_normals(frames: np.ndarray, diffuse: np.ndarray, rows: np.ndarray, co
 
 def _glint_geometry(frames: np.ndarray, diffuse: np.ndarray, glint: np.ndarray, lights, normals, geometry: str,
                     glint_ratio: float, tol_deg: float, points: tuple[np.ndarray, np.ndarray] | None = None,
-                    workers: int | None = None) -> np.ndarray:
+                    workers: int | None = None, near_field: bool = True) -> np.ndarray:
     """Drop (in place, from ``glint``) the glints whose normal is not within ``tol_deg`` of the half vector
     of their brightest light (step 3 of the ``stack`` method); return the ``(n,)`` bool of the glints kept,
     in the order of ``points``.
 
     ``geometry="refit"``: the normal of a glinting pixel from its other frames, per-pixel 3 x 3
-    weighted normal equations with the rig's per-pixel light vectors (a normal map solved with
+    weighted normal equations with the rig's light vectors (a normal map solved with
     every frame is pulled towards the glinting light: ~40 deg on the renders); ``"normals"``:
     the given ``(h, w, 3)`` map. The brightest frame is the first maximum of the pixel's values.
+    Near-field lights build the equations from their plane geometry (:func:`_near_glints`, float32
+    sgemms), distant lights from their per-pixel vectors; ``near_field=False`` forces the per-pixel
+    vectors for near-field lights too (the explicit reference of the tests).
     ``points``: the glints' ``(rows, cols)`` when the caller has them (else ``np.nonzero(glint)``).
-    Batches of glints go to ``workers`` threads (default :data:`FOIL_WORKERS`).
+    Batches of glints go to ``workers`` threads (default :data:`FOIL_WORKERS`), BLAS limited to one
+    thread meanwhile (:class:`~algorithms.normals._common.BlockPool`: the batches' products are small).
     """
     k, h, w = frames.shape
     if geometry == "normals" and np.shape(normals) != (h, w, 3):
         raise ValueError(f"normals must be (h, w, 3) = {(h, w, 3)}, got {np.shape(normals)}")
     rows, cols = np.nonzero(glint) if points is None else points
-    batch = 1 << 14  # glints per batch: the (n, k, 3) float64 light vectors stay a few MB
+    if not rows.size:
+        return np.zeros(0, bool)
+    near = None
+    if near_field and not lights.is_distant:
+        geo = lights.plane_geometry((h, w))
+        near = (geo, *_near_matrices(geo))
+    batch = 1 << 14  # glints per batch: the explicit path's (n, k, 3) float64 light vectors stay a few MB
     starts = range(0, rows.size, batch)
-    workers = min(FOIL_WORKERS if workers is None else workers, len(starts))
 
     def run(i0: int) -> np.ndarray:
         sl = slice(i0, i0 + batch)
-        return _glint_normals(frames, diffuse, rows[sl], cols[sl], lights, normals, geometry, glint_ratio, tol_deg)
+        return _glint_normals(frames, diffuse, rows[sl], cols[sl], lights, normals, geometry, glint_ratio, tol_deg,
+                              near)
 
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            ok = np.concatenate(list(pool.map(run, starts)))
-    else:
-        ok = np.concatenate([run(i0) for i0 in starts]) if rows.size else np.zeros(0, bool)
+    with BlockPool(min(FOIL_WORKERS if workers is None else workers, len(starts))) as pool:
+        ok = np.concatenate(list(pool.imap(run, starts)))
     glint[rows[~ok], cols[~ok]] = False
     return ok
 
