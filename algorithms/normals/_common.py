@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable, Iterator, TypeVar
@@ -73,6 +74,36 @@ def default_workers(requested: int | None = None) -> int:
         return max(1, os.cpu_count() or 1)
 
 
+class _OneBlasThread:
+    """BLAS limited to one thread while any holder is inside: the first :meth:`enter` sets the limit, the last
+    :meth:`exit` restores what was there before. Block pools open on several threads at once (the pipeline's
+    foil extraction beside the solve) so share one limit; each with its own would restore in the wrong order
+    and could leave the process at one BLAS thread."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._holders = 0
+        self._limit = None
+
+    def enter(self) -> None:
+        from threadpoolctl import threadpool_limits
+
+        with self._lock:
+            if self._holders == 0:
+                self._limit = threadpool_limits(limits=1, user_api="blas")
+            self._holders += 1
+
+    def exit(self) -> None:
+        with self._lock:
+            self._holders -= 1
+            if self._holders == 0:
+                self._limit.restore_original_limits()
+                self._limit = None
+
+
+_ONE_BLAS_THREAD = _OneBlasThread()
+
+
 class BlockPool:
     """Threads for block loops, with BLAS limited to one thread while open: the one block pool of the solvers.
 
@@ -100,12 +131,9 @@ class BlockPool:
         self.workers = int(workers)
         self.inflight = inflight or 2 * self.workers
         self._pool: ThreadPoolExecutor | None = None
-        self._limit = None
 
     def __enter__(self) -> "BlockPool":
-        from threadpoolctl import threadpool_limits
-
-        self._limit = threadpool_limits(limits=1, user_api="blas")
+        _ONE_BLAS_THREAD.enter()
         if self.workers > 1:
             self._pool = ThreadPoolExecutor(self.workers)
         return self
@@ -113,7 +141,7 @@ class BlockPool:
     def __exit__(self, *_exc) -> None:
         if self._pool is not None:
             self._pool.shutdown()
-        self._limit.restore_original_limits()
+        _ONE_BLAS_THREAD.exit()
 
     def imap(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[R]:
         """``fn(item)`` for every item, in order; the first error is re-raised and the pending items cancelled."""

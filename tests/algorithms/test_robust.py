@@ -302,3 +302,27 @@ def test_robust_sweeps_in_pieces_equal_one_piece(domes, monkeypatch):
     # (not angular_error_deg: arccos of float32 dots near 1 has a ~0.03 deg floor)
     np.testing.assert_allclose(pieces.normals, whole.normals, atol=1e-6)
     np.testing.assert_allclose(pieces.confidence, whole.confidence)
+
+
+
+def test_block_pools_that_overlap_restore_the_blas_threads_once_both_close():
+    """The pipeline opens a block pool for the foil beside the solver's, and either may close first: while
+    either is open BLAS has one thread, and it gets its threads back only when the last one closes."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from algorithms.normals._common import BlockPool
+
+    def blas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    if not blas_threads():
+        pytest.skip("numpy reports no BLAS library to threadpoolctl")
+    with threadpool_limits(limits=2, user_api="blas"):
+        solver, foil = BlockPool(1), BlockPool(1)
+        solver.__enter__()
+        foil.__enter__()
+        assert blas_threads() == {1}
+        solver.__exit__(None, None, None)  # the first opened closes first
+        assert blas_threads() == {1}, "the foil's pool lost its limit when the solver's closed"
+        foil.__exit__(None, None, None)
+        assert blas_threads() == {2}, "the last pool to close left BLAS at one thread"
