@@ -104,6 +104,43 @@ def list_sane_devices(*, scanimage: str | None = None, timeout: float = 20.0) ->
     return devices
 
 
+#: seconds ``scanimage`` may take to exit after it reported a failed scan (``sane_start`` / ``sane_read``)
+#: before it is killed: SANE's ``test`` backend hangs in its clean-up after an injected read error about one
+#: scan in twenty, and a real backend can too; the scan has failed either way
+FAILED_SCAN_GRACE_S = 1.0
+
+
+def _run_scan(cmd: list[str], timeout: float, device: str) -> tuple[int, bytes, bytes]:
+    """``(returncode, stdout, stderr)`` of one ``scanimage`` scan.
+
+    A scan that reported its failure on stderr and has not exited :data:`FAILED_SCAN_GRACE_S` later is
+    killed, and its stderr (the failure) is returned with return code -9.
+
+    Raises
+    ------
+    DeviceTimeout
+        The scan did not finish within ``timeout`` seconds (the process is killed).
+    """
+    deadline = time.monotonic() + timeout
+    failed_at = None
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=os.environ.copy())
+    while True:
+        now = time.monotonic()
+        try:
+            out, err = proc.communicate(timeout=max(0.0, min(0.2, deadline - now)))
+            return proc.returncode, out, err
+        except subprocess.TimeoutExpired as exc:
+            reported = exc.stderr is not None and re.search(rb"scanimage: sane_(start|read): ", exc.stderr)
+            failed_at = failed_at if failed_at is not None or not reported else now
+            hung = failed_at is not None and now - failed_at >= FAILED_SCAN_GRACE_S
+            if hung or now >= deadline:
+                proc.kill()
+                out, err = proc.communicate()
+                if hung:
+                    return -9, out, err
+                raise DeviceTimeout(f"scan did not finish within {timeout:g} s", device=device) from None
+
+
 def _classify(stderr: str, device: str) -> DriverError:
     text = stderr.strip().splitlines()
     msg = next((ln.split(": ", 1)[-1] for ln in reversed(text) if ln.startswith("scanimage:")),
@@ -210,13 +247,10 @@ class SaneScanner:
     def grab(self, timeout: float) -> Frame:
         if not self._open:
             raise DriverError("scanner is not open", device=str(self.device))
-        try:
-            proc = subprocess.run(self.command(), capture_output=True, timeout=timeout, env=os.environ.copy())
-        except subprocess.TimeoutExpired:
-            raise DeviceTimeout(f"scan did not finish within {timeout:g} s", device=str(self.device)) from None
-        if proc.returncode != 0:
-            raise _classify(proc.stderr.decode(errors="replace"), str(self.device))
-        img = parse_pnm(proc.stdout)
+        returncode, out, err = _run_scan(self.command(), timeout, str(self.device))
+        if returncode != 0:
+            raise _classify(err.decode(errors="replace"), str(self.device))
+        img = parse_pnm(out)
         x, y, w, h = self._roi
         if img.shape[0] < h or img.shape[1] < w:
             raise ScannerError(f"scan is {img.shape[1]}x{img.shape[0]} px, smaller than the {w}x{h} px asked",

@@ -95,3 +95,18 @@ def test_unknown_device_and_pnm_parsing():
     assert img.dtype == np.uint16 and img.tolist() == [[0, 1, 2], [3, 4, 5]]
     with pytest.raises(ScannerError, match="truncated"):
         parse_pnm(b"P5 3 2 255\n\x00\x01")
+
+
+def test_scan_that_hangs_after_reporting_its_failure_gives_the_failure(tmp_path):
+    """SANE's test backend hangs in its clean-up after an injected read error about one scan in twenty (and
+    a real backend can); the driver must answer with the reported failure, not wait for the grab timeout.
+    A shell script stands in for ``scanimage`` here, to make that hang happen every time."""
+    fake = tmp_path / "scanimage"
+    fake.write_text('#!/bin/sh\nif [ "$1" = "-f" ]; then printf "test\\tNoname\\tfrontend-tester\\tvirtual device\\n"; '
+                    'exit 0; fi\necho "scanimage: sane_read: Document feeder jammed" >&2\nexec sleep 60\n')
+    fake.chmod(0o755)
+    s = SaneScanner("test", resolution_dpi=100, roi=(0, 0, 10, 10), scanimage=str(fake))
+    s.open()
+    with pytest.raises(ScannerError, match="jammed") as ei:
+        s.grab(30)  # the script sleeps 60 s: a DeviceTimeout here would mean the driver waited it out
+    assert ei.value.status == "Document feeder jammed"
