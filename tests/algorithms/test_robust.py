@@ -316,7 +316,8 @@ def test_block_pools_that_overlap_restore_the_blas_threads_once_both_close():
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
 
     if not blas_threads():
-        pytest.skip("numpy reports no BLAS library to threadpoolctl")
+        pytest.skip("this numpy exposes no BLAS library to threadpoolctl (numpy built without OpenBLAS / MKL), "
+                    "so there is no BLAS thread count for the block pools to limit or restore")
     with threadpool_limits(limits=2, user_api="blas"):
         solver, foil = BlockPool(1), BlockPool(1)
         solver.__enter__()
