@@ -18,8 +18,9 @@ import json
 import math
 import os
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
+from pathlib import Path
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -32,7 +33,7 @@ from algorithms.lights import MAX_LIGHT_CONDITION, light_condition
 from algorithms.stack import ImageStack
 from algorithms.truth import NormalTruth, truth_report
 
-__all__ = ["Options", "Artifact", "PipelineResult", "StackFeed", "run", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES",
+__all__ = ["Options", "Artifact", "PipelineResult", "StackFeed", "run", "write_artifacts", "check_stack", "ARTIFACT_KINDS", "MEDIA_TYPES",
            "MIN_SIDE", "STAGES", "Progress"]
 
 #: artifact kinds a caller can ask for in ``Options.outputs``
@@ -47,6 +48,8 @@ MIN_SIDE = 2
 VIEW_PNG_LEVEL = 1
 #: threads that compute and encode the views once the verdict's inputs are ready
 ENCODE_THREADS = max(1, min(4, os.cpu_count() or 1))
+#: threads of :func:`write_artifacts` (a write mostly waits for its fsync)
+WRITE_THREADS = 4
 
 #: processing stages, in the order :func:`run` starts them (its ``progress`` hook is called with each)
 STAGES = ("dehighlight", "solve", "depth", "foil", "verdict", "views")
@@ -150,6 +153,14 @@ class Artifact:
     @property
     def nbytes(self) -> int:
         return len(self.data)
+
+    def when_ready(self) -> "Future[bytes]":
+        """A future of the bytes: the pending encode's own, or a done one when the bytes exist."""
+        if isinstance(self._data, Future):
+            return self._data
+        done: Future[bytes] = Future()
+        done.set_result(self._data)
+        return done
 
     def __reduce__(self):
         return Artifact, (self.name, self.media_type, self.data)
@@ -425,8 +436,9 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
         "depth-npy": lambda: encode.npy(depth.astype(np.float32, copy=False)),
         "relief": lambda: _png(views.shaded_relief(depth, mask=valid, pixel_size_mm=pixel_size)),
     })
-    return {"depth_range": float(np.ptp(depth[valid])) if valid.any() else 0.0,
-            "depth_unit": "mm" if pixel_size else "px"}, depth
+    # depth is NaN outside ``valid``: fmax / fmin skip it, with no copy of the valid pixels
+    span = float(np.fmax.reduce(depth, axis=None) - np.fmin.reduce(depth, axis=None)) if valid.any() else 0.0
+    return {"depth_range": span, "depth_unit": "mm" if pixel_size else "px"}, depth
 
 
 def _start_foil(col: _Collector, stack: ImageStack, options: Options,
@@ -638,6 +650,30 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
         say("views")
     col.start()
     return result
+
+
+def write_artifacts(artifacts: dict[str, Artifact], folder: str | os.PathLike) -> None:
+    """Write every artifact into ``folder`` (created if missing), each as soon as its bytes exist.
+
+    The views are still being encoded when :func:`run` returns; each is written
+    (:func:`algorithms.encode.write_atomic`: temporary file, fsync, rename) on one of
+    :data:`WRITE_THREADS` threads as its encode completes, so the writes and their fsyncs overlap the
+    encodes still running and each other. ``relief analyze`` and ``bench resolution`` write this way.
+
+    Raises
+    ------
+    OSError
+        A file could not be written (the first such error; the other writes are finished first).
+    Exception
+        A view's encode failed (its error, as reading ``Artifact.data`` raises it).
+    """
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    by_future = {art.when_ready(): art for art in artifacts.values()}
+    with ThreadPoolExecutor(max_workers=WRITE_THREADS, thread_name_prefix="relief-write") as pool:
+        writes = [pool.submit(encode.write_atomic, out / by_future[f].name, f.result()) for f in as_completed(by_future)]
+    for w in writes:
+        w.result()
 
 
 def _json_default(o):

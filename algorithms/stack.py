@@ -45,6 +45,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import struct
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import InitVar, dataclass, field
@@ -419,12 +420,29 @@ def _choose_lights(folder: Path, given, meta: dict, k: int, light_files: tuple[s
     return model, source
 
 
-def _read_frames(files: list[Path], *, colour: bool, scale: np.ndarray | None = None) -> np.ndarray:
-    """``(k, h, w[, 3])`` float32 frames; ``scale`` ``(k, 3)`` divides each frame's R, G, B before grey conversion.
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """``(h, w)`` from a PNG file's ``IHDR`` chunk (PNG spec, section 11.2.2), or None for another file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+    except OSError:
+        return None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    w, h = struct.unpack(">II", head[16:24])
+    return (h, w) if h > 0 and w > 0 else None
 
-    Files are decoded by a few threads (libpng / zlib in OpenCV release the
-    GIL) straight into one preallocated stack: a grey 8/16-bit frame costs
-    its decode and one conversion pass, no further copy.
+
+def _read_frames(files: list[Path], *, colour: bool, scale: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """``(k, h, w[, 3])`` float32 frames, and whether they are finite by construction.
+
+    ``scale`` ``(k, 3)`` divides each frame's R, G, B before grey conversion (the frames are then
+    checked by :class:`ImageStack`: a zero intensity makes them infinite). Files are decoded by a few
+    threads (libpng / zlib in OpenCV release the GIL) straight into one preallocated stack: a grey
+    8/16-bit frame costs its decode and one conversion pass, no further copy. When the first file is
+    a PNG its header gives the stack's size, so the first frame is decoded by the pool too, beside
+    the others. Integer pixels scaled to [0, 1] are finite, and float TIFFs are checked as they are
+    decoded (:func:`_to_float`), so without ``scale`` the stack needs no check of its own.
     """
     if scale is not None:  # per-channel light intensities (DiLiGenT): the general path
         def convert(i: int) -> np.ndarray:
@@ -434,9 +452,12 @@ def _read_frames(files: list[Path], *, colour: bool, scale: np.ndarray | None = 
         def convert(i: int) -> np.ndarray:
             return read_image(files[i], colour=colour)
 
-    first = convert(0)
-    frames = np.empty((len(files),) + first.shape, np.float32)
-    frames[0] = first
+    size = _png_size(files[0]) if scale is None else None
+    first = None if size is not None else convert(0)
+    frame_shape = size + ((3,) if colour else ()) if size is not None else first.shape
+    frames = np.empty((len(files),) + frame_shape, np.float32)
+    if first is not None:
+        frames[0] = first
 
     def read(i: int) -> None:
         if scale is None:
@@ -448,9 +469,9 @@ def _read_frames(files: list[Path], *, colour: bool, scale: np.ndarray | None = 
         frames[i] = img
 
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
-        for fut in [pool.submit(read, i) for i in range(1, len(files))]:
+        for fut in [pool.submit(read, i) for i in range(0 if first is None else 1, len(files))]:
             fut.result()  # re-raises the first typed error, in file order
-    return frames
+    return frames, scale is None
 
 
 def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -527,7 +548,7 @@ def load_stack(
         light_files = ("lights.txt",)
         if not files:
             raise EmptyStackError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in folder", folder)
-    frames = _read_frames(files, colour=colour, scale=scale)
+    frames, finite = _read_frames(files, colour=colour, scale=scale)
     shape = frames.shape[1:3]
     meta = _read_meta(folder, notes)
     model, light_source = _choose_lights(folder, lights, meta, len(files), light_files, notes)
@@ -552,7 +573,7 @@ def load_stack(
     meta = {k: v for k, v in meta.items() if k not in ("lights", "recorded_keys")}
     meta.update(source=str(folder), layout=layout, files=[f.relative_to(folder).as_posix() for f in files],
                 light_source=light_source, warnings=list(notes))
-    return ImageStack(frames, model, mask_arr, dark, ambient, meta)
+    return ImageStack(frames, model, mask_arr, dark, ambient, meta, finite=finite)  # dark: finite too
 
 
 def quantise(img: np.ndarray, bits: int) -> np.ndarray:

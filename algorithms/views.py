@@ -24,6 +24,7 @@ References
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -48,6 +49,8 @@ _SAMPLE = 1 << 18  # pixels used for a percentile
 _MIN_EDGE = 1e-3
 #: smallest automatic |H| scale of the curvature view, 1/pixel (radius 10 000 px)
 _MIN_CURVATURE_PX = 1e-4
+#: pixels per row strip of the stencil views (Sobel, curvature, relief; see :func:`_by_strips`)
+_STRIP_PX = 1 << 18
 
 
 # ----------------------------------------------------------------- validation
@@ -185,6 +188,26 @@ def _zero_outside(a: np.ndarray, m8: np.ndarray) -> np.ndarray:
     return cv2.copyTo(np.ascontiguousarray(a), m8, np.zeros(a.shape, np.float32))
 
 
+def _by_strips(out: np.ndarray, halo: int, compute: Callable[[int, int], np.ndarray]) -> np.ndarray:
+    """Fill ``out`` (h, ...) strip by strip: rows ``r0:r1`` are rows ``r0 - s0 : r1 - s0`` of ``compute(s0, s1)``.
+
+    ``compute(s0, s1)`` evaluates a stencil view on the input rows ``s0:s1``, which extend each strip
+    by ``halo`` rows on either side (clipped to the frame). For a stencil of radius ``halo`` that
+    treats the slab's first and last rows as the frame's border only where they are (OpenCV's
+    filters, ``np.gradient``), the strip's own rows are then exactly those of the whole frame. Strips
+    of about :data:`_STRIP_PX` pixels keep the view's temporaries in the core's cache (a 12 MP view
+    otherwise allocates and first-touches several frame-sized float arrays, which costs more than the
+    arithmetic).
+    """
+    h, w = out.shape[:2]
+    rows = max(2 * halo + 2, _STRIP_PX // max(w, 1))
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        s0 = max(0, r0 - halo)
+        out[r0:r1] = compute(s0, min(h, r1 + halo))[r0 - s0 : r1 - s0]
+    return out
+
+
 # --------------------------------------------------------------------- views
 
 
@@ -249,11 +272,17 @@ def sobel_view(normals: np.ndarray, *, mask: np.ndarray | None = None, percentil
     pct = _check_percentile(percentile)
     if vmax is not None and not (math.isfinite(vmax) and vmax > 0):
         raise ValueError(f"vmax must be a positive number or None, got {vmax!r}")
-    filled = n if m.all() else _fill_ring(n, m)
-    gx = cv2.Sobel(filled, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(filled, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    # |dn| = sqrt(sum_c gx_c^2 + gy_c^2), in three OpenCV passes
-    mag = cv2.sqrt(cv2.transform(cv2.accumulateSquare(gy, cv2.multiply(gx, gx)), np.ones((1, 3), np.float32)))
+    full = bool(m.all())
+    ones = np.ones((1, 3), np.float32)
+
+    def strip(s0: int, s1: int) -> np.ndarray:
+        filled = n[s0:s1] if full else _fill_ring(n[s0:s1], m[s0:s1])
+        gx = cv2.Sobel(filled, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(filled, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        # |dn| = sqrt(sum_c gx_c^2 + gy_c^2), in three OpenCV passes
+        return cv2.sqrt(cv2.transform(cv2.accumulateSquare(gy, cv2.multiply(gx, gx)), ones))
+
+    mag = _by_strips(np.empty(m.shape, np.float32), 2, strip)  # the ring fill reads 1 row, the Sobel 1 more
     hi = float(vmax) if vmax is not None else max(float(np.percentile(_sample(mag, m), pct)) if m.any() else 0.0, _MIN_EDGE)
     return _to_uint(mag, 0.0, hi, 255, m)
 
@@ -301,19 +330,26 @@ def _mean_curvature(n: np.ndarray, m: np.ndarray, px: float, sigma: float) -> np
     if not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be >= 0 (pixels), got {sigma!r}")
     full = bool(m.all())
-    nxy = np.ascontiguousarray(n[..., :2]) if full else _zero_outside(n[..., :2], m.astype(np.uint8))
-    if sigma > 0:
-        nxy = cv2.GaussianBlur(nxy, (0, 0), sigma)
-        if not full:  # normalised convolution: only valid pixels contribute (their weight is > 0)
-            weight = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma)
-            nxy *= (1 / np.maximum(weight, np.float32(1e-6)))[..., None]
-    dnx_dx = _masked_derivative(nxy[..., 0], m, axis=1)
-    dny_dy = _masked_derivative(nxy[..., 1], m, axis=0)
-    np.subtract(dnx_dx, dny_dy, out=dnx_dx)  # d/dy = -d/drow
-    dnx_dx *= np.float32(-0.5 / px)
-    if not full:
-        dnx_dx[~m] = 0
-    return dnx_dx
+    # OpenCV's float Gaussian kernel has radius round(4 sigma) (ksize (0, 0)); the derivative reads 1 row more
+    halo = (int(round(4 * sigma)) if sigma > 0 else 0) + 1
+
+    def strip(s0: int, s1: int) -> np.ndarray:
+        ms = m[s0:s1]
+        nxy = np.ascontiguousarray(n[s0:s1, :, :2]) if full else _zero_outside(n[s0:s1, :, :2], ms.astype(np.uint8))
+        if sigma > 0:
+            nxy = cv2.GaussianBlur(nxy, (0, 0), sigma)
+            if not full:  # normalised convolution: only valid pixels contribute (their weight is > 0)
+                weight = cv2.GaussianBlur(ms.astype(np.float32), (0, 0), sigma)
+                nxy *= (1 / np.maximum(weight, np.float32(1e-6)))[..., None]
+        dnx_dx = _masked_derivative(nxy[..., 0], ms, axis=1)
+        dny_dy = _masked_derivative(nxy[..., 1], ms, axis=0)
+        np.subtract(dnx_dx, dny_dy, out=dnx_dx)  # d/dy = -d/drow
+        dnx_dx *= np.float32(-0.5 / px)
+        if not full:
+            dnx_dx[~ms] = 0
+        return dnx_dx
+
+    return _by_strips(np.empty(m.shape, np.float32), halo, strip)
 
 
 def curvature_view(
@@ -454,12 +490,17 @@ def shaded_relief(
     if not (math.isfinite(exaggeration) and exaggeration > 0):
         raise ValueError(f"exaggeration must be > 0, got {exaggeration!r}")
     lv = (lv / np.linalg.norm(lv)).astype(np.float32)
-    z = np.where(m, d, 0).astype(np.float32)
     k = np.float32(exaggeration / px)
-    p = _masked_derivative(z, m, axis=1) * k  # dz/dx
-    q = _masked_derivative(z, m, axis=0) * -k  # dz/dy, y up
-    # n = (-p, -q, 1) / sqrt(1 + p^2 + q^2)
-    shade = (lv[2] - lv[0] * p - lv[1] * q) / np.sqrt(1 + p * p + q * q)
+
+    def strip(s0: int, s1: int) -> np.ndarray:
+        ms = m[s0:s1]
+        z = np.where(ms, d[s0:s1], 0).astype(np.float32)
+        p = _masked_derivative(z, ms, axis=1) * k  # dz/dx
+        q = _masked_derivative(z, ms, axis=0) * -k  # dz/dy, y up
+        # n = (-p, -q, 1) / sqrt(1 + p^2 + q^2)
+        return (lv[2] - lv[0] * p - lv[1] * q) / np.sqrt(1 + p * p + q * q)
+
+    shade = _by_strips(np.empty(m.shape, np.float32), 1, strip)
     return _to_uint(shade, 0.0, 1.0, 255, m)
 
 

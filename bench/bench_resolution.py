@@ -19,8 +19,10 @@ and no two large stacks are ever held at once):
    :func:`server.verdict.evaluate` on the report;
 5. ``views``: from ``run``'s return until every artifact's bytes exist (the
    views are computed and encoded by the pipeline's background threads);
-6. ``write``: every artifact written to a folder (``write_atomic``, as
-   ``relief analyze`` does).
+6. ``write``: from there until every artifact is written to a folder
+   (:func:`algorithms.pipeline.write_artifacts`, as ``relief analyze`` does:
+   each file as soon as its encode finishes, so most writes overlap the
+   views; this is the tail after the last encode).
 
 ``to_verdict_s`` is solve ... verdict (from memory to verdict, depth and
 foil included: the issue's 2 s target at 12 MP); ``analyze_s`` = load + pipeline + write (what ``relief
@@ -137,8 +139,7 @@ def _decode_only(folder: Path) -> float:
 
 def _pipeline(folder: Path, method: str, foil_method: str, out: Path) -> dict:
     """Load, run the pipeline with stage times from its progress hook, evaluate the verdict, write the artifacts."""
-    from algorithms.encode import write_atomic
-    from algorithms.pipeline import Options, run
+    from algorithms.pipeline import Options, run, write_artifacts
     from algorithms.stack import load_stack
     from server.verdict import evaluate
 
@@ -161,16 +162,14 @@ def _pipeline(folder: Path, method: str, foil_method: str, out: Path) -> dict:
     for (stage, t, c), (_, t_next, c_next) in zip(marks, marks[1:] + [end]):
         row[stage], row[f"{stage}_cpu"] = t_next - t, c_next - c
     row["to_verdict_s"] = end[1] - marks[0][1]
-    _say(f"  verdict inputs ready after {row['to_verdict_s']:.2f} s; views ...")
+    _say(f"  verdict inputs ready after {row['to_verdict_s']:.2f} s; views and writes ...")
+    stamps: list[tuple[float, float]] = []  # (wall, CPU) as each artifact's bytes come to exist
     for art in result.artifacts.values():
-        art.data  # noqa: B018 - waits for the background encode
-    views_end = (time.perf_counter(), time.process_time())
+        art.when_ready().add_done_callback(lambda f: stamps.append((time.perf_counter(), time.process_time())))
+    write_artifacts(result.artifacts, out)  # as relief analyze: each file as its encode finishes
+    views_end = max(stamps)
     row["views"], row["views_cpu"] = views_end[0] - end[1], views_end[1] - end[2]
-    gc.collect()
-    t1, c1 = time.perf_counter(), time.process_time()
-    for art in result.artifacts.values():
-        write_atomic(out / art.name, art.data)
-    row["write"], row["write_cpu"] = time.perf_counter() - t1, time.process_time() - c1
+    row["write"], row["write_cpu"] = time.perf_counter() - views_end[0], time.process_time() - views_end[1]
     row["artifacts"] = len(result.artifacts)
     row["foil_verdict"] = result.report.get("foil", {}).get("verdict")
     return row

@@ -72,9 +72,8 @@ def analyze(
     """
     if list_params:  # pragma: no cover - the eager callback has printed the parameters and exited
         return
-    from algorithms.encode import write_atomic
     from algorithms.errors import ReliefError
-    from algorithms.pipeline import STAGES, Options, run
+    from algorithms.pipeline import STAGES, Options, run, write_artifacts
     from algorithms.truth import find_truth, load_truth
 
     out = out or folder / "relief-out"
@@ -104,9 +103,7 @@ def analyze(
             fail(str(exc))
     t1 = time.perf_counter()
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        for art in result.artifacts.values():
-            write_atomic(out / art.name, art.data)
+        write_artifacts(result.artifacts, out)  # each view as its encode finishes
     except OSError as exc:
         fail(f"cannot write to {out}: {exc.strerror or exc}")
     typer.echo(f"wrote {len(result.artifacts)} files to {out} in {time.perf_counter() - t1:.2f} s")

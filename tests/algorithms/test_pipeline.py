@@ -124,6 +124,18 @@ def test_foil_beside_the_solve_reports_what_the_foil_functions_give(method):
     assert {"foil", "foil_extract"} <= set(result.report["timings"])
 
 
+def test_write_artifacts_writes_each_artifact_as_its_encode_finishes(sphere, tmp_path):
+    from algorithms.pipeline import write_artifacts
+
+    result = run(sphere.stack, Options(methods=("l2",), foil=True, foil_method="stack"))
+    write_artifacts(result.artifacts, tmp_path / "out")
+    written = {p.name: p.read_bytes() for p in (tmp_path / "out").iterdir()}
+    assert written == {name: art.data for name, art in result.artifacts.items()}  # no temporary file left
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError):
+        write_artifacts(result.artifacts, tmp_path / "file")
+
+
 def test_feed_of_frames_as_they_land_gives_the_same_result():
     """A :class:`StackFeed` (a capture's frames summed as they land) finishes the l2 solve from its sums; the
     report and normals are those of the run from the frames. A feed made for other lights is not used."""

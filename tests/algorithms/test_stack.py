@@ -164,6 +164,24 @@ def test_corrupt_image_names_the_file(tmp_path, content):
     assert_names(e, folder / "01.png")
 
 
+@pytest.mark.parametrize("colour", [False, True])
+def test_first_png_frame_decoded_beside_the_others_is_the_file(tmp_path, colour):
+    """The stack's size comes from the first PNG's header, so its frame is decoded by the pool: the stack is
+    still every file's pixels (grey, RGB, 8 and 16 bit mixed), and a first file whose data is broken names it."""
+    rng = np.random.default_rng(1)
+    folder = make_folder(tmp_path, k=4, dtype=np.uint16)
+    write_png(folder / "00.png", rng.integers(0, 256, (12, 16, 3), dtype=np.uint8))  # colour first
+    stack = load_stack(folder, colour=colour)
+    assert stack.frames.shape == (4, 12, 16) + ((3,) if colour else ())
+    for i in range(4):
+        assert np.array_equal(stack.frames[i], read_image(folder / f"{i:02d}.png", colour=colour))
+    head = (folder / "00.png").read_bytes()[:40]  # the signature and a whole IHDR, then no pixels
+    (folder / "00.png").write_bytes(head)
+    with pytest.raises(CorruptImageError) as e:
+        load_stack(folder)
+    assert_names(e, folder / "00.png")
+
+
 def test_corrupt_tiff_names_the_file(tmp_path):
     (tmp_path / "00.tif").write_bytes(b"II*\x00broken")
     with pytest.raises(CorruptImageError) as e:

@@ -164,6 +164,28 @@ def test_shaded_relief_lighting_signs():
     assert (out[:, :10] == 0).all() and (out[:, 10:] == views.shaded_relief(rising_right)[:, 10:]).all()
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_stencil_views_by_strips_equal_the_whole_frame(monkeypatch, sphere, masked):
+    """Sobel, curvature (with its Gaussian's halo) and relief computed in row strips of a few rows give the
+    whole frame's values exactly, at the frame's edges and the mask's outline too."""
+    rng = np.random.default_rng(3)
+    n = sphere.normals[:77, :61].astype(np.float32) + rng.normal(0, 0.02, (77, 61, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=2, keepdims=True)
+    m = sphere.mask[:77, :61] if masked else None
+    z = rng.normal(0, 1, (77, 61)).cumsum(0).cumsum(1).astype(np.float32)
+
+    def all_views():
+        return [views.sobel_view(n, mask=m), views.mean_curvature(n, mask=m, sigma=0),
+                views.mean_curvature(n, mask=m, sigma=1.3), views.curvature_view(n, mask=m, pixel_size_mm=0.05),
+                views.shaded_relief(z, mask=m, pixel_size_mm=0.05)]
+
+    monkeypatch.setattr(views, "_STRIP_PX", 10**9)  # one strip: the frame
+    whole = all_views()
+    monkeypatch.setattr(views, "_STRIP_PX", 1)  # the fewest rows a strip may have
+    for a, b in zip(whole, all_views()):
+        assert np.array_equal(a, b)
+
+
 # ------------------------------------------------------------- thumbnail + GIF
 
 
