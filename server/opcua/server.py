@@ -23,6 +23,7 @@ import threading
 from pathlib import Path
 
 from server.events import DevicesEvent, InspectionEvent, StationEvent
+from server.opcua.address_space import standard_address_space
 from server.opcua.certs import TrustList, ensure_certificate
 from server.opcua.methods import PlcMethods, guarded
 from server.opcua.results import PlcJob, build_result
@@ -149,11 +150,13 @@ class OpcUaServer:
 
     # -- address space -----------------------------------------------------
     async def _setup(self):
+        import asyncua
         from asyncua import Server, ua
 
         cfg, profile = self.config, self.daemon.profile
         server = Server()
-        await server.init()
+        async with standard_address_space(asyncua.__version__) as shelf:
+            await server.init(shelf)
         server.set_endpoint(cfg.endpoint)
         server.set_server_name(f"Relief inspection station ({profile.name})")
         app_uri = f"urn:relief:station:{profile.name}"
