@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench firmware clean help
+.PHONY: run test bench bytecode firmware clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
@@ -15,10 +15,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $(STAMP)
 
-run: $(STAMP)  ## start the daemon on 127.0.0.1 with the simulated ring24 station
+# Byte-compile the project's own modules: with PYTHONDONTWRITEBYTECODE=1 (set on some machines, this one
+# included) Python never writes them itself, and every daemon, worker and CLI process then compiles
+# server/, algorithms/ and drivers/ from source again (0.6 CPU-s of a 2-s start). Stale files are
+# ignored by Python (it checks the source's mtime), so this only ever saves time.
+bytecode:  ## byte-compile the project's modules (make run and make test do it first)
+	$(BIN)/python -m compileall -q -j 0 algorithms server drivers bench >/dev/null
+
+run: $(STAMP) bytecode  ## start the daemon on 127.0.0.1 with the simulated ring24 station
 	$(BIN)/relief serve
 
-test: $(STAMP)  ## run the whole test suite
+test: $(STAMP) bytecode  ## run the whole test suite
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)  ## run the benchmarks (prints tables, writes bench/results/*.json)
