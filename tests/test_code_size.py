@@ -14,6 +14,8 @@ cover another package, add it there.
 from __future__ import annotations
 
 import ast
+import bisect
+import functools
 import sys
 import tokenize
 from pathlib import Path
@@ -49,21 +51,22 @@ def _code_lines(path: Path) -> set[int]:
     return lines
 
 
+@functools.lru_cache(maxsize=None)
 def sizes(path: Path) -> list[tuple[str, str, int, int]]:
     """``(kind, qualified name, first line, lines of code)`` of every class and function in ``path``."""
     tree = ast.parse(path.read_text(), str(path))
-    code = _code_lines(path) - _docstring_lines(tree)
+    code = sorted(_code_lines(path) - _docstring_lines(tree))
     out = []
 
     def visit(node: ast.AST, prefix: str) -> None:
         for child in ast.iter_child_nodes(node):
             if isinstance(child, (ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
                 start = min([d.lineno for d in child.decorator_list] + [child.lineno])
-                n = len(code & set(range(start, child.end_lineno + 1)))
+                n = bisect.bisect_right(code, child.end_lineno) - bisect.bisect_left(code, start)
                 kind = "class" if isinstance(child, ast.ClassDef) else "function"
                 out.append((kind, prefix + child.name, child.lineno, n))
                 visit(child, f"{prefix}{child.name}.")
-            else:
+            elif isinstance(child, (ast.stmt, ast.excepthandler, ast.match_case)):  # defs are statements
                 visit(child, prefix)
 
     visit(tree, "")
