@@ -135,19 +135,26 @@ def _watch_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="relief-parent-watch", daemon=True).start()
 
 
-def _submit_in_background(pool: ProcessPoolExecutor, fn, *args) -> Future:
+def _submit_in_background(pool: ProcessPoolExecutor, closing: threading.Event, fn, *args) -> Future:
     """``pool.submit(fn, *args)`` from a thread; the returned future follows the pool's.
 
     The first submit of a process starts its fork server, which imports :data:`PRELOAD` before it
     forks the first worker (seconds): the daemon's start does not wait for it (with ``spawn`` the
-    workers imported as much, beside the start). A pool shut down or broken meanwhile fails the future.
+    workers imported as much, beside the start). A pool shut down or broken meanwhile fails the future;
+    so does ``closing`` set before the hand-over (no fork server is started for a pool being closed:
+    a daemon stopped during its start then waited seconds for a new one to import :data:`PRELOAD`).
     """
     out: Future = Future()
 
     def hand_over() -> None:
+        if closing.is_set():
+            out.set_exception(RuntimeError("the worker pool is closing"))
+            return
         try:
             inner = pool.submit(fn, *args)
-        except (BrokenProcessPool, RuntimeError) as exc:  # (RuntimeError: the pool was shut down meanwhile)
+        except (BrokenProcessPool, RuntimeError, EOFError, OSError) as exc:
+            # RuntimeError: the pool was shut down meanwhile; EOFError / OSError: the fork server died
+            # under the submit (the daemon's process group was signalled to stop)
             out.set_exception(exc)
             return
         inner.add_done_callback(lambda f: out.cancel() if f.cancelled() else (
@@ -410,6 +417,7 @@ class WorkerPool:
         self.scheduler = scheduler
         self._client = None
         self._pool: ProcessPoolExecutor | None = None
+        self._closing = threading.Event()
         if scheduler:
             try:
                 from distributed import Client
@@ -431,7 +439,7 @@ class WorkerPool:
         self._pool = ProcessPoolExecutor(self.size, mp_context=ctx, initializer=_init_worker,
                                          initargs=(os.getpid(), self._stages, self.cache_dir))
         for _ in range(self.size):
-            _submit_in_background(self._pool, _warm)
+            _submit_in_background(self._pool, self._closing, _warm)
 
     def prewarm(self, lights: dict, shape: tuple[int, int]) -> Future | None:
         """Have a worker prepare the solve of ``shape`` (h, w) captures under ``lights`` (a light model's
@@ -440,7 +448,7 @@ class WorkerPool:
         the lights need nothing prepared. None on a Dask cluster (its workers keep their own)."""
         if self._pool is None:
             return None
-        fut = _submit_in_background(self._pool, _prewarm, lights, tuple(shape))
+        fut = _submit_in_background(self._pool, self._closing, _prewarm, lights, tuple(shape))
         fut.add_done_callback(_log_prewarm_error)
         return fut
 
@@ -514,6 +522,7 @@ class WorkerPool:
     def close(self) -> None:
         """Stop at once: running jobs are abandoned (they stay ``processing``
         in the store and are reprocessed by the next start's recovery)."""
+        self._closing.set()
         self._end_stages()
         if self._client is not None:
             self._client.close()

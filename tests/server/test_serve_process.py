@@ -78,6 +78,7 @@ def test_access_log_and_banner(served):
     assert nan.status_code == 422 and "finite number" in nan.json()["detail"], nan.text
     text, lines = _logs(proc)
     assert TOKEN not in text, "the API token must never be printed or logged"
+    assert "Traceback" not in text, text[-3000:]  # a clean stop, even with the worker pool still starting
     assert "API token:   in $RELIEF_API_TOKEN" in text
     access = [ln for ln in lines if ln["logger"] == "relief.access"]
     miss = [ln for ln in access if ln["request_id"] == "plc-line3-000042"]

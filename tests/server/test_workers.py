@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from server.workers import JobFolderBusy, process_job
+from server.workers import JobFolderBusy, WorkerPool, _submit_in_background, process_job
 
 POOL_OWNER = textwrap.dedent("""
     import os, sys, time
@@ -50,6 +50,15 @@ def test_workers_exit_when_only_the_main_process_is_killed():
         if proc.poll() is None:
             proc.kill()
         os.killpg(proc.pid, signal.SIGKILL) if _group_alive(proc.pid) else None
+
+
+def test_a_pool_being_closed_starts_nothing_more():
+    """A hand-over after close() fails at once instead of starting a fork server for a pool that is gone
+    (a daemon stopped during its start waited seconds for one to import the pipeline)."""
+    pool = WorkerPool(1)
+    pool.close()
+    with pytest.raises(RuntimeError, match="closing"):
+        _submit_in_background(pool._pool, pool._closing, os.getpid).result(10)
 
 
 def _group_alive(pgid: int) -> bool:
