@@ -23,7 +23,10 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   error measured from the binary mask (``mis_err_mask_mm``, for comparison), how far the shift moves
   when the outline support is not used (``mis_move_support_mm``) and when the binary mask replaces the
   coverage (``mis_move_mask_mm``: two candidate signals of an untrustworthy outline, recorded so that
-  their separation of right and wrong cells can be read off the matrix; docs/foil.md), the confidence,
+  their separation of right and wrong cells can be read off the matrix; docs/foil.md), which part of the
+  measurement fails (``mis_err_true_relief_mm``: the same coverage and support against the true height map,
+  so only the outline errs; ``mis_err_true_outline_mm``: the true foil mask against the L2 normal map, so only
+  the relief errs, plus the binary mask's quantisation of ~0.01 mm), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
 * ``resolution_rows()``: seconds (wall and CPU) of ``auto`` at 24 x 1500 x 1500, 24 x 2048 x 2448 and
@@ -81,7 +84,7 @@ def _cell(spec: tuple) -> dict:
     stack = extract_foil(sc.stack, method="stack")
     seed = extract_foil(sc.stack, method="seed")
     err, unsure, err_mask, mis_conf, offset, reason, stderr = (None,) * 7
-    moves = (None, None)
+    moves = parts = (None, None)
     if auto.mask.any():
         normals = solve(sc.stack, "l2").normals
         mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support)
@@ -92,6 +95,10 @@ def _cell(spec: tuple) -> dict:
         err_mask = _offset_error(by_mask, sc.foil_offset_mm)
         unsupported = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
         moves = (_shift_gap(mis, unsupported), _shift_gap(mis, by_mask))
+        # which part fails (session 8): the outline against the true relief, the true outline against the L2 relief
+        parts = (_offset_error(foil_misalignment(auto.coverage, sc.depth_mm.astype(np.float32), pixel_size_mm=sc.pixel_size_mm,
+                                                 support=auto.support), sc.foil_offset_mm),
+                 _offset_error(foil_misalignment(truth, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm))
     candidate = auto.mask if auto.candidate is None else auto.candidate
     return {"family": f"foil-{foil}", "rig": rig, "print": print_name, "contrast": contrast, "metal": metal,
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
@@ -100,6 +107,7 @@ def _cell(spec: tuple) -> dict:
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
             "mis_reason": reason, "mis_stderr_mm": stderr,
             "mis_move_support_mm": moves[0], "mis_move_mask_mm": moves[1],
+            "mis_err_true_relief_mm": parts[0], "mis_err_true_outline_mm": parts[1],
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
@@ -138,6 +146,10 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "cells_mis_ok": _count_within(own, "mis_err_mm"),
             "cells_mis_mask_ok": _count_within(own, "mis_err_mask_mm"),
             "cells_mis_uncertain": int(sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85)),
+            "cells_mis_confident_wrong": int(sum(r["mis_err_mm"] is not None and r["mis_err_mm"] > 0.05
+                                                 and not r.get("mis_uncertain") for r in own if r["iou"] >= 0.85)),
+            "cells_mis_true_relief_ok": _count_within(own, "mis_err_true_relief_mm"),
+            "cells_mis_true_outline_ok": _count_within(own, "mis_err_true_outline_mm"),
             "cells_area_ok": int(sum(r["candidate_area_ratio"] <= 2.0 for r in own)),
             "worst_cell": min(own, key=lambda r: r["iou"])["family"] + " " + " ".join(
                 min(own, key=lambda r: r["iou"])[c] for c in ("print", "contrast", "metal"))}
@@ -338,18 +350,20 @@ def markdown(doc: dict) -> str:
     """The docs/foil.md tables of a ``foil_accuracy.json`` document: bounds per rig, then every cell."""
     rows = doc["rows"]
     lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm, not uncertain (of IoU >= 0.85) "
-             "| worst mis. err mm | worst not uncertain | match uncertain | from the binary mask "
-             "| largest area / truth (candidate) | uncertain |",
-             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| worst mis. err mm | worst not uncertain | match uncertain | confidently wrong | from the binary mask "
+             "| true relief / true outline | largest area / truth (candidate) | uncertain |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
         lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
                      f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
                      f"{w.get('mis_err_confident_mm')} | "
-                     f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
+                     f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_confident_wrong', '')} | "
+                     f"{w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
+                     f"{w.get('cells_mis_true_relief_ok', '')} / {w.get('cells_mis_true_outline_ok', '')} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
             "mis_uncertain", "mis_stderr_mm", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "mis_move_support_mm",
-            "mis_move_mask_mm", "confidence", "verdict", "seconds")
+            "mis_move_mask_mm", "mis_err_true_relief_mm", "mis_err_true_outline_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if r["family"] != "WORST":
