@@ -94,6 +94,8 @@ __all__ = [
 FOIL_METHODS = ("auto", "seed", "stack")
 #: threads of the ``stack`` method's passes over the frames (row bands; numpy releases the GIL)
 FOIL_WORKERS = min(os.cpu_count() or 1, 4)
+#: most pixels (evenly strided) that enter the ``stack`` method's frame-wide percentiles of the diffuse level
+PERCENTILE_SAMPLES = 200_000
 
 
 @dataclass
@@ -594,7 +596,10 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
         mx, diffuse = (np.asarray(a, np.float32) for a in frame_stats)
         if mx.shape != (h, w) or diffuse.shape != (h, w):
             raise ValueError(f"frame_stats must be two (h, w) = {(h, w)} planes, got {mx.shape} and {diffuse.shape}")
-    p50, p90 = (float(v) for v in np.percentile(diffuse, [50, 90]))  # one selection for both
+    # one selection for both, on at most PERCENTILE_SAMPLES evenly strided pixels (every pixel up to 0.2 MP: the
+    # matrix and the tests; a 5 MP frame's full selection cost 0.1 CPU-s, its 1 / 26 sample moves p90 by < 0.1 %)
+    flat = diffuse.reshape(-1)
+    p50, p90 = (float(v) for v in np.percentile(flat[:: flat.size // PERCENTILE_SAMPLES + 1], [50, 90]))
     floor = np.float32(max(p50, 1e-6) * 0.02)
     level = glint_level * p90  # "bright": relative to well-lit paper
     glint, g_rows, g_cols = _glint_candidates(mx, diffuse, floor, glint_ratio, level, stack.mask, rows)
@@ -624,14 +629,35 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
     if open_px > 0:
         like = cv2.morphologyEx(like.astype(np.uint8), cv2.MORPH_OPEN, _disk(open_px)) > 0
     like |= glint
-    n_lab, lab = cv2.connectedComponents(like.astype(np.uint8), connectivity=8)
+    n_lab, lab, boxes, _ = cv2.connectedComponentsWithStats(like.astype(np.uint8), connectivity=8)
     counts = np.bincount(lab[g_rows, g_cols], minlength=n_lab)
     keep = counts >= min_glints
     keep[0] = False
-    mask = keep[lab]
+    stats.update({"foil_level": foil_level, "components": int(keep.sum())})
+    mask = np.zeros((h, w), bool)
+    if keep.any():
+        box = _kept_box(boxes[keep], close_px + 1, (h, w))
+        mask[box] = _close_and_fill(keep[lab[box]], like_raw[box], close_px)
+    return mask, stats
+
+
+def _kept_box(boxes: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """The union of OpenCV component boxes ``(x, y, width, height, area)`` grown by ``margin`` px, clipped."""
+    x0, y0 = int(boxes[:, 0].min()), int(boxes[:, 1].min())
+    x1, y1 = int((boxes[:, 0] + boxes[:, 2]).max()), int((boxes[:, 1] + boxes[:, 3]).max())
+    return (slice(max(0, y0 - margin), min(shape[0], y1 + margin)), slice(max(0, x0 - margin), min(shape[1], x1 + margin)))
+
+
+def _close_and_fill(mask: np.ndarray, like_raw: np.ndarray, close_px: int) -> np.ndarray:
+    """Step 4's end: close ``mask`` by ``close_px`` and fill its holes that are foil-like (glint gaps, noise;
+    at least half ``like_raw``), not the paper a ring or a letter encloses.
+
+    Works on the kept components' box grown by ``close_px + 1`` px (:func:`_kept_box`): a closing stays
+    within the box of what it closes, and the margin ring is outside the mask and connected, so the holes and
+    the result are those of the whole frame at the cost of the foil's box (0.1 CPU-s less at 5 MP).
+    """
     if close_px > 0:
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(close_px)) > 0
-    # fill the holes that are foil-like (glint gaps, noise), not the paper a ring or a letter encloses
     holes = _fill_holes(mask) & ~mask
     n_h, lab_h = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
     if n_h > 1:
@@ -640,8 +666,7 @@ def _stack(stack: ImageStack, normals=None, *, glint_ratio: float = 3.0, glint_l
         fill = share >= 0.5
         fill[0] = False
         mask |= fill[lab_h]
-    stats.update({"foil_level": foil_level, "components": int(keep.sum())})
-    return mask, stats
+    return mask
 
 
 def extract_foil(stack: ImageStack, *, method: str = "auto", normals=None, **params) -> FoilResult:

@@ -75,10 +75,15 @@ def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: in
 def _outline_band(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The outline pixels of ``mask`` (inside or outside, 8-neighbours of the other side): rows, cols, unit
     outward normals (row, col) and the outline location each one stands for (half a pixel towards its side)."""
-    u8 = mask.astype(np.uint8)
+    rs, cs = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    # the band lies within 1 px of the mask: its box grown by 2 px (the frame's border kept where it is reached)
+    r0, r1, c0, c1 = max(0, rs[0] - 2), min(h, rs[-1] + 3), max(0, cs[0] - 2), min(w, cs[-1] + 3)
+    u8 = mask[r0:r1, c0:c1].astype(np.uint8)
     ker = np.ones((3, 3), np.uint8)
     band = cv2.dilate(u8, ker) != cv2.erode(u8, ker, borderType=cv2.BORDER_REPLICATE)
     rows, cols = np.nonzero(band)
+    rows, cols = rows + r0, cols + c0
     n = _outline_normals(mask, rows, cols)
     # the pixel's own side: inner outline pixels sit half a pixel inside the outline, outer ones outside
     sd = np.where(mask[rows, cols], -0.5, 0.5).astype(np.float32)

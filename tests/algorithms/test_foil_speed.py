@@ -113,3 +113,62 @@ def test_misalignment_from_the_pipelines_depth(ring_rect):
         foil_misalignment(res.coverage, normals, pixel_size_mm=0.05, depth=depth[1:])
     with pytest.raises(ValueError, match="no finite"):
         foil_misalignment(res.coverage, normals, pixel_size_mm=0.05, depth=np.full(depth.shape, np.nan))
+
+
+def _reference_close_and_fill(mask: np.ndarray, like_raw: np.ndarray, close_px: int) -> np.ndarray:
+    """The whole-frame closing and foil-like hole filling of the stack method (before the foil's box)."""
+    import cv2
+
+    from algorithms.foil_morph import disk, fill_holes
+
+    m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, disk(close_px)) > 0 if close_px else mask.copy()
+    holes = fill_holes(m) & ~m
+    n, lab = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
+    share = np.bincount(lab.ravel(), weights=like_raw.ravel(), minlength=n) / np.maximum(np.bincount(lab.ravel(), minlength=n), 1)
+    fill = share >= 0.5
+    fill[0] = False
+    return m | fill[lab]
+
+
+@pytest.mark.parametrize("close_px", [0, 1, 3])
+@pytest.mark.parametrize("where", ["inside", "border"])
+def test_close_and_fill_on_the_foils_box_is_the_whole_frames(close_px, where):
+    import cv2
+
+    rng = np.random.default_rng(close_px)
+    h, w = 90, 120
+    like = np.zeros((h, w), np.uint8)
+    r0, c0 = (30, 40) if where == "inside" else (0, 80)  # "border": the foil reaches the top and right edges
+    like[r0:r0 + 40, c0:c0 + 40] = 1
+    like[r0 + 10:r0 + 20, c0 + 10:c0 + 20] = 0  # a hole of print (not foil-like: stays)
+    like[r0 + 25:r0 + 28, c0 + 25:c0 + 28] = 0  # a glint gap (foil-like: filled)
+    like &= rng.random((h, w)) > 0.03  # noise holes the closing bridges
+    like[5:15, 5:15] = 1  # a component without glints, dropped
+    like_raw = like.astype(bool).copy()
+    like_raw[r0 + 25:r0 + 28, c0 + 25:c0 + 28] = True
+    n, lab, boxes, _ = cv2.connectedComponentsWithStats(like, connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[lab[r0 + 1, c0 + 1]] = True
+    want = _reference_close_and_fill(keep[lab], like_raw, close_px)
+    box = foil._kept_box(boxes[keep], close_px + 1, (h, w))
+    got = np.zeros((h, w), bool)
+    got[box] = foil._close_and_fill(keep[lab[box]], like_raw[box], close_px)
+    assert np.array_equal(got, want)
+    assert not got[r0 + 12, c0 + 12] and got[r0 + 26, c0 + 26] and not got[10, 10]
+
+
+@pytest.mark.parametrize("where", [(30, 40), (0, 0), (50, 80)])
+def test_outline_band_on_the_masks_box_is_the_whole_frames(where):
+    import cv2
+
+    from algorithms.foil_subpixel import _outline_band
+
+    mask = np.zeros((90, 120), bool)
+    r, c = where
+    mask[r:r + 40, c:c + 40] = True  # (0, 0) and (50, 80): touching the frame's edges
+    mask[r + 15:r + 20, c + 15:c + 20] = False
+    u8 = mask.astype(np.uint8)
+    ker = np.ones((3, 3), np.uint8)
+    rows, cols = np.nonzero(cv2.dilate(u8, ker) != cv2.erode(u8, ker, borderType=cv2.BORDER_REPLICATE))
+    got = _outline_band(mask)
+    assert np.array_equal(got[0], rows) and np.array_equal(got[1], cols)
