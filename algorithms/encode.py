@@ -147,16 +147,19 @@ def png_fast(img: np.ndarray, *, level: int = 1) -> bytes:
 
 
 def npy(arr: np.ndarray) -> bytes:
-    """``.npy`` file bytes of ``arr`` (``np.load(io.BytesIO(b))`` reads it back).
+    """``.npy`` file bytes of ``arr`` (``np.load(io.BytesIO(b))`` reads it back; format version 1.0, C order).
 
     Object arrays are refused (they would need pickle to load).
     """
     a = np.asarray(arr)
-    if a.dtype == object:
+    if a.dtype.hasobject:
         raise ValueError("npy refuses object arrays (they cannot be loaded without pickle)")
-    bio = io.BytesIO()
-    np.save(bio, a, allow_pickle=False)
-    return bio.getvalue()
+    if not a.flags.c_contiguous:
+        a = a.copy(order="C")
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
+    # one copy: the header and the array's own buffer joined (np.save into a BytesIO, then getvalue, made two)
+    return b"".join([head.getvalue(), a.reshape(-1).view(np.uint8)])
 
 
 def gif(frames, *, duration_ms: int = 200, loop: int = 0) -> bytes:

@@ -335,14 +335,20 @@ def _mean_curvature(n: np.ndarray, m: np.ndarray, px: float, sigma: float) -> np
 
     def strip(s0: int, s1: int) -> np.ndarray:
         ms = m[s0:s1]
-        nxy = np.ascontiguousarray(n[s0:s1, :, :2]) if full else _zero_outside(n[s0:s1, :, :2], ms.astype(np.uint8))
+        # nx and ny as contiguous planes (OpenCV's channel extraction: a numpy copy of the strided
+        # (h, w, 2) view costs more than the blur)
+        nx, ny = cv2.extractChannel(n[s0:s1], 0), cv2.extractChannel(n[s0:s1], 1)
+        if not full:
+            m8 = ms.astype(np.uint8)
+            nx, ny = _zero_outside(nx, m8), _zero_outside(ny, m8)
         if sigma > 0:
-            nxy = cv2.GaussianBlur(nxy, (0, 0), sigma)
+            nx, ny = cv2.GaussianBlur(nx, (0, 0), sigma), cv2.GaussianBlur(ny, (0, 0), sigma)
             if not full:  # normalised convolution: only valid pixels contribute (their weight is > 0)
-                weight = cv2.GaussianBlur(ms.astype(np.float32), (0, 0), sigma)
-                nxy *= (1 / np.maximum(weight, np.float32(1e-6)))[..., None]
-        dnx_dx = _masked_derivative(nxy[..., 0], ms, axis=1)
-        dny_dy = _masked_derivative(nxy[..., 1], ms, axis=0)
+                inv = 1 / np.maximum(cv2.GaussianBlur(ms.astype(np.float32), (0, 0), sigma), np.float32(1e-6))
+                nx *= inv
+                ny *= inv
+        dnx_dx = _masked_derivative(nx, ms, axis=1)
+        dny_dy = _masked_derivative(ny, ms, axis=0)
         np.subtract(dnx_dx, dny_dy, out=dnx_dx)  # d/dy = -d/drow
         dnx_dx *= np.float32(-0.5 / px)
         if not full:
