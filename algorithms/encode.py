@@ -142,24 +142,23 @@ def png_fast(img: np.ndarray, *, level: int = 1) -> bytes:
     np.subtract(raw[:, bpp:], raw[:, :-bpp], out=rows[:, 1 + bpp :])  # modulo 256, as the filter is defined
     colour = _PNG_COLOUR[channels]
     header = struct.pack(">IIBBBBB", w, h, 8 * a.itemsize, colour, 0, 0, 0)
-    return b"".join([b"\x89PNG\r\n\x1a\n", _png_chunk(b"IHDR", header),
-                     _png_chunk(b"IDAT", isal_zlib.compress(rows, int(level))), _png_chunk(b"IEND", b"")])
+    idat = isal_zlib.compress(rows, int(level))
+    # the image data is copied once, by the join (a copy holds the GIL; the CRC releases it)
+    return b"".join([b"\x89PNG\r\n\x1a\n", _png_chunk(b"IHDR", header), struct.pack(">I", len(idat)), b"IDAT",
+                     idat, struct.pack(">I", zlib.crc32(idat, zlib.crc32(b"IDAT"))), _png_chunk(b"IEND", b"")])
 
 
 def npy(arr: np.ndarray) -> bytes:
-    """``.npy`` file bytes of ``arr`` (``np.load(io.BytesIO(b))`` reads it back; format version 1.0, C order).
+    """``.npy`` file bytes of ``arr`` (``np.load(io.BytesIO(b))`` reads it back).
 
     Object arrays are refused (they would need pickle to load).
     """
     a = np.asarray(arr)
-    if a.dtype.hasobject:
+    if a.dtype == object:
         raise ValueError("npy refuses object arrays (they cannot be loaded without pickle)")
-    if not a.flags.c_contiguous:
-        a = a.copy(order="C")
-    head = io.BytesIO()
-    np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
-    # one copy: the header and the array's own buffer joined (np.save into a BytesIO, then getvalue, made two)
-    return b"".join([head.getvalue(), a.reshape(-1).view(np.uint8)])
+    bio = io.BytesIO()
+    np.save(bio, a, allow_pickle=False)
+    return bio.getvalue()
 
 
 def gif(frames, *, duration_ms: int = 200, loop: int = 0) -> bytes:

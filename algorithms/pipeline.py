@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -205,14 +206,20 @@ class _Collector:
         self._queued.append((name, make))
 
     def start(self) -> None:
-        """Hand the queued views to the encode threads (their ``Artifact.data`` waits for them)."""
+        """Hand the queued views to the encode threads (their ``Artifact.data`` waits for them).
+
+        The artifacts' futures are made here and the pool is started by a thread of its own: starting
+        a thread waits until it runs, and once the first view runs that can take the GIL for a
+        while (a copy of a 12 MP array holds it), so submitting to the pool here delayed ``run``'s
+        return, and with it the verdict, by up to a second at 12 MP.
+        """
         if not self._queued:
             return
-        pool = ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="relief-encode")
-        for name, make in self._queued:
-            self.artifacts[name] = Artifact(name, _media_type(name), pool.submit(make))
+        jobs = [(make, Future()) for _, make in self._queued]
+        for (name, _), (_, fut) in zip(self._queued, jobs):
+            self.artifacts[name] = Artifact(name, _media_type(name), fut)
         self._queued.clear()
-        pool.shutdown(wait=False)  # the threads finish the queue, then exit
+        threading.Thread(target=_encode_all, args=(jobs,), name="relief-encode-start").start()
 
     def on_thread(self, key: str, fn: Callable[[], object]) -> Future:
         """Run ``fn()`` on a thread of its own, its time added to ``timings[key]``; its future."""
@@ -234,6 +241,21 @@ class _Collector:
             yield
         finally:
             self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+
+
+def _encode_all(jobs: list[tuple[Callable[[], bytes], Future]]) -> None:
+    """Run each ``make`` of ``jobs`` on :data:`ENCODE_THREADS` threads, in order; its future gets the bytes
+    (or the error). The threads exit when the queue is empty."""
+    def one(make: Callable[[], bytes], fut: Future) -> None:
+        try:
+            fut.set_result(make())
+        except BaseException as exc:  # noqa: BLE001 - handed to whoever reads the artifact
+            fut.set_exception(exc)
+
+    pool = ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="relief-encode")
+    for make, fut in jobs:
+        pool.submit(one, make, fut)
+    pool.shutdown(wait=False)
 
 
 class StackFeed:

@@ -136,6 +136,22 @@ def test_write_artifacts_writes_each_artifact_as_its_encode_finishes(sphere, tmp
         write_artifacts(result.artifacts, tmp_path / "file")
 
 
+def test_a_failed_view_encode_is_raised_where_it_is_read(sphere, monkeypatch, tmp_path):
+    from algorithms import views
+    from algorithms.pipeline import write_artifacts
+
+    def broken(*args, **kwargs):
+        raise MemoryError("no room for the Sobel view")
+
+    monkeypatch.setattr(views, "sobel_view", broken)
+    result = run(sphere.stack, Options(methods=("l2",), gif=False))
+    assert result.artifacts["normal-l2.png"].data[:4] == b"\x89PNG"  # the others are encoded
+    with pytest.raises(MemoryError, match="Sobel"):
+        result.artifacts["sobel-l2.png"].data  # noqa: B018
+    with pytest.raises(MemoryError, match="Sobel"):
+        write_artifacts(result.artifacts, tmp_path / "out")
+
+
 def test_feed_of_frames_as_they_land_gives_the_same_result():
     """A :class:`StackFeed` (a capture's frames summed as they land) finishes the l2 solve from its sums; the
     report and normals are those of the run from the frames. A feed made for other lights is not used."""
