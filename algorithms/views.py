@@ -498,13 +498,27 @@ def shaded_relief(
     lv = (lv / np.linalg.norm(lv)).astype(np.float32)
     k = np.float32(exaggeration / px)
 
+    full = bool(m.all())
+    d32 = d.astype(np.float32, copy=False)
+
     def strip(s0: int, s1: int) -> np.ndarray:
         ms = m[s0:s1]
-        z = np.where(ms, d[s0:s1], 0).astype(np.float32)
-        p = _masked_derivative(z, ms, axis=1) * k  # dz/dx
-        q = _masked_derivative(z, ms, axis=0) * -k  # dz/dy, y up
-        # n = (-p, -q, 1) / sqrt(1 + p^2 + q^2)
-        return (lv[2] - lv[0] * p - lv[1] * q) / np.sqrt(1 + p * p + q * q)
+        z = d32[s0:s1] if full else np.where(ms, d32[s0:s1], np.float32(0))
+        p = _masked_derivative(z, ms, axis=1)
+        p *= k  # dz/dx
+        q = _masked_derivative(z, ms, axis=0)
+        q *= -k  # dz/dy, y up
+        # n = (-p, -q, 1) / sqrt(1 + p^2 + q^2); shade = n . l, in place on the strip's arrays
+        norm = np.multiply(p, p)
+        norm += q * q
+        norm += np.float32(1)
+        np.sqrt(norm, out=norm)
+        p *= -lv[0]
+        q *= lv[1]
+        p -= q
+        p += lv[2]
+        p /= norm
+        return p
 
     shade = _by_strips(np.empty(m.shape, np.float32), 1, strip)
     return _to_uint(shade, 0.0, 1.0, 255, m)
