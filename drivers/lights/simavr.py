@@ -20,6 +20,7 @@ the sources says so through :func:`missing_tools` (tests skip with that reason).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -104,12 +105,22 @@ def missing_tools(path: str | Path | None = None) -> str | None:
     return None
 
 
-def build(target: str = "all", path: str | Path | None = None) -> None:
-    """``make -C <firmware> <target>``; raises RuntimeError with make's output on failure."""
+def build(target: str = "all", path: str | Path | None = None) -> str:
+    """``make -C <firmware> <target>``, one process at a time; returns make's standard output.
+
+    Two processes building at once (two test workers, two harnesses started together) would write
+    the same object files and could start a half-written harness, so the build holds an exclusive
+    lock on ``<firmware>/build/.lock`` (``flock``; released when make ends, or by the kernel if the
+    process dies). Raises RuntimeError with make's output on failure.
+    """
     folder = firmware_dir(path)
-    proc = subprocess.run(["make", "-C", str(folder), target], capture_output=True, text=True)
+    (folder / "build").mkdir(exist_ok=True)
+    with open(folder / "build" / ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        proc = subprocess.run(["make", "-C", str(folder), target], capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"make -C {folder} {target} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc.stdout
 
 
 class FirmwareSim:

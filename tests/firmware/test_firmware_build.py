@@ -13,10 +13,9 @@ pytestmark = pytest.mark.usefixtures("simavr_tools")
 
 
 def test_make_builds_firmware_harness_and_runs_host_tests():
-    proc = subprocess.run(["make", "-C", str(simavr.FIRMWARE_DIR)], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert ", 0 failed" in proc.stdout
-    checks = int(proc.stdout.split("test_protocol: ")[1].split(" checks")[0])
+    out = simavr.build("all")  # make -C firmware (raises with make's output on failure)
+    assert ", 0 failed" in out
+    checks = int(out.split("test_protocol: ")[1].split(" checks")[0])
     assert checks > 250
     assert simavr.ELF.exists() and simavr.HARNESS.exists()
     assert (simavr.FIRMWARE_DIR / "build" / "led_controller.hex").exists()
