@@ -30,21 +30,26 @@ def solve_sym3_planar(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> tuple
     return x, ok
 
 
-def _cofactors(a, eps: float):
-    """Cofactors ``(c00, c01, c02, c11, c12, c22)`` of symmetric ``(6, n)`` systems, ``1 / det`` (0 where
-    singular: ``|det| <= eps * trace**3``) in ``a``'s dtype, and the ``ok`` mask."""
-    a00, a01, a02, a11, a12, a22 = a
+def sym3_cofactors(a00, a01, a02, a11, a12, a22):
+    """Cofactors ``(c00, c01, c02, c11, c12, c22)``, determinant and trace of symmetric 3x3 matrices given by their
+    upper triangles: plain arithmetic, so numpy arrays (one matrix per element) and scalars alike; the compiled
+    kernels (``_kernels.sym3_inverse``) use it on scalars."""
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    tr = a00 + a11 + a22
+    return (c00, c01, c02, c11, c12, c22), a00 * c00 + a01 * c01 + a02 * c02, a00 + a11 + a22
+
+
+def _cofactors(a, eps: float):
+    """Cofactors ``(c00, c01, c02, c11, c12, c22)`` of symmetric ``(6, n)`` systems, ``1 / det`` (0 where
+    singular: ``|det| <= eps * trace**3``) in ``a``'s dtype, and the ``ok`` mask."""
+    cof, det, tr = sym3_cofactors(*a)
     ok = np.abs(det) > eps * np.maximum(tr, 1e-30) ** 3
     inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok).astype(np.result_type(*a), copy=False)
-    return (c00, c01, c02, c11, c12, c22), inv, ok
+    return cof, inv, ok
 
 
 def inv_sym3_planar(a, out: np.ndarray, eps: float = 1e-12) -> np.ndarray:

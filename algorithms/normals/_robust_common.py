@@ -58,6 +58,7 @@ def solve_blocks(
     chunk_pixels: int,
     workers: int,
     spans: list[np.ndarray] | None = None,
+    raw_lights: bool = False,
 ) -> tuple[NormalResult, dict]:
     """Run ``kernel(block, lights)`` on every pixel block and assemble the result.
 
@@ -67,7 +68,9 @@ def solve_blocks(
     blocks are those of :func:`~algorithms.normals._common.block_spans`, or
     one per array of flat pixel indices in ``spans`` (e.g. image tiles).
     Distant lights are wrapped in one :class:`PixelLights` shared by all
-    blocks.
+    blocks; with ``raw_lights`` the kernel gets the block's light array as
+    it is instead (the ``(k, 3)`` matrix, or near-field ``(3, k, n)``
+    planes: the compiled kernels need no ``l l^T`` planes).
 
     Returns
     -------
@@ -81,11 +84,14 @@ def solve_blocks(
     gather = stack.mask is not None and stack.mask.mean() < 0.6
     grey = stack.grey()
     mask = stack.mask.ravel() if stack.mask is not None else None
-    shared = PixelLights(stack.lights.matrix()) if stack.lights.is_distant else None
+    shared = None
+    if stack.lights.is_distant:
+        shared = stack.lights.matrix() if raw_lights else PixelLights(stack.lights.matrix())
 
     def run(span) -> tuple[int, float, int, int]:
-        blk = make_block(stack, span, grey) if shared else planar_block(stack, span, grey)
-        res = kernel(blk, shared or PixelLights(blk.lights))
+        blk = make_block(stack, span, grey) if shared is not None else planar_block(stack, span, grey)
+        lights = shared if shared is not None else blk.lights if raw_lights else PixelLights(blk.lights)
+        res = kernel(blk, lights)
         idx = blk.index
         out.put(span if isinstance(span, slice) else idx, res.g, res.confidence, res.residual)
         keep = mask[idx] if mask is not None else slice(None)

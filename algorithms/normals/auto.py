@@ -5,7 +5,7 @@ on a few observations); on a broad lobe it is biased by degrees, which
 ``gloss`` removes at 30-200 x the cost. This solver runs ``robust`` on every
 pixel and ``gloss``'s sum-of-lobes fit only on the pixels where one fused
 sweep over the robust fit finds that modelling the specular light would
-move the normal (:func:`lobe_shift`):
+move the normal (:func:`auto_block`):
 
 * **lobe shift**: the closed-form least-squares fit of the Lambertian term
   plus one broad lobe ``(n.h)^8`` at the robust normal; where the lobe's
@@ -33,15 +33,16 @@ Where the stack's lights spread in every direction (distant rigs, not a
 ring at one elevation: :func:`ambient_separable`), pixels flagged by the
 lobe shift or the clipping shift (not the residual test) with a lobe shift
 of at most ``linear_threshold`` (4 deg) take the **linear correction**
-instead of the refit (:func:`dictionary_correction`: the refit's lobe
+instead of the refit (:func:`auto_block`: the refit's lobe
 dictionary held at the robust normal, clipped observations left out, one
 linear NNLS solve; on a ring the lobes and the diffuse term trade against
 each other and the refit is needed).
 
-The robust fit and the tests run gated (:func:`gated_test`): one plain
-least-squares sweep fits every pixel and takes the test's moments where
-every observation is kept; only the other pixels get the trimmed passes and
-the test's weighted sweep.
+The robust fit, the tests, the flags and the linear correction are one
+compiled per-pixel kernel (:func:`algorithms.normals._gate_kernel.auto_block`,
+numba; wrapper :func:`auto_block`): each pixel's observations are read once
+and the gated robust fit, the one-lobe closed form and the correction run on
+them in cache.
 
 Only pixels with enough usable observations for the refit (2 per unknown,
 as ``gloss``) are tested. The rest keep the robust solution; the refit
@@ -50,7 +51,6 @@ starts from the robust normal.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,21 +58,9 @@ import numpy as np
 from algorithms.normals._common import Block, default_workers, make_block, map_blocks
 from algorithms.normals._params import CHUNK_PIXELS, INLIER_THRESHOLD, MAX_ITER, WORKERS, SolverParams, param
 from algorithms.normals._registry import NormalResult, register
-from algorithms.normals._robust_common import (
-    BlockOut,
-    PixelLights,
-    matmul_cols,
-    planar_block,
-    solve_blocks,
-    sym3_apply,
-    sym3_inverse,
-)
+from algorithms.normals._robust_common import BlockOut, PixelLights, planar_block, solve_blocks
 from algorithms.normals.gloss import (
     AMBIENT_SPREAD,
-    RIDGE,
-    LobeGeometry,
-    basis_images,
-    nnls_active_set,
     DEFAULT_EXPONENTS,
     GLOSS_BLOCK,
     OBSERVATIONS_PER_UNKNOWN,
@@ -80,7 +68,7 @@ from algorithms.normals.gloss import (
     lobe_terms,
     refine,
 )
-from algorithms.normals.robust import DEFAULT_SCHEDULE, PIECE, ROBUST_BLOCK, Workspace, gated_block
+from algorithms.normals.robust import NEAR_FIELD_BLOCK, ROBUST_BLOCK, light_planes
 from algorithms.stack import ImageStack
 
 #: default refit threshold: predicted normal shift (deg) of the lobe test
@@ -90,7 +78,7 @@ SHIFT_THRESHOLD = 2.0
 REFIT_THRESHOLD = 0.0
 
 #: lobe shift (deg) up to which a pixel flagged by the lobe or clipping shift (not the residual test) takes the linear
-#: sum-of-lobes correction (:func:`dictionary_correction`) instead of the refit, where the lights separate the lobes
+#: sum-of-lobes correction (:func:`auto_block`) instead of the refit, where the lights separate the lobes
 #: (not rings). 4 deg: the distant zoo rows lose <= 0.05 deg at 128 px (all shifts: <= 0.09), the bench carton
 #: refits 1.7 % instead of 5.1 %
 LINEAR_THRESHOLD = 4.0
@@ -101,10 +89,6 @@ CLIP_THRESHOLD = 0.5
 #: default significance of the lobe test (standard errors)
 LOBE_Z = 3.0
 
-#: the shift test's lobe is ``(n.h)^(2^TEST_SQUARINGS)``: ``(n.h)^8`` is about 35 deg wide (microfacet roughness ~0.45), broad
-#: enough to see every lobe of the zoo's paints, boards and foils on its flank
-TEST_SQUARINGS = 3
-
 #: Levenberg-Marquardt damping of the refit (start, growth after a rejected step, shrink after an accepted one).
 #: ``gloss``'s (1e-3, 10, 0.3) takes one long Gauss-Newton step, then spends about four iterations rejecting
 #: steps while the damping climbs back to ~1; starting at 0.3 and growing 4x saves those iterations
@@ -114,297 +98,50 @@ REFIT_DAMPING = (0.3, 4.0, 0.3)
 #: ``gloss`` goes on to 0.01 deg, which changes the zoo's errors by <= 0.03 deg but costs 2-3 more iterations)
 REFIT_STABLE_STEP = 8.7e-4
 
-#: largest near-field block (its (9, k, n) light planes), as for ``robust``
-NEAR_FIELD_BLOCK = 1 << 14
 
 
-#: residual level (fraction of the pixel's RMS) below which a positive residual is noise, for the residual test
-EVIDENCE_FLOOR = 0.02
+def auto_block(i: np.ndarray, lights: PixelLights | np.ndarray, *, shadow_threshold: float = 0.05,
+               saturation: float = np.inf, band: float = 0.25, z_min: float = LOBE_Z, min_count: int = 14,
+               lobe_observations: int = 5, shift_threshold: float = SHIFT_THRESHOLD,
+               refit_threshold: float = REFIT_THRESHOLD, linear_threshold: float = LINEAR_THRESHOLD,
+               clip_threshold: float = CLIP_THRESHOLD, gloss_threshold: float = 0.02, linear: bool = False,
+               exponents: tuple[float, ...] = DEFAULT_EXPONENTS) -> tuple[np.ndarray, ...]:
+    """``auto``'s robust fit, tests and flags of one block of intensities ``i (k, n)`` under ``lights``.
 
+    ``lights``: a :class:`PixelLights`, a shared ``(k, 3)`` matrix or
+    near-field ``(3, k, n)`` planes. Per pixel (compiled kernel
+    :func:`algorithms.normals._gate_kernel.auto_block`): ``robust``'s gated
+    fit; at it the **lobe shift** (the one-lobe ``(n.h)^8`` closed form,
+    counted where its coefficient exceeds ``z_min`` standard errors on at
+    least ``min_count`` observations), the **clipping shift** (observations
+    at ``saturation`` left out) and the residual test's **evidence**; then
+    the flags: shifted by more than ``max(shift_threshold,
+    refit_threshold)``, clipping shift above ``clip_threshold`` or evidence
+    above ``gloss_threshold`` (< 1) is a hit; a hit without evidence and a
+    lobe shift of at most ``linear_threshold`` takes the linear dictionary
+    correction where ``linear``; other hits need the refit; a pixel shifted
+    by more than ``shift_threshold`` but no hit takes the one-lobe
+    correction.
 
-def _half_factors(lights: PixelLights, sl: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``e``, ``alpha``, ``beta`` of a piece with ``n.h_j = alpha_j (l_j . g) / |g| + beta_j n_z``.
-
-    ``h_j = (u_j + z) / sqrt(2 + 2 u_jz)`` for unit light directions ``u_j =
-    l_j / e_j`` and the view ``z``; ``(k, 1)`` for shared lights, ``(k, m)``
-    planes for per-pixel ones.
+    Returns ``g (n, 3)`` float32 (zero where invalid: dark or singular),
+    ``confidence``, ``residual`` (the robust fit's), ``code (n,)`` int8
+    (:data:`~algorithms.normals._gate_kernel.ROBUST` 0, ``MILD`` 1,
+    ``LINEAR`` 2, ``REFIT`` 3) and ``tests (n, 3)`` float32 (lobe shift
+    deg, clipping shift deg, evidence).
     """
-    e = lights.norms()
-    lz = lights.l[:, 2] if lights.shared else lights.l[2][:, sl]
-    if lights.shared:
-        e = e[:, None]
-        lz = lz[:, None]
-    else:
-        e = e[:, sl]
-    beta = np.float32(1) / np.sqrt(np.float32(2) + np.float32(2) * lz / e)
-    return e, beta / e, beta
+    from algorithms.normals import _gate_kernel  # numba: imported when a solve runs, not at boot
 
-
-def _scaled_half_vectors(lights: PixelLights) -> np.ndarray:
-    """``(k, 3)`` float32 ``e_j^(1/8) h_j`` of shared lights: ``((e^(1/8) h_j) . n)^8 = e_j (n.h_j)^8``."""
-    e, alpha, beta = _half_factors(lights, slice(None))
-    h = beta * (lights.l / e + np.float32([0, 0, 1]))
-    return np.ascontiguousarray(h * e ** np.float32(1 / 2**TEST_SQUARINGS), dtype=np.float32)
-
-
-def _lobe_image(lights: PixelLights, sl: slice, f: np.ndarray, g: np.ndarray, irho: np.ndarray, nz: np.ndarray,
-                h8: np.ndarray | None, out: np.ndarray) -> None:
-    """``out (k, m) = e_j max(n.h_j, 0)^8`` for the piece ``sl`` of the block's ``lights``.
-
-    ``f (k, m)`` is the piece's prediction ``l_j . g``; ``g (3, m)``,
-    ``irho = 1 / |g|`` and ``nz = g_z / |g|`` ``(m,)`` are the piece's (``f``
-    may be ``out``). Shared lights: one product with
-    :func:`_scaled_half_vectors` ``h8``; per-pixel lights: ``n.h_j = alpha_j
-    f_j / |g| + beta_j n_z`` (:func:`_half_factors`).
-    """
-    if h8 is not None:
-        matmul_cols(h8, g * irho, out)
-    else:
-        e, alpha, beta = _half_factors(lights, sl)
-        np.multiply(f, irho, out=out)
-        out *= alpha
-        out += beta * nz  # n.h
-    np.maximum(out, 0, out=out)
-    for _ in range(TEST_SQUARINGS):  # (n.h)^8 by squaring
-        out *= out
-    if h8 is None:
-        out *= e
-
-
-def _lobe_moments(i, s, g, lights: PixelLights, ws: Workspace, *, shadow_threshold: float, saturation: float,
-                  band: float) -> dict:
-    """One fused sweep: moments of the Lambertian + one-lobe model at ``g (3, n)``, and the residual test.
-
-    The lobe image is ``B_j = e_j [l_j . g > 0] (n.h_j)^8`` (light length
-    ``e_j``, half vector ``h_j``, view ``+z``, :func:`_half_factors`). The
-    weights ``w`` keep the lit, unclipped observations within ``band`` x the
-    pixel's RMS ``s`` of the fit (sparse glints stay out: they are the
-    trimming's). Returns float64 ``A (6, n)``, ``b (3, n)``, ``C (3, n) =
-    sum w B l``, ``d = sum w B^2``, ``e = sum w B i``, ``wii = sum w i^2``,
-    ``count = sum w``, ``clipped`` (observations at the clip level) and the
-    residual test's ``num`` (lit intensity above the fit beyond
-    :data:`EVIDENCE_FLOOR` x ``s``), ``den`` (lit intensity) and ``above``
-    (observations above that floor).
-    """
+    planes, shared = light_planes(lights)
     k, n = i.shape
-    rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
-    nz, irho = g[2] / rho, np.float32(1) / rho
-    out = {name: np.empty(shape) for name, shape in (("A", (6, n)), ("b", (3, n)), ("C", (3, n)))}
-    out.update({name: np.zeros(n) for name in ("d", "e", "wii", "count", "clipped", "num", "den", "above")})
-    f_, w_, b_, m_ = ws.pieces(k, n)
-    t_, lit_ = ws.extra(k, n)
-    h8 = _scaled_half_vectors(lights) if lights.shared else None
-    clips = bool(np.isfinite(saturation))
-    for c in range(0, n, PIECE):  # every (k, m) temporary is a reused scratch plane: no page faults per piece
-        sl = slice(c, min(c + PIECE, n))
-        m = sl.stop - c
-        ic, f, w, B, keep, t, lit = i[:, sl], f_[:, :m], w_[:, :m], b_[:, :m], m_[:, :m], t_[:, :m], lit_[:, :m]
-        sc = s[sl]
-        lc = lights.take(sl)
-        lc.predict(g[:, sl], out=f)
-        np.greater_equal(ic, np.float32(shadow_threshold) * sc, out=lit)
-        if clips:
-            np.greater_equal(ic, np.float32(saturation), out=keep)
-            out["clipped"][sl] = np.count_nonzero(keep, axis=0)
-            np.greater(lit, keep, out=lit)  # lit and not clipped
-        np.subtract(ic, f, out=w)
-        np.subtract(w, np.float32(EVIDENCE_FLOOR) * sc, out=t)  # residual test: the share above the fit
-        np.maximum(t, 0, out=t)
-        t *= lit
-        out["num"][sl], out["above"][sl] = t.sum(axis=0), np.count_nonzero(t, axis=0)
-        np.multiply(ic, lit, out=t)
-        out["den"][sl] = t.sum(axis=0)
-        np.abs(w, out=w)
-        np.less_equal(w, np.float32(band) * sc, out=keep)
-        keep &= lit
-        np.greater(f, 0, out=lit)  # attached shadows of the model: no lobe either
-        keep &= lit
-        np.copyto(w, keep)
-        _lobe_image(lights, sl, f, g[:, sl], irho[sl], nz[sl], h8, B)
-        B *= w
-        np.multiply(w, ic, out=t)  # w i
-        out["A"][:, sl], out["b"][:, sl], out["count"][sl] = lc.moments(w, t)
-        out["C"][:, sl] = lc.weighted_sum(B)
-        out["d"][sl], out["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
-        out["wii"][sl] = np.einsum("kn,kn->n", t, ic)
-    return out
-
-
-class _UnitTest:
-    """The lobe test's moments with every observation kept, computed on the pieces of the plain sweep.
-
-    ``robust``'s gate (:func:`~algorithms.normals.robust.gated_block`) keeps
-    the plain least-squares fit of the pixels whose observations are all
-    lit and close to it. Where, in addition, none is clipped, all are within
-    ``band`` x RMS of the fit and all are predicted lit, every weight of
-    :func:`_lobe_moments` is 1: its moments are then ``A = sum l l^T`` and
-    ``b`` of the plain fit, ``C = L^T B``, ``d = sum B^2``, ``e = sum B i``
-    (lobe image ``B`` at the plain fit), and this callback computes them on
-    the sweep's pieces, while they are in cache (``ok``: those pixels).
-    The other pixels get :func:`_lobe_moments` afterwards.
-    """
-
-    def __init__(self, lights: PixelLights, ws: Workspace, s: np.ndarray, *, saturation: float, band: float):
-        n = s.size
-        self.lights, self.ws, self.s, self.sat, self.band = lights, ws, s, np.float32(saturation), np.float32(band)
-        self.h8 = _scaled_half_vectors(lights) if lights.shared else None
-        self.mo = {"C": np.empty((3, n))}
-        self.mo.update({name: np.empty(n) for name in ("d", "e", "num", "den", "above")})
-        self.ok = np.empty(n, bool)
-
-    def __call__(self, sl: slice, ic: np.ndarray, g: np.ndarray, r: np.ndarray, rabs: np.ndarray,
-                 imin: np.ndarray) -> None:
-        k, m = ic.shape
-        mo, sc = self.mo, self.s[sl]
-        B, t = (a[:, :m] for a in self.ws.pieces(k, m)[:2])  # the plain sweep uses the third plane
-        self.ok[sl] = (rabs <= self.band * sc) & (imin > rabs)  # within the band, predicted lit (f >= i - |r|)
-        if np.isfinite(self.sat):
-            self.ok[sl] &= ic.max(axis=0) < self.sat
-        np.subtract(r, np.float32(EVIDENCE_FLOOR) * sc, out=t)  # residual test: the share above the fit
-        np.maximum(t, 0, out=t)
-        mo["num"][sl], mo["above"][sl], mo["den"][sl] = t.sum(axis=0), np.count_nonzero(t, axis=0), ic.sum(axis=0)
-        rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
-        if self.h8 is None:
-            np.subtract(ic, r, out=B)  # the prediction, for the per-pixel half factors
-        _lobe_image(self.lights, sl, B, g, np.float32(1) / rho, g[2] / rho, self.h8, B)
-        mo["C"][:, sl] = self.lights.take(sl).weighted_sum(B)
-        mo["d"][sl], mo["e"][sl] = np.einsum("kn,kn->n", B, B), np.einsum("kn,kn->n", B, ic)
-
-
-def gated_test(i: np.ndarray, s: np.ndarray, lights: PixelLights, ws: Workspace, *, shadow_threshold: float,
-               saturation: float, band: float, **shift) -> tuple:
-    """``robust``'s fit and :func:`lobe_shift`'s four outputs at it, the gated way.
-
-    :func:`~algorithms.normals.robust.gated_block` fits every pixel, with
-    the lobe test's moments of the pixels that need no trimming taken on
-    its plain sweep (:class:`_UnitTest`); the trimmed pixels, and those
-    whose test keeps fewer than all observations, get the test's own sweep
-    (:func:`_lobe_moments`) on their columns only. ``s (n,)``: the RMS
-    intensities, 1 where a pixel is dark. Returns ``fit``, ``valid (n,)``
-    (a non-singular, non-zero fit) and the shifts (``shift``: ``z_min``, ``min_count``,
-    ``lobe_observations``).
-    """
-    unit = _UnitTest(lights, ws, s, saturation=saturation, band=band)
-    fit, _, easy = gated_block(i, s, lights, ws, schedule=DEFAULT_SCHEDULE, shadow_threshold=shadow_threshold,
-                               highlight_threshold=1.3, min_observations=4, extra=unit)
-    n = s.size
-    mo = dict(unit.mo, b=fit.b.astype(np.float64), wii=fit.wii.copy(), count=fit.count.astype(np.float64),
-              clipped=np.zeros(n))
-    mo["A"] = np.broadcast_to(lights.o6.sum(axis=1, dtype=np.float64)[:, None], (6, n)).copy() \
-        if lights.shared else lights.o6.sum(axis=1).astype(np.float64)
-    rest = np.flatnonzero(~(easy & unit.ok))
-    if rest.size:
-        sub = _lobe_moments(np.take(i, rest, axis=1), s[rest], fit.g[:, rest], lights.take(rest), ws,
-                            shadow_threshold=shadow_threshold, saturation=saturation, band=band)
-        for name, val in sub.items():
-            mo[name][..., rest] = val
-    valid = fit.ok & (np.einsum("cn,cn->n", fit.g, fit.g) > 0)
-    return (fit, valid) + shifts_from_moments(mo, fit.g, **shift)
-
-
-def dictionary_correction(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, *,
-                          exponents: tuple[float, ...], shadow_threshold: float, saturation: float,
-                          band: float) -> np.ndarray:
-    """The Lambertian part of the sum-of-lobes fit with the lobes held at the normals of ``g (3, n)``: ``(3, n)``.
-
-    Per pixel, the linear least-squares fit of ``i_j = l_j . g' + sum_q c_q
-    B_qj``, ``c >= 0``, with the lobe images ``B_q = e_j [n.u_j > 0]
-    (n.h_j)^p_q`` of the dictionary at the current normal ``n = g / |g|``,
-    on the test's observations (lit, unclipped, within ``band`` x RMS of
-    the fit and predicted lit). ``g'`` is unconstrained, so it is solved
-    out (Schur complement of the 3 x 3 Lambertian system); the lobe
-    coefficients are an exact NNLS
-    (:func:`~algorithms.normals.gloss.nnls_active_set`). This is
-    :func:`lobe_shift`'s one-lobe correction with the refit's dictionary:
-    one linear solve instead of the refit's Levenberg-Marquardt iterations
-    (the lobes' dependence on the normal is not followed).
-    """
-    k, n = i.shape
-    f = lights.predict(g)
-    w = (i >= np.float32(shadow_threshold) * s) & (i < np.float32(saturation)) & (f > 0)
-    w &= np.abs(i - f) <= np.float32(band) * s
-    w = w.astype(np.float32)
-    rho = np.maximum(np.sqrt(np.einsum("cn,cn->n", g, g)), np.float32(1e-30))
-    geom = LobeGeometry(lights)
-    B, _, _ = basis_images(geom, g / rho, lobe_terms(exponents)[1:])
-    B = B.astype(np.float64) * w
-    wi = w * i
-    a, b, _ = lights.moments(w, wi)
-    inv, ok = sym3_inverse(a.astype(np.float64))
-    m = B.shape[0]
-    C = np.stack([lights.weighted_sum(B[q].astype(np.float32)) for q in range(m)], 1).astype(np.float64)  # (3, m, n)
-    Q = np.stack([sym3_apply(inv, C[:, q]) for q in range(m)], 1)  # A^-1 C
-    g0 = sym3_apply(inv, b.astype(np.float64))
-    M = np.empty((m, m, n))
-    for p_ in range(m):
-        for q in range(p_, m):
-            M[p_, q] = M[q, p_] = np.einsum("kn,kn->n", B[p_], B[q]) - np.einsum("cn,cn->n", C[:, p_], Q[:, q])
-    rhs = np.stack([np.einsum("kn,kn->n", B[q], i) for q in range(m)]) - np.einsum("cqn,cn->qn", C, g0)
-    for q in range(m):
-        M[q, q] = np.maximum(M[q, q], 0) + RIDGE * np.einsum("kn,kn->n", B[q], B[q]) + 1e-30
-    c = nnls_active_set(M, rhs, np.zeros((m, n)), full_start=True)
-    out = g0 - np.einsum("cqn,qn->cn", Q, c)
-    good = ok & np.isfinite(out).all(axis=0) & (np.einsum("cn,cn->n", out, out) > 0)
-    return np.where(good, out, g).astype(np.float32)
-
-
-def lobe_shift(i: np.ndarray, s: np.ndarray, g: np.ndarray, lights: PixelLights, ws: Workspace, *,
-               shadow_threshold: float, saturation: float, band: float, z_min: float,
-               min_count: int, lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """How far (deg) a lobe the data supports, or the clipped observations, move each normal ``g (3, n)``.
-
-    Returns three ``(n,)`` float32 arrays: the lobe shift, the clipping
-    shift and the residual test's evidence (the share of the lit intensity
-    above the fit beyond the noise floor, on pixels with at least
-    ``lobe_observations`` such observations; the previous test of ``auto``),
-    and ``g' (3, n)`` float32, the Lambertian part of the one-lobe fit (the
-    lobe-corrected scaled normal; ``g`` where the lobe is not significant).
-
-    Per pixel, the least-squares fit of ``i_j = l_j . g + c B_j`` (the
-    Lambertian term plus one broad lobe, :func:`_lobe_moments`) is solved
-    in closed form from the 3 x 3 Lambertian system ``A`` (Schur
-    complement): ``q = A^-1 C``, ``c = (e - C . A^-1 b) / (d - C . q)``,
-    ``g' = A^-1 b - c q``. The shift is the angle between ``g'`` and the
-    Lambertian ``A^-1 b``, counted only where the lobe is there: ``c > 0``
-    and significant, ``c / se(c) > z_min`` with ``se(c)^2 = sigma^2 / (d - C
-    . q)`` and ``sigma^2`` the residual variance of the pixel's own fit (so
-    the noise level comes from the data), on at least ``min_count``
-    observations. A Lambertian pixel, or one whose lobe the fit can absorb
-    without tilting the normal, scores 0. A pixel with clipped observations
-    scores at least the angle between ``g`` and ``A^-1 b`` (the fit without
-    them).
-    """
-    mo = _lobe_moments(i, s, g, lights, ws, shadow_threshold=shadow_threshold, saturation=saturation, band=band)
-    return shifts_from_moments(mo, g, z_min=z_min, min_count=min_count, lobe_observations=lobe_observations)
-
-
-def shifts_from_moments(mo: dict, g: np.ndarray, *, z_min: float, min_count: int,
-                        lobe_observations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`lobe_shift`'s closed form from the moments ``mo`` of :func:`_lobe_moments` (or :class:`_UnitTest`)."""
-    a, b, C, d, e, wii, cnt = (mo[name] for name in ("A", "b", "C", "d", "e", "wii", "count"))
-    inv, ok = sym3_inverse(a)
-    g0, q = sym3_apply(inv, b), sym3_apply(inv, C)
-    den = d - np.einsum("cn,cn->n", C, q)
-    good = ok & (den > 1e-12 * np.maximum(d, 1e-300)) & (cnt >= min_count)
-    den = np.where(good, den, 1.0)
-    coef = (e - np.einsum("cn,cn->n", C, g0)) / den
-    g1 = g0 - coef * q
-    rss = np.maximum(wii - np.einsum("cn,cn->n", g1, b) - coef * e, 0)
-    se = np.sqrt(rss / np.maximum(cnt - 4, 1) / den)
-    good &= (coef > 0) & (coef > z_min * se)
-    lobe = np.where(good, _angle_deg(g0, g1), 0)
-    # clipped observations bias the robust fit (it keeps those within its band): refit where dropping them moves it
-    clip = np.where(ok & (cnt >= min_count) & (mo["clipped"] > 0), _angle_deg(g.astype(np.float64), g0), 0)
-    evidence = np.where(mo["above"] >= lobe_observations, mo["num"] / np.maximum(mo["den"], 1e-30), 0)
-    corrected = np.where(good, g1, g).astype(np.float32)
-    return lobe.astype(np.float32), clip.astype(np.float32), evidence.astype(np.float32), corrected
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(n,)`` angles (deg) between the columns of ``a`` and ``b`` ``(3, n)``."""
-    cos = np.einsum("cn,cn->n", a, b) / np.sqrt(np.maximum(np.einsum("cn,cn->n", a, a)
-                                                           * np.einsum("cn,cn->n", b, b), 1e-300))
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    g, tests = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    conf, resid, code = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int8)
+    thresholds = np.array([shift_threshold, refit_threshold, linear_threshold, clip_threshold, gloss_threshold],
+                          np.float64)
+    _gate_kernel.auto_block(i if i.dtype == np.float32 else i.astype(np.float32), planes, shared,
+                            float(shadow_threshold), float(saturation), float(band), float(z_min), float(min_count),
+                            float(lobe_observations), thresholds, bool(linear), np.asarray(exponents, np.float64),
+                            g, conf, resid, code, tests)
+    return g, conf, resid, code, tests
 
 
 @dataclass(frozen=True)
@@ -465,7 +202,7 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         RMS inlier residual) on the pixels it kept, those of ``gloss`` on the
         refitted ones; ``stats['gloss_fraction']`` is the share of the
         solved pixels refitted, ``linear_fraction`` the share given the
-        linear sum-of-lobes correction (:func:`dictionary_correction`), ``iterations`` the robust passes plus the
+        linear sum-of-lobes correction (:func:`auto_block`), ``iterations`` the robust passes plus the
         refit's Levenberg-Marquardt iterations.
     """
     nw = default_workers(p.workers)
@@ -474,43 +211,25 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
     mild_count: list[int] = []
     linear_count: list[int] = []
     ambient = ambient_separable(stack)
-    linear = ambient and p.linear_threshold > p.shift_threshold  # the lights can tell the lobes from the diffuse term
-    local = threading.local()
-    min_count = OBSERVATIONS_PER_UNKNOWN * (len(p.exponents) + 3)  # what the refit needs (diffuse + lobes + 2)
+    opts = dict(shadow_threshold=p.shadow_threshold, saturation=sat, band=p.test_band, z_min=p.lobe_z,
+                min_count=OBSERVATIONS_PER_UNKNOWN * (len(p.exponents) + 3),  # what the refit needs (diffuse + lobes + 2)
+                lobe_observations=p.lobe_observations, shift_threshold=p.shift_threshold,
+                refit_threshold=p.refit_threshold, linear_threshold=p.linear_threshold,
+                clip_threshold=p.clip_threshold, gloss_threshold=p.gloss_threshold, exponents=p.exponents,
+                linear=ambient and p.linear_threshold > p.shift_threshold)  # the lights tell the lobes from the diffuse
 
-    def robust_kernel(blk: Block, lights: PixelLights) -> BlockOut:
-        if not hasattr(local, "ws"):
-            local.ws = Workspace()
-        i = blk.intensities
-        s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(i.shape[0]))
-        lit = s > 0
-        fit, valid, shift, clip, ev, g1 = gated_test(
-            i, np.where(lit, s, np.float32(1)), lights, local.ws, shadow_threshold=p.shadow_threshold,
-            saturation=sat, band=p.test_band, z_min=p.lobe_z, min_count=min_count,
-            lobe_observations=p.lobe_observations)
-        valid &= lit
-        hit = (shift > np.float32(max(p.shift_threshold, p.refit_threshold))) | (clip > np.float32(p.clip_threshold))
-        hit |= ev > np.float32(p.gloss_threshold) if p.gloss_threshold < 1 else False
-        mild = valid & ~hit & (shift > np.float32(p.shift_threshold))  # the one-lobe fit's correction suffices
-        g = np.where(mild, g1, fit.g)
-        if linear:  # lobe-shift and clipping pixels without residual evidence: the linear correction, not the refit
-            lin = valid & hit & (shift <= np.float32(p.linear_threshold))  # clipped ones too: it leaves them out
-            lin &= ~(ev > np.float32(p.gloss_threshold)) if p.gloss_threshold < 1 else True
-            idx = np.flatnonzero(lin)
-            if idx.size:
-                g[:, idx] = dictionary_correction(np.take(i, idx, axis=1), s[idx], fit.g[:, idx], lights.take(idx),
-                                                  exponents=p.exponents, shadow_threshold=p.shadow_threshold,
-                                                  saturation=sat, band=p.test_band)
-                hit &= ~lin
-            linear_count.append(idx.size)
-        flagged.append(blk.index[valid & hit])
-        mild_count.append(int(mild.sum()))
-        resid = np.sqrt(fit.residual_sq() / np.maximum(fit.count, 1))
-        return BlockOut(np.where(valid, g, 0).T.copy(), np.where(valid, fit.count / np.float32(i.shape[0]), 0),
-                        np.where(valid, resid, 0).astype(np.float32), np.full(i.shape[1], 2, np.int32), valid)
+    def robust_kernel(blk: Block, lights: np.ndarray) -> BlockOut:
+        from algorithms.normals._gate_kernel import LINEAR, MILD, REFIT
+
+        g, conf, resid, code, _ = auto_block(blk.intensities, lights, **opts)
+        flagged.append(blk.index[code == REFIT])
+        mild_count.append(int(np.count_nonzero(code == MILD)))
+        linear_count.append(int(np.count_nonzero(code == LINEAR)))
+        n = g.shape[0]
+        return BlockOut(g, conf, resid, np.full(n, 2, np.int32), (g != 0).any(axis=1))
 
     block = p.chunk_pixels if stack.lights.is_distant else min(p.chunk_pixels, NEAR_FIELD_BLOCK)
-    res, summary = solve_blocks(stack, robust_kernel, chunk_pixels=block, workers=nw)
+    res, summary = solve_blocks(stack, robust_kernel, chunk_pixels=block, workers=nw, raw_lights=True)
     sel = np.sort(np.concatenate(flagged)) if flagged else np.zeros(0, np.int64)
     if stack.mask is not None:
         sel = sel[stack.mask.ravel()[sel]]

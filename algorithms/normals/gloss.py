@@ -67,7 +67,6 @@ References
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,7 +83,7 @@ from algorithms.normals._robust_common import (
     sym3_inverse,
     solve_blocks,
 )
-from algorithms.normals.robust import DEFAULT_SCHEDULE, Workspace, gated_block
+from algorithms.normals.robust import robust_fit
 from algorithms.stack import ImageStack
 
 #: default lobe exponents of the ``n.h`` dictionary
@@ -678,12 +677,9 @@ def solve_gloss(stack: ImageStack, p: GlossParams) -> NormalResult:
     opts = dict(terms=p.terms(), max_iter=p.max_iter, outlier_band=p.outlier_band, saturation=sat,
                 shadow_threshold=p.shadow_threshold, inlier_threshold=p.inlier_threshold)
     shares: list[np.ndarray] = []
-    local = threading.local()
 
     def kernel(blk: Block, lights: PixelLights) -> BlockOut:
-        if not hasattr(local, "ws"):
-            local.ws = Workspace()
-        out, share, fitted = gloss_block(blk.intensities, lights, local.ws, **opts)
+        out, share, fitted = gloss_block(blk.intensities, lights, **opts)
         shares.append((share, fitted))
         return out
 
@@ -725,16 +721,15 @@ def clip_level(stack: ImageStack) -> float:
     return float("inf")
 
 
-def robust_start(i: np.ndarray, lights: PixelLights, ws: Workspace, shadow_threshold: float):
-    """The ``robust`` solver's fit of a block: ``s (n,)`` RMS intensities (1 where dark), ``fit``, ``valid (n,)``."""
+def robust_start(i: np.ndarray, lights: PixelLights, shadow_threshold: float):
+    """The ``robust`` solver's fit of a block: ``s (n,)`` RMS intensities (1 where dark), ``g (3, n)``, ``valid (n,)``."""
     k = i.shape[0]
     s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(k))
     valid = s > 0
     s = np.where(valid, s, np.float32(1)).astype(np.float32)
-    fit, _, _ = gated_block(i, s, lights, ws, schedule=DEFAULT_SCHEDULE, shadow_threshold=shadow_threshold,
-                            highlight_threshold=1.3, min_observations=4)
-    valid &= fit.ok & (np.einsum("cn,cn->n", fit.g, fit.g) > 0)
-    return s, fit, valid
+    g = np.ascontiguousarray(robust_fit(i, lights, shadow_threshold=shadow_threshold)[0].T)
+    valid &= np.einsum("cn,cn->n", g, g) > 0
+    return s, g, valid
 
 
 #: a pixel's constant (ambient) term is fitted only where its usable light directions tell it from the diffuse
@@ -830,8 +825,8 @@ def refine(
     return BlockOut(g, conf, np.where(valid, resid, 0).astype(np.float32), iters, conv | (valid & ~fitted)), share, fitted
 
 
-def gloss_block(i: np.ndarray, lights: PixelLights, ws: Workspace, **opts) -> tuple[BlockOut, np.ndarray, np.ndarray]:
+def gloss_block(i: np.ndarray, lights: PixelLights, **opts) -> tuple[BlockOut, np.ndarray, np.ndarray]:
     """One block: robust start, then :func:`refine`; the :class:`BlockOut`, lobe share and ``fitted`` of valid pixels."""
-    s, fit, valid = robust_start(i, lights, ws, opts["shadow_threshold"])
-    out, share, fitted = refine(i, s, fit.g, valid, lights, **opts)
+    s, g, valid = robust_start(i, lights, opts["shadow_threshold"])
+    out, share, fitted = refine(i, s, g, valid, lights, **opts)
     return out, share[valid], fitted[valid]

@@ -123,10 +123,7 @@ def test_ambient_offset_is_modelled_where_the_lights_separate_it():
 
 def test_lobe_shift_sees_lobes_not_noise():
     """The shift test: 0 on a noisy Lambertian sphere (the lobe is not significant), degrees on a GGX one."""
-    from algorithms.normals._robust_common import PixelLights
-    from algorithms.normals.auto import lobe_shift
-    from algorithms.normals.gloss import robust_start
-    from algorithms.normals.robust import Workspace
+    from algorithms.normals.auto import auto_block
 
     out = {}
     for name in ("lambertian-sphere", "ggx-r0.35-sphere"):
@@ -134,10 +131,9 @@ def test_lobe_shift_sees_lobes_not_noise():
         st = sc.stack
         m = st.solve_mask().ravel()
         i = np.ascontiguousarray(st.frames.reshape(st.k, -1)[:, m])
-        lights = PixelLights(st.lights.matrix())
-        s, fit, valid = robust_start(i, lights, Workspace(), 0.05)
-        out[name] = lobe_shift(i, s, fit.g, lights, Workspace(), shadow_threshold=0.05, saturation=np.inf,
-                               band=0.25, z_min=3.0, min_count=14, lobe_observations=5)[0][valid]
+        g, _, _, _, tests = auto_block(i, st.lights.matrix(), shadow_threshold=0.05, saturation=np.inf, band=0.25,
+                                       z_min=3.0, min_count=14, lobe_observations=5)
+        out[name] = tests[(g != 0).any(axis=1), 0]
     assert np.mean(out["lambertian-sphere"] > 1.0) < 0.01, np.percentile(out["lambertian-sphere"], 99)
     assert np.median(out["ggx-r0.35-sphere"]) > 1.0, np.median(out["ggx-r0.35-sphere"])
 

@@ -290,18 +290,20 @@ def test_sym3_inverse_matches_numpy():
     np.testing.assert_allclose(sym3_apply(inv[:, 3:], b).T, np.einsum("nij,jn->ni", ref, b), rtol=1e-9, atol=1e-12)
 
 
-def test_robust_sweeps_in_pieces_equal_one_piece(domes, monkeypatch):
-    """Blocks larger than a sweep piece (only on big images by default) give the same answer."""
-    import algorithms.normals.robust as robust
-
+def test_robust_per_pixel_kernel_does_not_depend_on_blocks_or_tiles(domes):
+    """The compiled kernel fits each pixel on its own: blocks of any size (across its 64-pixel tiles, a last short
+    tile, a masked gather) and either thread count give identical results, bit for bit."""
     st = domes[24].stack
     whole = solve(st, "robust", workers=1)
-    monkeypatch.setattr(robust, "PIECE", 1000)  # 6400-pixel block: 7 pieces, the last one short
-    pieces = solve(st, "robust", workers=1)
-    np.testing.assert_array_equal(pieces.albedo > 0, whole.albedo > 0)
-    # (not angular_error_deg: arccos of float32 dots near 1 has a ~0.03 deg floor)
-    np.testing.assert_allclose(pieces.normals, whole.normals, atol=1e-6)
-    np.testing.assert_allclose(pieces.confidence, whole.confidence)
+    for chunk, workers in ((777, 2), (64, 1), (65, 2)):
+        part = solve(st, "robust", chunk_pixels=chunk, workers=workers)
+        for name in ("normals", "albedo", "confidence", "residual"):
+            np.testing.assert_array_equal(getattr(part, name), getattr(whole, name), err_msg=f"{name} {chunk}")
+    mask = np.zeros(st.shape, bool)
+    mask[::3, 1::2] = True  # a sparse mask: the blocks are gathered (contiguous) copies, not views
+    sub = solve(ImageStack(st.frames, st.lights, mask), "robust")
+    np.testing.assert_array_equal(sub.normals[mask], whole.normals[mask])
+    assert not sub.normals[~mask].any()
 
 
 
