@@ -165,8 +165,9 @@ def _submit_in_background(pool: ProcessPoolExecutor, closing: threading.Event, f
 
 
 #: Modules the fork server imports once, before it forks the workers (``__main__``: the daemon's own
-#: script, which each worker would otherwise import again; the pipeline: numpy, scipy, OpenCV, the solvers)
-PRELOAD = ["__main__", "algorithms.pipeline", "server.workers"]
+#: script, which each worker would otherwise import again; the pipeline: numpy, scipy, OpenCV, the solvers;
+#: :mod:`server.warm_kernels`: the solvers' compiled kernels, loaded or compiled once, inherited by every worker)
+PRELOAD = ["__main__", "algorithms.pipeline", "server.workers", "server.warm_kernels"]
 
 
 def _context():

@@ -52,6 +52,22 @@ def test_workers_exit_when_only_the_main_process_is_killed():
         os.killpg(proc.pid, signal.SIGKILL) if _group_alive(proc.pid) else None
 
 
+@pytest.mark.timeout(900)
+def test_workers_inherit_the_warmed_kernels_and_the_daemon_never_imports_numba():
+    """The fork server runs the solvers' kernel warm-up (server.warm_kernels) before it forks a worker, so a
+    worker has it done; the daemon's own process imports neither that module nor numba. (900 s: on a fresh
+    install the warm-up compiles the kernels; later it loads numba's cache.)"""
+    code = "import sys, server.app; print('numba' in sys.modules, 'server.warm_kernels' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["False", "False"], out.stderr
+    pool = WorkerPool(1)
+    try:
+        warmed = "__import__('sys').modules['server.warm_kernels'].SECONDS is not None"
+        assert pool._pool.submit(eval, warmed).result(900) is True
+    finally:
+        pool.close()
+
+
 def test_a_pool_being_closed_starts_nothing_more():
     """A hand-over after close() fails at once instead of starting a fork server for a pool that is gone
     (a daemon stopped during its start waited seconds for one to import the pipeline)."""
