@@ -49,6 +49,7 @@ def warm_up() -> float:
     import numpy as np
 
     from algorithms.normals.auto import auto_block
+    from algorithms.normals.gloss import warm_up_refit
     from algorithms.normals.robust import robust_fit
 
     t0 = time.perf_counter()
@@ -59,4 +60,5 @@ def warm_up() -> float:
     for i in (block, block[:, ::2]):
         robust_fit(i, lights)
         auto_block(i, lights)
+    warm_up_refit()
     return time.perf_counter() - t0

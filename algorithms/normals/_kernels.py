@@ -2,10 +2,10 @@
 
 Small dense linear algebra in registers, called from the per-pixel loops of
 the kernel modules (``_gate_kernel``: ``robust``'s gated fit and ``auto``'s
-tests): the closed-form inverse of a symmetric 3 x 3 matrix (the Lambertian
-normal equations), and an exact non-negative least-squares solve of a small
-(``m <= 16``) positive definite system by the active-set method of Lawson &
-Hanson. Everything is float64, one pixel per call: the callers loop over
+tests; ``_refit_kernel``: the sum-of-lobes refit): the closed-form inverse
+and smallest eigenvalue of a symmetric 3 x 3 matrix, and an exact
+non-negative least-squares solve of a small (``m <= 16``) positive definite
+system by the active-set method of Lawson & Hanson (cold or warm-started). Everything is float64, one pixel per call: the callers loop over
 the pixels of a block inside compiled code.
 
 Imported only by the kernel modules (numba's import costs about 0.3 s): the
@@ -30,7 +30,7 @@ from algorithms.normals._linalg import sym3_cofactors
 SINGULAR = 1e-12
 
 #: a coefficient outside the NNLS support joins it when its gradient exceeds this fraction of
-#: ``sqrt(G_qq c . x)`` (as :data:`algorithms.normals.gloss.NNLS_KKT`)
+#: ``sqrt(G_qq c . x)``
 NNLS_KKT = 1e-6
 
 #: the kernels' entry points (called from Python on a block: the GIL is released) and their larger helpers
@@ -113,18 +113,28 @@ def _solve_support(G, c, act, z, L):
 def nnls(G, c, x, act, bad, z, L):
     """Exact ``min x^T G x - 2 c^T x, x >= 0`` for one pixel's ``G (m, m)`` (positive definite), in place on ``x``.
 
-    Lawson & Hanson's active-set method from the full support (as
-    ``gloss.nnls_active_set(..., full_start=True)``): solve on the support;
-    if that is infeasible, step from ``x`` towards it up to the first
-    coefficient that reaches zero, which leaves the support; if feasible,
-    add the most violated coefficient (KKT gradient above
-    :data:`NNLS_KKT`) or stop. At most ``3 m`` passes. ``act``, ``bad``
-    (bool), ``z`` ``(m,)`` and ``L (m, m)`` are scratch.
+    Lawson & Hanson's active-set method from the full support and ``x = 0``
+    (:func:`nnls_from`). ``act``, ``bad`` (bool), ``z`` ``(m,)`` and ``L (m,
+    m)`` are scratch.
     """
-    m = c.size
-    for q in range(m):
+    for q in range(c.size):
         act[q] = True
         x[q] = 0.0
+    nnls_from(G, c, x, act, bad, z, L)
+
+
+@jit
+def nnls_from(G, c, x, act, bad, z, L):
+    """Lawson & Hanson's active-set NNLS of one pixel from the feasible ``x`` and the support ``act``, in place.
+
+    Each pass solves on the support; if that is infeasible, it steps from
+    ``x`` towards the solution up to the first coefficient that reaches
+    zero, which leaves the support; if feasible, it adds the most violated
+    coefficient (KKT gradient above :data:`NNLS_KKT`) or stops. At most
+    ``3 m`` passes. A warm start (the support of the previous solution, as
+    the refit's iterations have) usually needs one pass.
+    """
+    m = c.size
     for _ in range(3 * m):
         _solve_support(G, c, act, z, L)
         infeasible = False
@@ -162,3 +172,21 @@ def nnls(G, c, x, act, bad, z, L):
         if best < 0:
             return
         act[best] = True
+
+
+@vjit
+def sym3_min_eigenvalue(a00, a01, a02, a11, a12, a22):
+    """The smallest eigenvalue of a symmetric 3 x 3 matrix, in closed form (trigonometric solution of the
+    characteristic cubic; O. K. Smith, "Eigenvalues of a symmetric 3 x 3 matrix", CACM 4(4), 1961)."""
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    if off == 0.0:
+        return min(a00, min(a11, a22))
+    q = (a00 + a11 + a22) / 3.0
+    p = math.sqrt(((a00 - q) * (a00 - q) + (a11 - q) * (a11 - q) + (a22 - q) * (a22 - q) + 2.0 * off) / 6.0)
+    if p == 0.0:
+        return q
+    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
+    b01, b02, b12 = a01 / p, a02 / p, a12 / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(min(max(r, -1.0), 1.0)) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)

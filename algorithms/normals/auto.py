@@ -55,15 +55,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from algorithms.normals._common import Block, default_workers, make_block, map_blocks
+from algorithms.normals._common import Block, default_workers, map_blocks
 from algorithms.normals._params import CHUNK_PIXELS, INLIER_THRESHOLD, MAX_ITER, WORKERS, SolverParams, param
 from algorithms.normals._registry import NormalResult, register
-from algorithms.normals._robust_common import BlockOut, PixelLights, planar_block, solve_blocks
+from algorithms.normals._robust_common import BlockOut, PixelLights, solve_blocks
 from algorithms.normals.gloss import (
     AMBIENT_SPREAD,
     DEFAULT_EXPONENTS,
     GLOSS_BLOCK,
     OBSERVATIONS_PER_UNKNOWN,
+    RefitLights,
     clip_level,
     lobe_terms,
     refine,
@@ -251,7 +252,7 @@ def ambient_separable(stack: ImageStack) -> bool:
     :data:`~algorithms.normals.gloss.AMBIENT_SPREAD` (near-field lights: the
     directions from the image centre); the refit then models an ambient
     offset, on the pixels whose own usable lights spread that far
-    (:func:`~algorithms.normals.gloss.ambient_pixels`). A ring at one
+    (:func:`~algorithms.normals.gloss.refine`). A ring at one
     elevation (``ring24``, ``quad4``, ``scanner4``) cannot.
     """
     d = stack.lights.directions if stack.lights.is_distant else stack.lights.mean_directions(stack.shape)
@@ -272,7 +273,7 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     """Refit the flat pixels ``sel`` of ``res`` with the sum-of-lobes model from their robust normals, in place.
 
     The refit's coefficients are exact non-negative least squares
-    (:func:`~algorithms.normals.gloss.nnls_active_set`); with ``ambient``
+    (:func:`~algorithms.normals.gloss.refine` with ``exact``); with ``ambient``
     (:func:`ambient_separable`) the model has a constant (ambient) term
     too, on the pixels whose usable lights separate it.
 
@@ -284,17 +285,17 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     opts = dict(terms=lobe_terms(p.exponents, ambient=ambient), max_iter=p.max_iter, outlier_band=p.outlier_band,
                 shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
                 tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True)
-    grey = stack.grey()
+    k, (h, w) = stack.k, stack.shape
+    flat = stack.grey().reshape(k, h * w)
     normals, albedo = res.normals.reshape(-1, 3), res.albedo.reshape(-1)
     conf, resid = res.confidence.reshape(-1), res.residual.reshape(-1)
     its: list[np.ndarray] = []
 
     def run(idx: np.ndarray) -> None:
-        blk = make_block(stack, idx, grey) if stack.lights.is_distant else planar_block(stack, idx, grey)
-        i = np.ascontiguousarray(blk.intensities)
-        s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(i.shape[0]))
+        i = np.take(flat, idx, axis=1)
+        s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(k))
         g0 = np.ascontiguousarray((normals[idx] * albedo[idx, None]).T)
-        out, _, _ = refine(i, s, g0, np.ones(idx.size, bool), PixelLights(blk.lights), **opts)
+        out, _, _ = refine(i, s, g0, np.ones(idx.size, bool), RefitLights.of(stack.lights, idx, (h, w)), **opts)
         rho = np.sqrt(np.einsum("nc,nc->n", out.g, out.g))
         normals[idx] = out.g / np.maximum(rho, np.float32(1e-30))[:, None]
         albedo[idx], conf[idx], resid[idx] = rho, out.confidence, out.residual

@@ -10,7 +10,7 @@ from algorithms.errors import StackError
 from algorithms.lights import DistantLights
 from algorithms.normals import available, solve
 from algorithms.normals._params import ParamError
-from algorithms.normals.gloss import clip_level, lobe_terms, solve_spd
+from algorithms.normals.gloss import clip_level, lobe_terms
 from algorithms.render import carton
 from algorithms.render.zoo import render_family
 from algorithms.stack import ImageStack
@@ -160,81 +160,6 @@ def test_bad_input():
         solve(ImageStack(st.frames[:2], st.lights.subset([0, 1])), "gloss")
 
 
-def test_solve_spd_matches_numpy():
-    rng = np.random.default_rng(1)
-    m = rng.normal(size=(50, 5, 5))
-    m = m @ m.transpose(0, 2, 1) + 0.1 * np.eye(5)
-    b = rng.normal(size=(50, 5, 2))
-    x = solve_spd(np.moveaxis(m, 0, -1), np.moveaxis(b, 0, -1))
-    np.testing.assert_allclose(np.moveaxis(x, -1, 0), np.linalg.solve(m, b), rtol=1e-8, atol=1e-10)
-
-
-def test_solve_spd_on_a_support_is_the_masked_system():
-    """``solve_spd(G, b, act)`` solves ``masked_system(G, act)`` without forming it."""
-    from algorithms.normals.gloss import masked_system
-
-    rng = np.random.default_rng(2)
-    m = rng.normal(size=(200, 5, 7))
-    G = np.moveaxis(m @ m.transpose(0, 2, 1) + 0.1 * np.eye(5), 0, -1)
-    act = rng.random((5, 200)) < 0.6
-    b = np.where(act[:, None], rng.normal(size=(5, 3, 200)), 0)
-    np.testing.assert_allclose(solve_spd(G, b, act), solve_spd(masked_system(G, act), b), rtol=1e-10, atol=1e-12)
-
-
-@pytest.mark.parametrize("start", ["diffuse", "full", "warm"])
-def test_active_set_nnls_is_exact(start):
-    """Batched Lawson-Hanson against scipy's NNLS, pixel by pixel, from the diffuse-only start (with the
-    diffuse or the full support) and from a perturbed solution (the refit's warm start); the
-    coordinate-descent sweeps stay above its minimum."""
-    from scipy.optimize import nnls as scipy_nnls
-
-    from algorithms.normals.gloss import nnls, nnls_active_set
-
-    rng = np.random.default_rng(3)
-    a, k, n = 5, 24, 400
-    B = rng.random((a, k, n)) ** rng.integers(1, 40, (a, 1, 1))
-    y = (B[0] * rng.random(n) + 0.3 * B[2] * rng.random(n) - 0.2 * B[3] * rng.random(n)
-         + 0.01 * rng.standard_normal((k, n)))
-    G, c = np.einsum("akn,bkn->abn", B, B), np.einsum("akn,kn->an", B, y)
-    ref = np.array([scipy_nnls(B[:, :, j].T, y[:, j])[0] for j in range(n)]).T
-    x0 = np.zeros((a, n))
-    x0[0] = 1
-    if start == "warm":
-        x0 = np.maximum(ref + 0.05 * rng.standard_normal(ref.shape) * (ref > 0), 0)
-    x = nnls_active_set(G, c, x0.copy(), full_start=start == "full")
-    np.testing.assert_allclose(x, ref, atol=1e-9)
-    assert (x >= 0).all() and ((ref > 0).sum(axis=0) > 1).mean() > 0.3  # lobes in the support, not only diffuse
-
-    def objective(v):
-        return np.einsum("an,abn,bn->n", v, G, v) - 2 * np.einsum("an,an->n", c, v)
-
-    assert (objective(nnls(G, c, x0.copy(), 6)) - objective(x) > -1e-12).all()
-
-
-def test_ambient_term_only_where_the_usable_lights_spread():
-    """The constant basis image is 1 on pixels whose usable light directions spread in every direction, 0 on a
-    ring at one elevation (or where too few observations are left)."""
-    from algorithms.normals._robust_common import PixelLights
-    from algorithms.normals.gloss import LobeGeometry, ambient_pixels, basis_images
-
-    rng = np.random.default_rng(6)
-    elev, azim = np.radians(rng.uniform(25, 75, 24)), rng.uniform(0, 2 * np.pi, 24)
-    spread = np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], axis=1)
-    ring = spread.copy()
-    ring[:, :2] *= np.cos(np.radians(55)) / np.cos(elev)[:, None]
-    ring[:, 2] = np.sin(np.radians(55))
-    usable = np.ones((24, 3), bool)
-    usable[:20, 2] = False  # 4 observations left: no spread to speak of
-    assert ambient_pixels(LobeGeometry(PixelLights(spread.astype(np.float32))), usable).tolist() == [1, 1, 0]
-    ring_geom = LobeGeometry(PixelLights(ring.astype(np.float32)))
-    assert not ambient_pixels(ring_geom, usable).any()
-    geom = LobeGeometry(PixelLights(spread.astype(np.float32)))
-    geom.ambient = np.float32([1, 0, 1])
-    B, _, _ = basis_images(geom, np.float32([[0, 0.1, 0], [0, 0, 0.1], [1, 0.99, 0.99]]), lobe_terms((4.0,), ambient=True))
-    assert B.shape == (3, 24, 3) and (B[2][:, [0, 2]] == 1).all() and not B[2][:, 1].any()
-    assert (geom.take(np.array([1, 2])).ambient == [0, 1]).all()
-
-
 def test_clipped_observations_leave_the_fit(glossy):
     """The zoo's 16-bit GGX sphere clips its highlights at 1.0: detected, and the fit is better without them."""
     sc = glossy["ggx-r0.35-sphere"]
@@ -256,49 +181,6 @@ def test_too_few_lights_keep_the_robust_normal():
     mask = sc.stack.solve_mask()
     assert angular_error_deg(res.normals, rob.normals, mask).max() < 0.1  # float32 arccos floor 0.02-0.04 deg
     assert solve(render_family("ggx-r0.2-sphere", 48, seed=1).stack, "gloss").stats["fitted_fraction"] > 0.9
-
-
-def _random_state(rng, npx: int):
-    from algorithms.normals.gloss import _State
-
-    shapes = {"n": (3, npx), "theta": (5, npx), "B": (5, 24, npx), "cl": (24, npx), "x": (24, npx),
-              "G": (5, 5, npx), "r": (24, npx), "cost": (npx,)}
-    return _State(**{name: rng.normal(size=shape).astype(np.float64 if name in ("theta", "G", "cost") else np.float32)
-                     for name, shape in shapes.items()})
-
-
-@pytest.mark.parametrize("accepted", [0.05, 0.3, 0.7, 0.95])
-def test_state_merge_keeps_the_accepted_candidates_and_the_rest_of_the_live_pixels(accepted):
-    """Whichever state it copies into (few or many accepted steps, scattered or masked copies), the merged
-    state holds the candidate at the accepted pixels and the previous state at the other live ones."""
-    import copy
-
-    from algorithms.normals.gloss import _State
-
-    rng = np.random.default_rng(4)
-    npx = 400
-    st, cand = _random_state(rng, npx), _random_state(rng, npx)
-    live = rng.random(npx) < 0.8
-    better = live & (rng.random(npx) < accepted)
-    ref_st, ref_cand = copy.deepcopy(st), copy.deepcopy(cand)
-    out = _State.merge(st, cand, better, live)
-    for name in _State.__slots__:
-        np.testing.assert_array_equal(getattr(out, name)[..., better], getattr(ref_cand, name)[..., better])
-        np.testing.assert_array_equal(getattr(out, name)[..., live & ~better], getattr(ref_st, name)[..., live & ~better])
-
-
-def test_masked_system_is_the_support_block_and_the_identity():
-    from algorithms.normals.gloss import masked_system
-
-    rng = np.random.default_rng(5)
-    G = rng.normal(size=(5, 5, 300))
-    act = rng.random((5, 300)) < 0.6
-    M = masked_system(G, act)
-    for p in range(300):
-        a = act[:, p]
-        np.testing.assert_array_equal(M[:, :, p][np.ix_(a, a)], G[:, :, p][np.ix_(a, a)])
-        np.testing.assert_array_equal(M[:, :, p][np.ix_(~a, ~a)], np.eye(int((~a).sum())))
-        assert not M[:, :, p][np.ix_(a, ~a)].any() and not M[:, :, p][np.ix_(~a, a)].any()
 
 
 def test_clip_level_needs_a_plateau_not_one_bright_value():

@@ -1,0 +1,463 @@
+"""The sum-of-lobes refit of ``gloss`` and ``auto`` as a compiled per-pixel kernel (numba).
+
+One call fits a block of pixels: a loop over the pixels inside compiled
+code, each pixel's variable-projection Levenberg-Marquardt fit of
+
+    I_j = e_j [n.u_j > 0] ( rho n.u_j + sum_q c_q (n.h_j)^p_q (n.u_j)^c_q ) (+ an ambient constant)
+
+run as scalar code over its ``k`` observations and ``a = 1 + m (+ 1)``
+coefficients (the model, the damping rule, the stopping rules, the shadow,
+clipping and outlier rules of :func:`algorithms.normals.gloss.refine`,
+which validates, allocates and calls it). Distant lights share one ``(k,
+3)`` matrix; near-field lights are built per pixel inside the kernel from
+the LED geometry (``q_j - p`` over ``|q_j - p|^3``, times the LED's
+``cos^mu`` lobe: :meth:`algorithms.lights.NearFieldLights.planar_vectors`
+in float64), so no ``(9, k, n)`` light planes are formed.
+
+Every function is ``@njit(cache=True, nogil=True, error_model="numpy")``: the first call
+compiles (cached next to the module, see :func:`warm_up`), and the kernel
+runs without the GIL on the solvers' block threads.
+
+References
+----------
+.. [1] G. Golub, V. Pereyra, "The differentiation of pseudo-inverses and
+   nonlinear least squares problems whose variables separate", SIAM J.
+   Numer. Anal. 10(2), 1973 (variable projection).
+.. [2] D. W. Marquardt, "An algorithm for least-squares estimation of
+   nonlinear parameters", J. SIAM 11(2), 1963.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from algorithms.normals._kernels import _solve_support, nnls_from, sym3_apply, sym3_inverse, sym3_min_eigenvalue
+
+#: basis values below this are 0: ``(n.h)^256`` of a light far from the normal would otherwise reach the
+#: subnormal range, where every product costs a microcode assist (the basis took 2.8 us per pixel and evaluation
+#: instead of about 0.3); float32 (the numpy refit's precision) could not hold them either
+TINY = 1e-100
+
+#: layout of the ``opts`` float64 vector of the kernels
+OPTS = ("max_iter", "shadow_threshold", "outlier_band", "saturation", "inlier_threshold", "tol", "damping_start",
+        "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown")
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _basis(n, u, h, e, m, tp, tc, ip, amb, B, cl, x, sq):
+    """Basis images ``B (a, k)`` (first ``m`` observations) of the unit normal ``n (3,)``; ``cl``, ``x``:
+    ``n.u``, ``n.h`` clipped to ``[1e-6, 1]``. Integer lobe exponents (``ip >= 0``) are products of the squarings
+    ``x^(2^b)`` (``sq``: scratch), others ``exp(p log x)``; values below :data:`TINY` are 0."""
+    a = tp.shape[0]
+    top = 0
+    for q in range(a):
+        top = max(top, ip[q])
+    nsq = 0
+    while (1 << nsq) <= top:
+        nsq += 1
+    lg = np.zeros(a, np.int64)  # log2 of the power-of-two exponents
+    for q in range(a):
+        while ip[q] > 0 and (1 << (lg[q] + 1)) <= ip[q]:
+            lg[q] += 1
+    for j in range(m):
+        c = n[0] * u[j, 0] + n[1] * u[j, 1] + n[2] * u[j, 2]
+        xx = n[0] * h[j, 0] + n[1] * h[j, 1] + n[2] * h[j, 2]
+        lit = e[j] if c > 0 else 0.0
+        c = min(max(c, 1e-6), 1.0)
+        xx = min(max(xx, 1e-6), 1.0)
+        cl[j], x[j] = c, xx
+        v = xx
+        for b in range(nsq):
+            sq[b] = v if v >= TINY else 0.0
+            v = sq[b] * sq[b]
+        for q in range(a):
+            if tp[q] == 0:
+                B[q, j] = lit * c if tc[q] != 0 else amb
+                continue
+            bits = ip[q]
+            if bits < 0:
+                pw = math.exp(tp[q] * math.log(xx))
+            elif bits & (bits - 1) == 0:  # a power of two: one of the squarings
+                pw = sq[lg[q]]
+            else:
+                pw, b = 1.0, 0
+                while bits > 0:
+                    if bits & 1:
+                        pw *= sq[b]
+                    bits >>= 1
+                    b += 1
+            v = lit * pw * c if tc[q] != 0 else lit * pw
+            B[q, j] = v if v >= TINY else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _evaluate(st, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps, cold,
+              c, act, bad, z, L, sq):
+    """State ``st`` at its normal ``ns[st]``: basis ``Bs[st]``, Gram matrix ``Gs[st]`` (with the lobes' ridge),
+    coefficients ``ths[st]`` (warm-started, in place) and residuals ``rs[st]`` over the first ``m``
+    observations; returns the weighted cost. ``exact``: Lawson-Hanson NNLS (from the full support when
+    ``cold``), else one solve on the support and ``sweeps`` sweeps of projected coordinate descent."""
+    a = tp.shape[0]
+    B, G, theta, r = Bs[st], Gs[st], ths[st], rs[st]
+    _basis(ns[st], u, h, e, m, tp, tc, ip, amb, B, cls[st], xs[st], sq)
+    for p in range(a):  # G = B W B^T, c = B W y: four interleaved partial sums per entry
+        for q in range(p, a + 1):
+            s0 = s1 = s2 = s3 = 0.0
+            j = 0
+            while j + 4 <= m:
+                bq0 = B[q, j] if q < a else y[j]
+                bq1 = B[q, j + 1] if q < a else y[j + 1]
+                bq2 = B[q, j + 2] if q < a else y[j + 2]
+                bq3 = B[q, j + 3] if q < a else y[j + 3]
+                s0 += w[j] * B[p, j] * bq0
+                s1 += w[j + 1] * B[p, j + 1] * bq1
+                s2 += w[j + 2] * B[p, j + 2] * bq2
+                s3 += w[j + 3] * B[p, j + 3] * bq3
+                j += 4
+            while j < m:
+                s0 += w[j] * B[p, j] * (B[q, j] if q < a else y[j])
+                j += 1
+            if q < a:
+                G[p, q] = G[q, p] = (s0 + s1) + (s2 + s3)
+            else:
+                c[p] = (s0 + s1) + (s2 + s3)
+    rd = ridge * G[0, 0]
+    for q in range(1, a):
+        G[q, q] += rd
+    if exact:
+        for q in range(a):  # warm start: the previous support (all coefficients when cold)
+            act[q] = cold or theta[q] > 0 or q == 0
+        nnls_from(G, c, theta, act, bad, z, L)
+    else:
+        _nnls_sweeps(G, c, theta, sweeps, act, z, L)
+    cost = 0.0
+    for j in range(m):
+        f = 0.0
+        for q in range(a):
+            f += B[q, j] * theta[q]
+        r[j] = y[j] - f
+        cost += w[j] * r[j] * r[j]
+    return cost
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _nnls_sweeps(G, c, x, sweeps, act, z, L):
+    """Inexact NNLS of ``gloss``: one solve on the support of ``x`` (kept if feasible), then ``sweeps`` sweeps of
+    projected coordinate descent, in place on ``x``."""
+    a = x.shape[0]
+    for q in range(a):
+        act[q] = x[q] > 0 or q == 0
+    _solve_support(G, c, act, z, L)
+    ok = True
+    for q in range(a):
+        if not (z[q] >= 0 and math.isfinite(z[q])):
+            ok = False
+    if ok:
+        for q in range(a):
+            x[q] = z[q]
+    for _ in range(sweeps):
+        for q in range(a):
+            d = 1.0 / max(G[q, q], 1e-30)
+            grad = -c[q] * d
+            for p in range(a):
+                grad += G[q, p] * d * x[p]
+            x[q] = max(x[q] - grad, 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys):
+    """The reduced normal equations of the Gauss-Newton step from state ``st`` into ``sys[st] (9,)``.
+
+    ``J_j = a_j u_j + b_j h_j`` is the model's derivative at observation
+    ``j``; with the coefficients eliminated (variable projection: ``A = J^T W
+    J - C G^-1 C^T``, ``C = J^T W B`` over the coefficients' support) ``sys``
+    holds ``A``'s upper triangle and ``g = J^T W r``. A rejected step retries
+    with the same system and more damping. ``C (3, a)``, ``X (a, 3)``, ``cv``, ``z (a,)``: scratch.
+    """
+    a = tp.shape[0]
+    B, theta, cl, x, r = Bs[st], ths[st], cls[st], xs[st], rs[st]
+    A00 = A01 = A02 = A11 = A12 = A22 = 0.0
+    g0 = g1 = g2 = 0.0
+    C[:, :] = 0.0
+    for j in range(m):
+        wj = w[j]
+        if wj == 0:
+            continue
+        aj = 0.0
+        bj = 0.0
+        for q in range(a):
+            if tc[q] != 0:
+                aj += B[q, j] * theta[q] * tc[q]
+            if tp[q] != 0:
+                bj += B[q, j] * theta[q] * tp[q]
+        aj /= cl[j]
+        bj /= x[j]
+        j0 = aj * u[j, 0] + bj * h[j, 0]
+        j1 = aj * u[j, 1] + bj * h[j, 1]
+        j2 = aj * u[j, 2] + bj * h[j, 2]
+        A00 += wj * j0 * j0
+        A01 += wj * j0 * j1
+        A02 += wj * j0 * j2
+        A11 += wj * j1 * j1
+        A12 += wj * j1 * j2
+        A22 += wj * j2 * j2
+        wr = wj * r[j]
+        g0 += wr * j0
+        g1 += wr * j1
+        g2 += wr * j2
+        for q in range(a):
+            wb = wj * B[q, j]
+            C[0, q] += wb * j0
+            C[1, q] += wb * j1
+            C[2, q] += wb * j2
+    for q in range(a):
+        act[q] = theta[q] > 0 or q == 0
+        if not act[q]:
+            C[0, q] = C[1, q] = C[2, q] = 0.0
+    for d in range(3):  # X = G^-1 C^T on the support
+        for q in range(a):
+            cv[q] = C[d, q]
+        _solve_support(Gs[st], cv, act, z, L)
+        for q in range(a):
+            X[q, d] = z[q]
+    for q in range(a):  # A -= C G^-1 C^T
+        A00 -= C[0, q] * X[q, 0]
+        A01 -= C[0, q] * X[q, 1]
+        A02 -= C[0, q] * X[q, 2]
+        A11 -= C[1, q] * X[q, 1]
+        A12 -= C[1, q] * X[q, 2]
+        A22 -= C[2, q] * X[q, 2]
+    sys[st, 0], sys[st, 1], sys[st, 2], sys[st, 3], sys[st, 4], sys[st, 5] = A00, A01, A02, A11, A12, A22
+    sys[st, 6], sys[st, 7], sys[st, 8] = g0, g1, g2
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _damped_step(st, nxt, ns, sys, lam):
+    """The damped step from the normal ``ns[st]`` on the system ``sys[st]``: the new unit normal into ``ns[nxt]``.
+
+    The damping is ``lam`` times the mean eigenvalue of ``A``; the normal
+    direction is penalised (``+ tr(A) n n^T``) so the step stays tangent.
+    """
+    A00, A01, A02, A11, A12, A22 = sys[st, 0], sys[st, 1], sys[st, 2], sys[st, 3], sys[st, 4], sys[st, 5]
+    tr = max(A00 + A11 + A22, 1e-30)
+    damp = lam * tr / 3 + 1e-12 * tr
+    n0, n1, n2 = ns[st, 0], ns[st, 1], ns[st, 2]
+    inv = sym3_inverse(A00 + tr * n0 * n0 + damp, A01 + tr * n0 * n1, A02 + tr * n0 * n2,
+                       A11 + tr * n1 * n1 + damp, A12 + tr * n1 * n2, A22 + tr * n2 * n2 + damp)  # 0 if singular
+    d0, d1, d2 = sym3_apply(inv[1:], sys[st, 6], sys[st, 7], sys[st, 8])
+    dn = d0 * n0 + d1 * n1 + d2 * n2
+    o0, o1, o2 = n0 + d0 - dn * n0, n1 + d1 - dn * n1, n2 + d2 - dn * n2
+    norm = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+    ns[nxt, 0], ns[nxt, 1], ns[nxt, 2] = o0 / norm, o1 / norm, o2 / norm
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fit(y, u, h, e, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, sq):
+    """Levenberg-Marquardt over one pixel's ``m`` usable observations from the unit normal in ``ns[0]``.
+
+    Two state buffers (``ns (2, 3)``, ``ths (2, a)``, ``Bs (2, a, k)`` ...)
+    hold the current and the candidate state. Returns ``(cur, cost,
+    iterations, converged)``: ``cur`` is the buffer of the final state,
+    ``w`` holds the final weights.
+    """
+    a = tp.shape[0]
+    max_iter, band, tol = int(opts[0]), opts[2], opts[5]
+    lam, grow, shrink = opts[6], opts[7], opts[8]
+    exact, sweeps, ridge = opts[9] != 0, int(opts[10]), opts[11]
+    w[:m] = 1.0
+    ths[0, :] = 0.0
+    ths[0, 0] = 1.0
+    cur = 0
+    cost = _evaluate(0, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, 4 * sweeps,
+                     True, c, act, bad, z, L, sq)
+    its, conv, fresh = 0, False, False  # fresh: sys[cur] holds the current state's step system
+    for it in range(max_iter):
+        if it == 2 and band > 0:  # from here on, gross outliers of the model leave the fit
+            cost = 0.0
+            for j in range(m):
+                w[j] = 1.0 if abs(rs[cur, j]) <= band else 0.0
+                cost += w[j] * rs[cur, j] * rs[cur, j]
+            fresh = False
+        nxt = 1 - cur
+        if not fresh:
+            _step_system(cur, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys)
+            fresh = True
+        _damped_step(cur, nxt, ns, sys, lam)
+        ths[nxt, :] = ths[cur]
+        cand = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps,
+                         False, c, act, bad, z, L, sq)
+        better = cand < cost
+        dot = ns[nxt, 0] * ns[cur, 0] + ns[nxt, 1] * ns[cur, 1] + ns[nxt, 2] * ns[cur, 2]
+        step = math.sqrt(max(1 - dot * dot, 0.0))
+        if better:
+            cur, cost, fresh = nxt, cand, False
+            lam = max(lam * shrink, 1e-7)
+        else:
+            lam = min(lam * grow, 1e7)
+        its += 1
+        if ((better or exact) and step < tol) or lam >= 1e7:
+            conv = True
+            break
+    if not exact:  # the coefficients' sweeps are inexact: the summary comes from one more evaluation
+        nxt = 1 - cur
+        ns[nxt, :] = ns[cur]
+        ths[nxt, :] = ths[cur]
+        cost = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps,
+                         False, c, act, bad, z, L, sq)
+        cur = nxt
+    return cur, cost, its, conv
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _ambient_spread(u, m):
+    """The smallest eigenvalue of the covariance of the unit light directions ``u[:m]`` (the usable ones)."""
+    m0 = m1 = m2 = 0.0
+    s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+    for j in range(m):
+        m0 += u[j, 0]
+        m1 += u[j, 1]
+        m2 += u[j, 2]
+        s00 += u[j, 0] * u[j, 0]
+        s01 += u[j, 0] * u[j, 1]
+        s02 += u[j, 0] * u[j, 2]
+        s11 += u[j, 1] * u[j, 1]
+        s12 += u[j, 1] * u[j, 2]
+        s22 += u[j, 2] * u[j, 2]
+    cnt = max(float(m), 1.0)
+    m0, m1, m2 = m0 / cnt, m1 / cnt, m2 / cnt
+    return sym3_min_eigenvalue(s00 / cnt - m0 * m0, s01 / cnt - m0 * m1, s02 / cnt - m0 * m2,
+                               s11 / cnt - m1 * m1, s12 / cnt - m1 * m2, s22 / cnt - m2 * m2)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _directions(l, u, h, e):
+    """Unit directions ``u``, half vectors ``h`` (view ``+z``) and lengths ``e`` of light vectors ``l (k, 3)``."""
+    for j in range(l.shape[0]):
+        ej = math.sqrt(l[j, 0] ** 2 + l[j, 1] ** 2 + l[j, 2] ** 2)
+        e[j] = ej
+        s = 1.0 / max(ej, 1e-30)
+        u0, u1, u2 = l[j, 0] * s, l[j, 1] * s, l[j, 2] * s
+        u[j, 0], u[j, 1], u[j, 2] = u0, u1, u2
+        hn = 1.0 / max(math.sqrt(u0 * u0 + u1 * u1 + (u2 + 1) ** 2), 1e-30)
+        h[j, 0], h[j, 1], h[j, 2] = u0 * hn, u1 * hn, (u2 + 1) * hn
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _near_lights(pos, scale, mu, axes, px, py, wd, l):
+    """Near-field light vectors ``l (k, 3)`` of the part point ``(px, py, -wd)`` (mm): ``scale_j (q_j - p) /
+    |q_j - p|^3`` times ``max(0, cos)^mu_j`` of the LED's axis."""
+    for j in range(pos.shape[0]):
+        v0, v1, v2 = pos[j, 0] - px, pos[j, 1] - py, pos[j, 2] + wd
+        inv_d = 1.0 / math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        f = scale[j] * inv_d * inv_d * inv_d
+        if mu[j] != 0:
+            cos = -(axes[j, 0] * v0 + axes[j, 1] * v1 + axes[j, 2] * v2) * inv_d
+            f *= max(cos, 0.0) ** mu[j]
+        l[j, 0], l[j, 1], l[j, 2] = v0 * f, v1 * f, v2 * f
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _scratch(k, a):
+    """The per-pixel scratch arrays of a block call (allocated once, reused for every pixel)."""
+    return (np.empty(k), np.empty(k, np.bool_), np.empty((k, 3)), np.empty((k, 3)), np.empty(k), np.empty((2, 3)),
+            np.empty((2, a)), np.empty((2, a, k)), np.empty((2, k)), np.empty((2, k)), np.empty((2, a, a)),
+            np.empty((2, k)), np.empty((2, 9)), np.empty(k), np.empty(a), np.empty(a, np.bool_), np.empty(a, np.bool_),
+            np.empty(a), np.zeros((a, a)), np.empty((3, a)), np.empty((a, 3)), np.empty(a), np.empty(13))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
+                  conv, share, fitted):
+    """:func:`algorithms.normals.gloss.refine` of the pixel ``col``: the start's Lambertian score, then the lobe
+    fit on the pixel's usable observations (gathered first) where it has enough of them; writes its outputs."""
+    y, usable, uc, hc, ec, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, sq = ws
+    k, a = i.shape[0], tp.shape[0]
+    shadow, sat, thr, spread, per = opts[1], opts[3], opts[4], opts[12], opts[13]
+    iters[col], share[col], fitted[col] = 0, 0.0, False
+    if not valid[col]:
+        out_g[col, :] = 0.0
+        conf[col], resid[col], conv[col] = 0.0, 0.0, False
+        return
+    sc = np.float64(s[col])
+    isc = 1.0 / sc
+    gx, gy, gz = np.float64(g0[0, col]), np.float64(g0[1, col]), np.float64(g0[2, col])
+    m, inl, rr = 0, 0, 0.0
+    for j in range(k):
+        yj = i[j, col] * isc
+        usable[j] = yj >= shadow and i[j, col] < sat
+        if usable[j]:  # gathered: the fit runs on the usable observations only
+            y[m], ec[m] = yj, e[j]
+            for d in range(3):
+                uc[m, d], hc[m, d] = u[j, d], h[j, d]
+            m += 1
+            rj = yj - (l[j, 0] * gx + l[j, 1] * gy + l[j, 2] * gz) * isc  # the start, scored as a Lambertian fit
+            inl += abs(rj) <= thr
+            rr += rj * rj
+    out_g[col, 0], out_g[col, 1], out_g[col, 2] = gx, gy, gz
+    conf[col], resid[col], conv[col] = inl / k, math.sqrt(rr / max(m, 1)) * sc, True
+    rho = math.sqrt(gx * gx + gy * gy + gz * gz)
+    if m < per * (a + 2 - has_amb) or not rho > 0:  # too few observations for the lobes: the start stays
+        return
+    amb = 0.0
+    if has_amb and m >= per * (a + 2) and _ambient_spread(uc, m) >= spread:
+        amb = 1.0
+    ns[0, 0], ns[0, 1], ns[0, 2] = gx / rho, gy / rho, gz / rho  # the start
+    cur, cost, its, done = _fit(y, uc, hc, ec, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c,
+                                act, bad, z, L, C, X, cv, sq)
+    inl, wsum = 0, 0.0
+    for j in range(m):
+        inl += abs(rs[cur, j]) <= thr
+        wsum += w[j]
+    theta0 = ths[cur, 0]
+    scale = max(theta0, 1e-6) * sc  # a pure lobe keeps its normal
+    for d in range(3):
+        out_g[col, d] = ns[cur, d] * scale
+    conf[col], resid[col] = inl / k, math.sqrt(cost / max(wsum, 1.0)) * sc
+    iters[col], conv[col], fitted[col] = its, done, True
+    _basis(ns[cur], u, h, e, k, tp, tc, ip, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], sq)  # every observation
+    b0sum, total = 0.0, 0.0
+    for j in range(k):
+        b0sum += Bs[1 - cur, 0, j]
+        for q in range(a):
+            total += Bs[1 - cur, q, j] * ths[cur, q]
+    share[col] = 1 - b0sum * theta0 / max(total, 1e-30) if total > 0 else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def refit_distant(i, s, g0, valid, lv, tp, tc, ip, has_amb, opts, out_g, conf, resid, iters, conv, share, fitted):
+    """The refit of a block under distant lights ``lv (k, 3)`` (shared by its pixels): ``i (k, n)`` intensities,
+    ``s (n,)`` their RMS, ``g0 (3, n)`` the start's scaled normals, ``valid (n,)``; the outputs are ``(n, ...)``."""
+    k, a = i.shape[0], tp.shape[0]
+    l = lv.astype(np.float64)
+    u, h, e = np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    _directions(l, u, h, e)
+    ws = _scratch(k, a)
+    for col in range(i.shape[1]):
+        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
+                      conv, share, fitted)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, has_amb, opts, out_g, conf, resid,
+               iters, conv, share, fitted):
+    """The refit of a block under near-field LEDs (positions ``pos (k, 3)`` mm from the optical centre, ``scale``
+    = intensity x working distance^2, ``mu``, ``axes``): pixel ``col`` sees the part point ``(px[col], py[col],
+    -wd)`` mm and gets its own light vectors; otherwise as :func:`refit_distant`."""
+    k, a = i.shape[0], tp.shape[0]
+    l, u, h, e = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    ws = _scratch(k, a)
+    for col in range(i.shape[1]):
+        _near_lights(pos, scale, mu, axes, px[col], py[col], wd, l)
+        _directions(l, u, h, e)
+        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
+                      conv, share, fitted)
+
+
+def integer_powers(p: np.ndarray) -> np.ndarray:
+    """``(a,)`` int64 exponents for the kernels' lobe powers ``x^p``: ``p`` where it is an integer up to 4096 (a
+    product of squarings of ``x``), else -1 (``exp(p log x)``)."""
+    p = np.asarray(p, np.float64)
+    return np.where((p == np.round(p)) & (p >= 0) & (p <= 4096), np.round(p), -1).astype(np.int64)
