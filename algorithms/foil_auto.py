@@ -157,10 +157,20 @@ def _pixels(frames: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarra
     return (f.mean(axis=-1, dtype=np.float32) if f.ndim == 3 else f).astype(np.float32, copy=False)
 
 
-def _evidence_at(frames: np.ndarray, rows: np.ndarray, cols: np.ndarray, tables: dict | None, drop: int) -> dict:
-    """:func:`_evidence` of many pixels, in chunks of :data:`_CHUNK` (returns ``(n,)`` arrays)."""
-    parts = [_evidence(_pixels(frames, rows[i:i + _CHUNK], cols[i:i + _CHUNK]), rows[i:i + _CHUNK],
-                       cols[i:i + _CHUNK], tables, drop) for i in range(0, rows.size, _CHUNK)]
+def _grid_pixels(frames: np.ndarray, d: int) -> np.ndarray:
+    """``(k, n)`` float32 grey values of the grid of step ``d`` (:func:`_grid`, row-major): the same values as
+    :func:`_pixels` at the grid's rows and columns, from one strided copy instead of a fancy-index gather."""
+    f = frames[:, d // 2::d, d // 2::d]
+    f = f.mean(axis=-1, dtype=np.float32) if f.ndim == 4 else f.astype(np.float32)  # a copy: the caller overwrites it
+    return f.reshape(f.shape[0], -1)
+
+
+def _evidence_at(frames: np.ndarray, rows: np.ndarray, cols: np.ndarray, tables: dict | None, drop: int,
+                 f: np.ndarray | None = None) -> dict:
+    """:func:`_evidence` of many pixels, in chunks of :data:`_CHUNK` (returns ``(n,)`` arrays); ``f``: their
+    ``(k, n)`` grey values already gathered (:func:`_grid_pixels`; overwritten), else gathered per chunk."""
+    parts = [_evidence(_pixels(frames, rows[i:i + _CHUNK], cols[i:i + _CHUNK]) if f is None else f[:, i:i + _CHUNK],
+                       rows[i:i + _CHUNK], cols[i:i + _CHUNK], tables, drop) for i in range(0, rows.size, _CHUNK)]
     names = ("mx", "arg", "body", "pred", "level")
     return {nm: np.concatenate([p[j] for p in parts]) if parts else np.zeros(0, np.float32) for j, nm in enumerate(names)}
 
@@ -189,7 +199,7 @@ def _grid_evidence(stack: ImageStack, d: int, r: int) -> dict:
     tables = _light_tables(stack.lights, (h, w)) if lambert else None
     rows, cols = _grid((h, w), d)
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
-    ev = _evidence_at(frames, rr.ravel(), cc.ravel(), tables, 2 if k >= 8 else 1)
+    ev = _evidence_at(frames, rr.ravel(), cc.ravel(), tables, 2 if k >= 8 else 1, f=_grid_pixels(frames, d))
     shape = (rows.size, cols.size)
     white = np.float32(max(float(np.percentile(ev["body"], 90)), 1e-6))
     pred = np.maximum(ev["pred"], 0)

@@ -61,11 +61,15 @@ SUPPORT_LOG_STEP = float(np.log(1.3))
 
 def _outline_normals(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: int = 2) -> np.ndarray:
     """``(n, 2)`` unit outward normals (row, col) at outline pixels: from the mask's centroid offset in a (2r+1)^2 window."""
-    h, w = mask.shape
+    # the mask padded by its edge values (what clipping the indices to the frame gave), one flat offset per
+    # window position
+    pad = np.pad(mask, r, mode="edge").ravel()
+    pw = mask.shape[1] + 2 * r
+    base = (rows + r) * pw + (cols + r)
     acc = np.zeros((rows.size, 2), np.float32)
     for dr in range(-r, r + 1):
         for dc in range(-r, r + 1):
-            inside = mask[np.clip(rows + dr, 0, h - 1), np.clip(cols + dc, 0, w - 1)]
+            inside = pad[base + (dr * pw + dc)]
             acc[:, 0] -= inside * dr
             acc[:, 1] -= inside * dc
     norm = np.linalg.norm(acc, axis=1, keepdims=True)

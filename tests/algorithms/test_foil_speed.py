@@ -172,3 +172,41 @@ def test_outline_band_on_the_masks_box_is_the_whole_frames(where):
     rows, cols = np.nonzero(cv2.dilate(u8, ker) != cv2.erode(u8, ker, borderType=cv2.BORDER_REPLICATE))
     got = _outline_band(mask)
     assert np.array_equal(got[0], rows) and np.array_equal(got[1], cols)
+
+
+@pytest.mark.parametrize("colour", [False, True])
+@pytest.mark.parametrize("d", [1, 3, 5])
+def test_grid_pixels_are_the_gathered_grid(colour, d):
+    from algorithms.foil_auto import _grid, _grid_pixels, _pixels
+
+    rng = np.random.default_rng(d)
+    frames = rng.random((6, 23, 31, 3) if colour else (6, 23, 31), dtype=np.float32)
+    rows, cols = _grid((23, 31), d)
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    assert np.array_equal(_grid_pixels(frames, d), _pixels(frames, rr.ravel(), cc.ravel()))
+
+
+def test_outline_normals_from_the_padded_mask_are_the_clipped_ones():
+    from algorithms.foil_subpixel import _outline_band, _outline_normals
+
+    mask = np.zeros((40, 50), bool)
+    mask[:18, 30:] = True  # touches the top and right edges
+    mask[25:35, 5:20] = True
+    rows, cols = _outline_band(mask)[:2]
+    h, w = mask.shape
+    acc = np.zeros((rows.size, 2), np.float32)
+    for dr in range(-2, 3):
+        for dc in range(-2, 3):
+            inside = mask[np.clip(rows + dr, 0, h - 1), np.clip(cols + dc, 0, w - 1)]
+            acc[:, 0] -= inside * dr
+            acc[:, 1] -= inside * dc
+    want = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-6)
+    assert np.array_equal(_outline_normals(mask, rows, cols), want)
+
+
+def test_grid_pixels_are_a_copy():
+    from algorithms.foil_auto import _grid_pixels
+
+    frames = np.ones((4, 8, 8), np.float32)
+    _grid_pixels(frames, 1)[:] = 0  # _evidence overwrites its input: the stack's frames must not change
+    assert frames.min() == 1.0
