@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench bytecode firmware clean help
+.PHONY: run test bench bytecode kernels firmware clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
@@ -22,10 +22,16 @@ $(STAMP): pyproject.toml
 bytecode:  ## byte-compile the project's modules (make run and make test do it first)
 	$(BIN)/python -m compileall -q -j 0 algorithms server drivers bench >/dev/null
 
-run: $(STAMP) bytecode  ## start the daemon on 127.0.0.1 with the simulated ring24 station
+# Compile the solvers' numba kernels into numba's cache once, before any test or daemon needs them: the
+# first compile after a change of a kernel costs tens of CPU-seconds, and processes that found no cache
+# at once (the test run, a daemon's workers) would each compile them. Afterwards this loads the cache (~1 s).
+kernels: $(STAMP)  ## compile the solvers' numba kernels into their cache (make run and make test do it first)
+	$(BIN)/python -c "from algorithms.normals import warm_up; print(f'numba kernels ready in {warm_up():.1f} s')"
+
+run: $(STAMP) bytecode kernels  ## start the daemon on 127.0.0.1 with the simulated ring24 station
 	$(BIN)/relief serve
 
-test: $(STAMP) bytecode  ## run the whole test suite
+test: $(STAMP) bytecode kernels  ## run the whole test suite
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)  ## run the benchmarks (prints tables, writes bench/results/*.json)
