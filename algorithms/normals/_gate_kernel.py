@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from algorithms.normals._kernels import angle_deg, jit, nnls, sym3_apply, sym3_inverse, vjit
+from algorithms.normals._kernels import angle_deg, entry, jit, nnls, sym3_apply, sym3_inverse, vjit
 
 #: stands in for shadowed observations in the trimmed passes: it fails every inlier test
 DARK = 1e30
@@ -126,46 +126,52 @@ def _lsq_solve(m):
 
 
 @vjit
-def _weighted_fit(y, l, w):
-    """Weighted least squares of one pixel, weights ``w`` (0 / 1): ``ok, g0, g1, g2, count, rsq``.
-
-    ``rsq = sum w (y - l.g)^2`` from the normal equations (``sum w y^2 - g.b``,
-    at least 0); ``g = 0`` where singular.
-    """
-    x, u, z = l[0], l[1], l[2]
-    m, wii, cnt = _ZERO9, 0.0, 0.0
-    for j in range(y.size):
-        m = _lsq_terms(m, w[j], x[j], u[j], z[j], y[j])
-        wii += w[j] * y[j] * y[j]
-        cnt += w[j]
+def _solved(m, wii, cnt):
+    """``ok, g0, g1, g2, count, rsq`` of weighted sums: ``rsq = sum w (y - l.g)^2 = sum w y^2 - g.b`` (at least 0)."""
     ok, g0, g1, g2, _ = _lsq_solve(m)
     return ok, g0, g1, g2, cnt, max(wii - (g0 * m[6] + g1 * m[7] + g2 * m[8]), 0.0)
 
 
 @vjit
-def _band_weights(iz, l, g0, g1, g2, band, w):
-    """``w_j = [|iz_j - l_j . g| <= band]``."""
+def _band_fit(iz, l, g0, g1, g2, band):
+    """Least squares of one pixel on its observations within ``band`` of ``l . g`` (:func:`_solved`'s tuple)."""
     x, u, z = l[0], l[1], l[2]
+    m, wii, cnt = _ZERO9, 0.0, 0.0
     for j in range(iz.size):
-        w[j] = 1.0 if abs(iz[j] - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band else 0.0
+        v = iz[j]
+        wt = 1.0 if abs(v - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band else 0.0
+        m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
+        wii += wt * v * v  # (0 x the shadows' stand-in is 0)
+        cnt += wt
+    return _solved(m, wii, cnt)
+
+
+@vjit
+def _start_fit(y, l, lo, hi, iz):
+    """The trimmed start of one pixel: ``iz`` = ``y`` with the shadows (``<= lo``) at :data:`DARK`, and the least
+    squares on the observations below ``hi`` (:func:`_solved`'s tuple)."""
+    x, u, z = l[0], l[1], l[2]
+    m, wii, cnt = _ZERO9, 0.0, 0.0
+    for j in range(y.size):
+        v = DARK if y[j] <= lo else y[j]
+        iz[j] = v
+        wt = 1.0 if v < hi else 0.0
+        m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
+        wii += wt * v * v
+        cnt += wt
+    return _solved(m, wii, cnt)
 
 
 @jit
-def _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz, w):
+def _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz):
     """The trimmed start and annealed passes of one pixel: ``ok, g0, g1, g2, count, rsq, stable``."""
-    k = y.size
-    lo, hi = shadow * s, highlight * s
-    for j in range(k):
-        iz[j] = DARK if y[j] <= lo else y[j]
-        w[j] = 1.0 if iz[j] < hi else 0.0
-    ok, g0, g1, g2, cnt, rsq = _weighted_fit(iz, l, w)
+    ok, g0, g1, g2, cnt, rsq = _start_fit(y, l, shadow * s, highlight * s, iz)
     if cnt < min_obs:  # too few observations in the band: start from all of them
-        w[:] = 1.0
-        ok, g0, g1, g2, cnt, rsq = _weighted_fit(y, l, w)
+        ok, g0, g1, g2, cnt, rsq = _band_fit(y, l, 0.0, 0.0, 0.0, np.inf)
     stable = False
     for t in range(sched.size):
-        _band_weights(iz, l, g0, g1, g2, sched[t] * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * lbar, w)
-        ok2, h0, h1, h2, cnt2, rsq2 = _weighted_fit(iz, l, w)
+        ok2, h0, h1, h2, cnt2, rsq2 = _band_fit(iz, l, g0, g1, g2, sched[t] * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+                                                * lbar)
         bad = not ok2 or cnt2 < min_obs
         if t == sched.size - 1:
             d0, d1, d2 = h0 - g0, h1 - g1, h2 - g2
@@ -177,11 +183,12 @@ def _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz, w):
 
 
 @vjit
-def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz, w):
-    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable``.
+def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
+    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable, easy, (b0, b1, b2)``.
 
     ``inv`` (the upper triangle of ``(L^T L)^-1``, ``inv_ok``) is the
-    block's for distant lights, the pixel's for near-field ones.
+    block's for distant lights, the pixel's for near-field ones; ``easy``:
+    the gate kept the plain fit, whose ``b = L^T y`` is returned.
     """
     x, u, z = l[0], l[1], l[2]
     b0 = b1 = b2 = 0.0
@@ -198,8 +205,10 @@ def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz, w):
         rr += r * r
     rho = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * lbar
     if inv_ok and imin > shadow * s and rabs <= sched[sched.size - 1] * rho:
-        return True, g0, g1, g2, float(y.size), rr, True  # the gate: every pass would keep every observation
-    return _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz, w)
+        # the gate: every pass would keep every observation
+        return True, g0, g1, g2, float(y.size), rr, True, True, (b0, b1, b2)
+    ok, g0, g1, g2, cnt, rsq, stable = _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz)
+    return ok, g0, g1, g2, cnt, rsq, stable, False, (b0, b1, b2)
 
 
 @vjit
@@ -213,14 +222,14 @@ def _rms(y):
 @jit
 def _buffers(planes, k, n):
     """Per-block scratch: the tiles ``Y (TILE, k)`` and ``LT (TILE, 6, k)``, the shared lights' pack ``P (6, k)``
-    (rows ``x, y, z, e, al, be``: :func:`_light_terms`) with its inverse and mean length, and ``iz``, ``w``."""
+    (rows ``x, y, z, e, al, be``: :func:`_light_terms`) with its inverse and mean length, and ``iz``."""
     m = max(1, min(n, TILE))
     Y, LT, P = np.empty((m, k)), np.empty((m, 6, k)), np.empty((6, k))
     for c in range(3):
         for j in range(k):
             P[c, j] = planes[c, j, 0]
     inv_ok, inv, lbar = _light_terms(P)
-    return Y, LT, P, np.empty(k), np.empty(k), inv_ok, inv, lbar
+    return Y, LT, P, np.empty(k), inv_ok, inv, lbar
 
 
 @vjit
@@ -237,7 +246,13 @@ def _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar):
     return y, l, inv_ok, inv, lbar, _rms(y)
 
 
-@jit
+#: the entry points' signatures: one compilation each, for contiguous blocks and strided views of the stack alike
+_ROBUST_SIG = "void(f4[:, :], f4[:, :, ::1], b1, f8[::1], f8, f8, f8, f4[:, ::1], f4[::1], f4[::1], b1[::1])"
+_AUTO_SIG = ("void(f4[:, :], f4[:, :, ::1], b1, f8, f8, f8, f8, f8, f8, f8[::1], b1, f8[::1], f4[:, ::1], f4[::1], "
+             "f4[::1], i1[::1], f4[:, ::1])")
+
+
+@entry(_ROBUST_SIG)
 def robust_block(i, planes, shared, sched, shadow, highlight, min_obs, g_out, conf, resid, stable_out):
     """``robust`` on one block: ``i (k, n)`` float32 intensities, ``planes (3, k, 1 or n)`` lights (``shared``: 1).
 
@@ -247,15 +262,26 @@ def robust_block(i, planes, shared, sched, shadow, highlight, min_obs, g_out, co
     :data:`STABLE_STEP`, or the gate kept the plain fit).
     """
     k, n = i.shape
-    Y, LT, l, iz, w, inv_ok, inv, lbar = _buffers(planes, k, n)
+    Y, LT, l, iz, inv_ok, inv, lbar = _buffers(planes, k, n)
     for p in range(n):
         y, l, inv_ok, inv, lbar, s = _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar)
-        ok, g0, g1, g2, cnt, rsq, stable = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz, w)
+        ok, g0, g1, g2, cnt, rsq, stable, _, _ = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs,
+                                                      iz)
         valid = s > 0 and ok
         g_out[p, 0], g_out[p, 1], g_out[p, 2] = (g0, g1, g2) if valid else (0.0, 0.0, 0.0)
         conf[p] = cnt / k if valid else 0.0
         resid[p] = math.sqrt(rsq / max(cnt, 1.0)) if valid else 0.0
         stable_out[p] = stable and valid
+
+
+@vjit
+def _lobe(al, be, e, f, irho, nz):
+    """``e max(n.h, 0)^8`` of one light from ``f = l . g``, ``1 / |g|`` and ``n_z`` (:func:`_light_terms`)."""
+    nh = max(al * f * irho + be * nz, 0.0)
+    nh *= nh
+    nh *= nh
+    nh *= nh
+    return nh * e
 
 
 @jit
@@ -264,17 +290,8 @@ def _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_ob
 
     The weights keep the lit (at least ``shadow`` x ``s``), unclipped (below
     ``sat``) observations within ``band`` x ``s`` of the fit and predicted
-    lit; the lobe image is ``B_j = e_j max(n.h_j, 0)^8``. The least-squares
-    fit of ``i_j = l_j . g' + c B_j`` in closed form: ``q = A^-1 C``, ``c =
-    (e - C . A^-1 b) / (d - C . q)``, ``g' = A^-1 b - c q``; the lobe shift
-    is the angle between ``g'`` and ``A^-1 b`` where ``c > 0`` exceeds
-    ``z_min`` standard errors (``sigma^2`` from the pixel's own residuals) on
-    at least ``min_count`` observations; the clipping shift is the angle
-    between ``g`` and ``A^-1 b`` on pixels with clipped observations; the
-    evidence the share of the lit intensity above the fit beyond
-    :data:`EVIDENCE_FLOOR` x ``s``, on pixels with at least ``lobe_obs``
-    such observations. ``c`` is ``g'`` where the lobe is significant, else
-    ``g``.
+    lit; the lobe image is ``B_j = e_j max(n.h_j, 0)^8``; then
+    :func:`_shifts`.
     """
     x, u, z, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
     rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
@@ -285,20 +302,15 @@ def _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_ob
     for j in range(y.size):
         v = y[j]
         f = x[j] * g0 + u[j] * g1 + z[j] * g2
-        clip = v >= sat
         lit = 1.0 if (v >= lo) & (v < sat) else 0.0  # (& not and: no branch, the loop vectorises)
         r = v - f
         top = max(r - floor, 0.0) * lit
-        clipped += 1.0 if clip else 0.0
+        clipped += 1.0 if v >= sat else 0.0
         num += top
         above += 1.0 if top > 0 else 0.0
         den += v * lit
         wt = lit if (abs(r) <= wide) & (f > 0) else 0.0
-        nh = max(al[j] * f * irho + be[j] * nz, 0.0)
-        nh *= nh
-        nh *= nh
-        nh *= nh
-        B = nh * e[j] * wt
+        B = _lobe(al[j], be[j], e[j], f, irho, nz) * wt
         m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
         c0 += B * x[j]
         c1 += B * u[j]
@@ -308,23 +320,76 @@ def _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_ob
         wii += wt * v * v
         cnt += wt
     ok, h0, h1, h2, inv = _lsq_solve(m)  # the Lambertian fit on the test's observations
-    b0, b1, b2 = m[6], m[7], m[8]
-    q0, q1, q2 = sym3_apply(inv, c0, c1, c2)
-    schur = d - (c0 * q0 + c1 * q1 + c2 * q2)
+    return _shifts(ok, inv, (m[6], m[7], m[8]), (h0, h1, h2), (c0, c1, c2), d, ee, wii, cnt, clipped, num, den,
+                   above, (g0, g1, g2), z_min, min_count, lobe_obs)
+
+
+@vjit
+def _unit_test(y, l, s, g0, g1, g2, inv, b, sat, band, z_min, min_count, lobe_obs):
+    """:func:`_lobe_test` of a pixel the gate kept (``b = L^T y``, ``inv = (L^T L)^-1``), or None.
+
+    Where in addition every observation is within ``band`` x ``s`` of the
+    fit, predicted lit and unclipped, every weight of the test is 1: its
+    ``A`` and ``b`` are the plain fit's, ``A^-1 b = g``, and only the lobe's
+    moments are summed. Returns ``(False, ...)`` where a weight is not 1.
+    """
+    x, u, z, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
+    rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
+    nz, irho = g2 / rho, 1.0 / rho
+    floor, wide = EVIDENCE_FLOOR * s, band * s
+    c0 = c1 = c2 = d = ee = wii = num = den = above = out = 0.0
+    for j in range(y.size):
+        v = y[j]
+        f = x[j] * g0 + u[j] * g1 + z[j] * g2
+        r = v - f
+        out += 1.0 if (abs(r) > wide) | (f <= 0) | (v >= sat) else 0.0
+        top = max(r - floor, 0.0)
+        num += top
+        above += 1.0 if top > 0 else 0.0
+        den += v
+        B = _lobe(al[j], be[j], e[j], f, irho, nz)
+        c0 += B * x[j]
+        c1 += B * u[j]
+        c2 += B * z[j]
+        d += B * B
+        ee += B * v
+        wii += v * v
+    tests = _shifts(True, inv, b, (g0, g1, g2), (c0, c1, c2), d, ee, wii, float(y.size), 0.0, num, den, above,
+                    (g0, g1, g2), z_min, min_count, lobe_obs)
+    return out == 0, tests
+
+
+@vjit
+def _shifts(ok, inv, b, h, c, d, ee, wii, cnt, clipped, num, den, above, g, z_min, min_count, lobe_obs):
+    """The tests' closed form from the moments: ``lobe, clip, evidence, c0, c1, c2``.
+
+    ``inv = A^-1``, ``h = A^-1 b``, ``c = C = sum w B l``, ``d = sum w B^2``,
+    ``ee = sum w B i``: the least-squares fit of ``i_j = l_j . g' + c B_j``
+    is ``q = A^-1 C``, ``c = (e - C . h) / (d - C . q)``, ``g' = h - c q``.
+    The lobe shift is the angle between ``g'`` and ``h`` where ``c > 0``
+    exceeds ``z_min`` standard errors (``sigma^2`` from the pixel's own
+    residuals) on at least ``min_count`` observations; the clipping shift
+    the angle between ``g`` and ``h`` on pixels with clipped observations;
+    the evidence ``num / den`` on pixels with at least ``lobe_obs``
+    observations above the floor. The corrected ``c`` is ``g'`` where the
+    lobe is significant, else ``g``.
+    """
+    q0, q1, q2 = sym3_apply(inv, c[0], c[1], c[2])
+    schur = d - (c[0] * q0 + c[1] * q1 + c[2] * q2)
     good = ok and schur > 1e-12 * max(d, 1e-300) and cnt >= min_count
     if not good:
         schur = 1.0
-    coef = (ee - (c0 * h0 + c1 * h1 + c2 * h2)) / schur
-    k0, k1, k2 = h0 - coef * q0, h1 - coef * q1, h2 - coef * q2
-    rss = max(wii - (k0 * b0 + k1 * b1 + k2 * b2) - coef * ee, 0.0)
+    coef = (ee - (c[0] * h[0] + c[1] * h[1] + c[2] * h[2])) / schur
+    k0, k1, k2 = h[0] - coef * q0, h[1] - coef * q1, h[2] - coef * q2
+    rss = max(wii - (k0 * b[0] + k1 * b[1] + k2 * b[2]) - coef * ee, 0.0)
     se = math.sqrt(rss / max(cnt - 4.0, 1.0) / schur)
     good = good and coef > 0 and coef > z_min * se
-    lobe = angle_deg(h0, h1, h2, k0, k1, k2) if good else 0.0
-    clip_shift = angle_deg(g0, g1, g2, h0, h1, h2) if ok and cnt >= min_count and clipped > 0 else 0.0
+    lobe = angle_deg(h[0], h[1], h[2], k0, k1, k2) if good else 0.0
+    clip = angle_deg(g[0], g[1], g[2], h[0], h[1], h[2]) if ok and cnt >= min_count and clipped > 0 else 0.0
     evidence = num / max(den, 1e-30) if above >= lobe_obs else 0.0
     if good:
-        return lobe, clip_shift, evidence, k0, k1, k2
-    return lobe, clip_shift, evidence, g0, g1, g2
+        return lobe, clip, evidence, k0, k1, k2
+    return lobe, clip, evidence, g[0], g[1], g[2]
 
 
 @jit
@@ -398,7 +463,7 @@ def _flag(lobe, clip, ev, thresholds, linear):
     return REFIT
 
 
-@jit
+@entry(_AUTO_SIG)
 def auto_block(i, planes, shared, shadow, sat, band, z_min, min_count, lobe_obs, thresholds, linear, exps,
                g_out, conf, resid, code, tests):
     """``auto``'s robust fit, tests, flags and linear correction on one block.
@@ -417,7 +482,7 @@ def auto_block(i, planes, shared, shadow, sat, band, z_min, min_count, lobe_obs,
     """
     k, n = i.shape
     sched = np.array([0.2, 0.05])
-    Y, LT, l, iz, w, inv_ok, inv, lbar = _buffers(planes, k, n)
+    Y, LT, l, iz, inv_ok, inv, lbar = _buffers(planes, k, n)
     nq = exps.size
     B, G, L, Q, C = np.empty((nq, k)), np.empty((nq, nq)), np.empty((nq, nq)), np.empty((nq, 3)), np.empty((nq, 3))
     cq, xq, zq, act, bad = np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq, np.bool_), np.empty(nq, np.bool_)
@@ -426,7 +491,7 @@ def auto_block(i, planes, shared, shadow, sat, band, z_min, min_count, lobe_obs,
         lit = s > 0
         if not lit:
             s = 1.0
-        ok, g0, g1, g2, cnt, rsq, _ = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, 1.3, 4.0, iz, w)
+        ok, g0, g1, g2, cnt, rsq, _, easy, b = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, 1.3, 4.0, iz)
         code[p] = ROBUST
         tests[p, 0] = tests[p, 1] = tests[p, 2] = 0.0
         if not (lit and ok and g0 * g0 + g1 * g1 + g2 * g2 > 0):
@@ -434,7 +499,13 @@ def auto_block(i, planes, shared, shadow, sat, band, z_min, min_count, lobe_obs,
             continue
         conf[p] = cnt / k
         resid[p] = math.sqrt(rsq / max(cnt, 1.0))
-        lobe, clip, ev, k0, k1, k2 = _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs)
+        if easy:  # every weight of the test may be 1: the short form
+            unit, found = _unit_test(y, l, s, g0, g1, g2, inv, b, sat, band, z_min, min_count, lobe_obs)
+            if not unit:
+                found = _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs)
+        else:
+            found = _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs)
+        lobe, clip, ev, k0, k1, k2 = found
         tests[p, 0], tests[p, 1], tests[p, 2] = lobe, clip, ev
         code[p] = _flag(lobe, clip, ev, thresholds, linear)
         if code[p] == MILD:

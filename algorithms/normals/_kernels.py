@@ -36,6 +36,14 @@ NNLS_KKT = 1e-6
 #: the kernels' entry points (called from Python on a block: the GIL is released) and their larger helpers
 jit = nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 
+
+
+def entry(signature: str):
+    """A kernel's entry point compiled for one explicit ``signature`` (``2-D f4[:, :]`` takes contiguous blocks and
+    strided views alike: one compilation, at import or from numba's cache)."""
+    return nb.njit(signature, cache=True, nogil=True, fastmath={"reassoc", "contract"})
+
+
 #: their per-pixel helpers, inlined into the caller (a call with array arguments costs about 40 ns of reference
 #: counting, more than most of these loops). Sums may be reassociated and multiply-adds fused, so loops over a
 #: pixel's observations vectorise; no assumption about NaN, infinities or signed zeros
