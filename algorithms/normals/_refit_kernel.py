@@ -41,89 +41,103 @@ from algorithms.normals._kernels import _solve_support, nnls_from, sym3_apply, s
 #: instead of about 0.3); float32 (the numpy refit's precision) could not hold them either
 TINY = 1e-100
 
+#: floating-point freedoms of the loops over a pixel's observations: sums may be reassociated and multiply-adds
+#: fused, so they vectorise (as ``_kernels.jit``); no assumption about NaN or infinities
+FAST = {"reassoc", "contract"}
+
 #: layout of the ``opts`` float64 vector of the kernels
 OPTS = ("max_iter", "shadow_threshold", "outlier_band", "saturation", "inlier_threshold", "tol", "damping_start",
         "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown")
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _basis(n, u, h, e, m, tp, tc, ip, amb, B, cl, x, sq):
-    """Basis images ``B (a, k)`` (first ``m`` observations) of the unit normal ``n (3,)``; ``cl``, ``x``:
-    ``n.u``, ``n.h`` clipped to ``[1e-6, 1]``. Integer lobe exponents (``ip >= 0``) are products of the squarings
-    ``x^(2^b)`` (``sq``: scratch), others ``exp(p log x)``; values below :data:`TINY` are 0."""
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=FAST)
+def _basis(n, u, h, e, m, tp, tc, ip, lg, amb, B, cl, x, V):
+    """Basis images ``B (a, k)`` (first ``m`` observations) of the unit normal ``n (3,)`` for planar unit light
+    directions ``u`` and half vectors ``h`` ``(3, k)``; ``cl``, ``x``: ``n.u``, ``n.h`` clipped to ``[1e-6, 1]``.
+
+    Loops over the observations innermost (they vectorise). Integer lobe
+    exponents (``ip >= 0``) are products of the squarings ``x^(2^b)``
+    (rows ``1 ..`` of the scratch ``V``; ``lg``: log2 of the power-of-two
+    ones, else -1), others ``exp(p log x)``; values below :data:`TINY` are 0.
+    """
     a = tp.shape[0]
+    n0, n1, n2 = n[0], n[1], n[2]
+    lit = V[0]
+    for j in range(m):
+        c = n0 * u[0, j] + n1 * u[1, j] + n2 * u[2, j]
+        xx = n0 * h[0, j] + n1 * h[1, j] + n2 * h[2, j]
+        lit[j] = e[j] if c > 0 else 0.0
+        cl[j] = min(max(c, 1e-6), 1.0)
+        x[j] = min(max(xx, 1e-6), 1.0)
     top = 0
     for q in range(a):
         top = max(top, ip[q])
     nsq = 0
     while (1 << nsq) <= top:
         nsq += 1
-    lg = np.zeros(a, np.int64)  # log2 of the power-of-two exponents
-    for q in range(a):
-        while ip[q] > 0 and (1 << (lg[q] + 1)) <= ip[q]:
-            lg[q] += 1
     for j in range(m):
-        c = n[0] * u[j, 0] + n[1] * u[j, 1] + n[2] * u[j, 2]
-        xx = n[0] * h[j, 0] + n[1] * h[j, 1] + n[2] * h[j, 2]
-        lit = e[j] if c > 0 else 0.0
-        c = min(max(c, 1e-6), 1.0)
-        xx = min(max(xx, 1e-6), 1.0)
-        cl[j], x[j] = c, xx
-        v = xx
-        for b in range(nsq):
-            sq[b] = v if v >= TINY else 0.0
-            v = sq[b] * sq[b]
-        for q in range(a):
-            if tp[q] == 0:
-                B[q, j] = lit * c if tc[q] != 0 else amb
-                continue
-            bits = ip[q]
-            if bits < 0:
-                pw = math.exp(tp[q] * math.log(xx))
-            elif bits & (bits - 1) == 0:  # a power of two: one of the squarings
-                pw = sq[lg[q]]
+        V[1, j] = x[j]
+    for b in range(1, nsq):  # V[1 + b] = x^(2^b)
+        for j in range(m):
+            v = V[b, j] * V[b, j]
+            V[b + 1, j] = v if v >= TINY else 0.0
+    for q in range(a):
+        Bq = B[q]
+        if tp[q] == 0:
+            if tc[q] != 0:
+                for j in range(m):
+                    Bq[j] = lit[j] * cl[j]
             else:
-                pw, b = 1.0, 0
-                while bits > 0:
-                    if bits & 1:
-                        pw *= sq[b]
-                    bits >>= 1
-                    b += 1
-            v = lit * pw * c if tc[q] != 0 else lit * pw
-            B[q, j] = v if v >= TINY else 0.0
+                for j in range(m):
+                    Bq[j] = amb
+            continue
+        if lg[q] >= 0:
+            row = V[1 + lg[q]]
+            for j in range(m):
+                Bq[j] = lit[j] * row[j]
+        elif ip[q] >= 0:
+            for j in range(m):
+                Bq[j] = lit[j]
+            bits, b = ip[q], 0
+            while bits > 0:
+                if bits & 1:
+                    for j in range(m):
+                        Bq[j] *= V[1 + b, j]
+                bits >>= 1
+                b += 1
+        else:
+            for j in range(m):
+                Bq[j] = lit[j] * math.exp(tp[q] * math.log(x[j]))
+        if tc[q] != 0:
+            for j in range(m):
+                Bq[j] *= cl[j]
+        for j in range(m):
+            Bq[j] = Bq[j] if Bq[j] >= TINY else 0.0
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _evaluate(st, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps, cold,
-              c, act, bad, z, L, sq):
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=FAST)
+def _evaluate(st, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact, sweeps, cold,
+              c, act, bad, z, L, V):
     """State ``st`` at its normal ``ns[st]``: basis ``Bs[st]``, Gram matrix ``Gs[st]`` (with the lobes' ridge),
     coefficients ``ths[st]`` (warm-started, in place) and residuals ``rs[st]`` over the first ``m``
     observations; returns the weighted cost. ``exact``: Lawson-Hanson NNLS (from the full support when
     ``cold``), else one solve on the support and ``sweeps`` sweeps of projected coordinate descent."""
     a = tp.shape[0]
     B, G, theta, r = Bs[st], Gs[st], ths[st], rs[st]
-    _basis(ns[st], u, h, e, m, tp, tc, ip, amb, B, cls[st], xs[st], sq)
-    for p in range(a):  # G = B W B^T, c = B W y: four interleaved partial sums per entry
-        for q in range(p, a + 1):
-            s0 = s1 = s2 = s3 = 0.0
-            j = 0
-            while j + 4 <= m:
-                bq0 = B[q, j] if q < a else y[j]
-                bq1 = B[q, j + 1] if q < a else y[j + 1]
-                bq2 = B[q, j + 2] if q < a else y[j + 2]
-                bq3 = B[q, j + 3] if q < a else y[j + 3]
-                s0 += w[j] * B[p, j] * bq0
-                s1 += w[j + 1] * B[p, j + 1] * bq1
-                s2 += w[j + 2] * B[p, j + 2] * bq2
-                s3 += w[j + 3] * B[p, j + 3] * bq3
-                j += 4
-            while j < m:
-                s0 += w[j] * B[p, j] * (B[q, j] if q < a else y[j])
-                j += 1
-            if q < a:
-                G[p, q] = G[q, p] = (s0 + s1) + (s2 + s3)
-            else:
-                c[p] = (s0 + s1) + (s2 + s3)
+    _basis(ns[st], u, h, e, m, tp, tc, ip, lg, amb, B, cls[st], xs[st], V)
+    WB = V[0]
+    for p in range(a):  # G = B W B^T, c = B W y
+        for j in range(m):
+            WB[j] = w[j] * B[p, j]
+        for q in range(p, a):
+            t = 0.0
+            for j in range(m):
+                t += WB[j] * B[q, j]
+            G[p, q] = G[q, p] = t
+        t = 0.0
+        for j in range(m):
+            t += WB[j] * y[j]
+        c[p] = t
     rd = ridge * G[0, 0]
     for q in range(1, a):
         G[q, q] += rd
@@ -133,12 +147,14 @@ def _evaluate(st, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, am
         nnls_from(G, c, theta, act, bad, z, L)
     else:
         _nnls_sweeps(G, c, theta, sweeps, act, z, L)
+    for j in range(m):
+        r[j] = y[j]
+    for q in range(a):
+        tq = theta[q]
+        for j in range(m):
+            r[j] -= B[q, j] * tq
     cost = 0.0
     for j in range(m):
-        f = 0.0
-        for q in range(a):
-            f += B[q, j] * theta[q]
-        r[j] = y[j] - f
         cost += w[j] * r[j] * r[j]
     return cost
 
@@ -167,52 +183,51 @@ def _nnls_sweeps(G, c, x, sweeps, act, z, L):
             x[q] = max(x[q] - grad, 0.0)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys):
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=FAST)
+def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys, V):
     """The reduced normal equations of the Gauss-Newton step from state ``st`` into ``sys[st] (9,)``.
 
     ``J_j = a_j u_j + b_j h_j`` is the model's derivative at observation
     ``j``; with the coefficients eliminated (variable projection: ``A = J^T W
     J - C G^-1 C^T``, ``C = J^T W B`` over the coefficients' support) ``sys``
     holds ``A``'s upper triangle and ``g = J^T W r``. A rejected step retries
-    with the same system and more damping. ``C (3, a)``, ``X (a, 3)``, ``cv``, ``z (a,)``: scratch.
+    with the same system and more damping. ``C (3, a)``, ``X (a, 3)``, ``cv``, ``z (a,)``, ``V``: scratch.
+    The weights are 0 or 1, so ``w J`` serves as ``J`` in every product.
     """
     a = tp.shape[0]
     B, theta, cl, x, r = Bs[st], ths[st], cls[st], xs[st], rs[st]
-    A00 = A01 = A02 = A11 = A12 = A22 = 0.0
-    g0 = g1 = g2 = 0.0
-    C[:, :] = 0.0
+    aa, bb, j0, j1, j2 = V[0], V[1], V[2], V[3], V[4]
     for j in range(m):
-        wj = w[j]
-        if wj == 0:
-            continue
-        aj = 0.0
-        bj = 0.0
-        for q in range(a):
-            if tc[q] != 0:
-                aj += B[q, j] * theta[q] * tc[q]
-            if tp[q] != 0:
-                bj += B[q, j] * theta[q] * tp[q]
-        aj /= cl[j]
-        bj /= x[j]
-        j0 = aj * u[j, 0] + bj * h[j, 0]
-        j1 = aj * u[j, 1] + bj * h[j, 1]
-        j2 = aj * u[j, 2] + bj * h[j, 2]
-        A00 += wj * j0 * j0
-        A01 += wj * j0 * j1
-        A02 += wj * j0 * j2
-        A11 += wj * j1 * j1
-        A12 += wj * j1 * j2
-        A22 += wj * j2 * j2
-        wr = wj * r[j]
-        g0 += wr * j0
-        g1 += wr * j1
-        g2 += wr * j2
-        for q in range(a):
-            wb = wj * B[q, j]
-            C[0, q] += wb * j0
-            C[1, q] += wb * j1
-            C[2, q] += wb * j2
+        aa[j] = 0.0
+        bb[j] = 0.0
+    for q in range(a):  # J_j = a_j u_j + b_j h_j: a = d(model)/d(n.u), b = d(model)/d(n.h)
+        ca, cb = theta[q] * tc[q], theta[q] * tp[q]
+        for j in range(m):
+            aa[j] += B[q, j] * ca
+            bb[j] += B[q, j] * cb
+    for j in range(m):
+        av, bv = w[j] * aa[j] / cl[j], w[j] * bb[j] / x[j]  # weights 0 / 1: w J
+        j0[j] = av * u[0, j] + bv * h[0, j]
+        j1[j] = av * u[1, j] + bv * h[1, j]
+        j2[j] = av * u[2, j] + bv * h[2, j]
+    A00 = A01 = A02 = A11 = A12 = A22 = g0 = g1 = g2 = 0.0
+    for j in range(m):
+        A00 += j0[j] * j0[j]
+        A01 += j0[j] * j1[j]
+        A02 += j0[j] * j2[j]
+        A11 += j1[j] * j1[j]
+        A12 += j1[j] * j2[j]
+        A22 += j2[j] * j2[j]
+        g0 += r[j] * j0[j]
+        g1 += r[j] * j1[j]
+        g2 += r[j] * j2[j]
+    for q in range(a):
+        t0 = t1 = t2 = 0.0
+        for j in range(m):
+            t0 += B[q, j] * j0[j]
+            t1 += B[q, j] * j1[j]
+            t2 += B[q, j] * j2[j]
+        C[0, q], C[1, q], C[2, q] = t0, t1, t2
     for q in range(a):
         act[q] = theta[q] > 0 or q == 0
         if not act[q]:
@@ -255,7 +270,8 @@ def _damped_step(st, nxt, ns, sys, lam):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _fit(y, u, h, e, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, sq):
+def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv,
+         V):
     """Levenberg-Marquardt over one pixel's ``m`` usable observations from the unit normal in ``ns[0]``.
 
     Two state buffers (``ns (2, 3)``, ``ths (2, a)``, ``Bs (2, a, k)`` ...)
@@ -271,8 +287,8 @@ def _fit(y, u, h, e, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys
     ths[0, :] = 0.0
     ths[0, 0] = 1.0
     cur = 0
-    cost = _evaluate(0, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, 4 * sweeps,
-                     True, c, act, bad, z, L, sq)
+    cost = _evaluate(0, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact, 4 * sweeps,
+                     True, c, act, bad, z, L, V)
     its, conv, fresh = 0, False, False  # fresh: sys[cur] holds the current state's step system
     for it in range(max_iter):
         if it == 2 and band > 0:  # from here on, gross outliers of the model leave the fit
@@ -283,12 +299,12 @@ def _fit(y, u, h, e, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys
             fresh = False
         nxt = 1 - cur
         if not fresh:
-            _step_system(cur, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys)
+            _step_system(cur, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys, V)
             fresh = True
         _damped_step(cur, nxt, ns, sys, lam)
         ths[nxt, :] = ths[cur]
-        cand = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps,
-                         False, c, act, bad, z, L, sq)
+        cand = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
+                         sweeps, False, c, act, bad, z, L, V)
         better = cand < cost
         dot = ns[nxt, 0] * ns[cur, 0] + ns[nxt, 1] * ns[cur, 1] + ns[nxt, 2] * ns[cur, 2]
         step = math.sqrt(max(1 - dot * dot, 0.0))
@@ -305,27 +321,27 @@ def _fit(y, u, h, e, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys
         nxt = 1 - cur
         ns[nxt, :] = ns[cur]
         ths[nxt, :] = ths[cur]
-        cost = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, amb, ridge, exact, sweeps,
-                         False, c, act, bad, z, L, sq)
+        cost = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
+                         sweeps, False, c, act, bad, z, L, V)
         cur = nxt
     return cur, cost, its, conv
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _ambient_spread(u, m):
-    """The smallest eigenvalue of the covariance of the unit light directions ``u[:m]`` (the usable ones)."""
+    """The smallest eigenvalue of the covariance of the planar unit light directions ``u[:, :m]`` (the usable ones)."""
     m0 = m1 = m2 = 0.0
     s00 = s01 = s02 = s11 = s12 = s22 = 0.0
     for j in range(m):
-        m0 += u[j, 0]
-        m1 += u[j, 1]
-        m2 += u[j, 2]
-        s00 += u[j, 0] * u[j, 0]
-        s01 += u[j, 0] * u[j, 1]
-        s02 += u[j, 0] * u[j, 2]
-        s11 += u[j, 1] * u[j, 1]
-        s12 += u[j, 1] * u[j, 2]
-        s22 += u[j, 2] * u[j, 2]
+        m0 += u[0, j]
+        m1 += u[1, j]
+        m2 += u[2, j]
+        s00 += u[0, j] * u[0, j]
+        s01 += u[0, j] * u[1, j]
+        s02 += u[0, j] * u[2, j]
+        s11 += u[1, j] * u[1, j]
+        s12 += u[1, j] * u[2, j]
+        s22 += u[2, j] * u[2, j]
     cnt = max(float(m), 1.0)
     m0, m1, m2 = m0 / cnt, m1 / cnt, m2 / cnt
     return sym3_min_eigenvalue(s00 / cnt - m0 * m0, s01 / cnt - m0 * m1, s02 / cnt - m0 * m2,
@@ -334,15 +350,16 @@ def _ambient_spread(u, m):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _directions(l, u, h, e):
-    """Unit directions ``u``, half vectors ``h`` (view ``+z``) and lengths ``e`` of light vectors ``l (k, 3)``."""
+    """Planar ``(3, k)`` unit directions ``u``, half vectors ``h`` (view ``+z``) and lengths ``e`` of light vectors
+    ``l (k, 3)``."""
     for j in range(l.shape[0]):
         ej = math.sqrt(l[j, 0] ** 2 + l[j, 1] ** 2 + l[j, 2] ** 2)
         e[j] = ej
         s = 1.0 / max(ej, 1e-30)
         u0, u1, u2 = l[j, 0] * s, l[j, 1] * s, l[j, 2] * s
-        u[j, 0], u[j, 1], u[j, 2] = u0, u1, u2
+        u[0, j], u[1, j], u[2, j] = u0, u1, u2
         hn = 1.0 / max(math.sqrt(u0 * u0 + u1 * u1 + (u2 + 1) ** 2), 1e-30)
-        h[j, 0], h[j, 1], h[j, 2] = u0 * hn, u1 * hn, (u2 + 1) * hn
+        h[0, j], h[1, j], h[2, j] = u0 * hn, u1 * hn, (u2 + 1) * hn
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -362,18 +379,18 @@ def _near_lights(pos, scale, mu, axes, px, py, wd, l):
 @njit(cache=True, nogil=True, error_model="numpy")
 def _scratch(k, a):
     """The per-pixel scratch arrays of a block call (allocated once, reused for every pixel)."""
-    return (np.empty(k), np.empty(k, np.bool_), np.empty((k, 3)), np.empty((k, 3)), np.empty(k), np.empty((2, 3)),
+    return (np.empty(k), np.empty(k, np.bool_), np.empty((3, k)), np.empty((3, k)), np.empty(k), np.empty((2, 3)),
             np.empty((2, a)), np.empty((2, a, k)), np.empty((2, k)), np.empty((2, k)), np.empty((2, a, a)),
             np.empty((2, k)), np.empty((2, 9)), np.empty(k), np.empty(a), np.empty(a, np.bool_), np.empty(a, np.bool_),
-            np.empty(a), np.zeros((a, a)), np.empty((3, a)), np.empty((a, 3)), np.empty(a), np.empty(13))
+            np.empty(a), np.zeros((a, a)), np.empty((3, a)), np.empty((a, 3)), np.empty(a), np.empty((14, k)))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
+def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid, iters,
                   conv, share, fitted):
     """:func:`algorithms.normals.gloss.refine` of the pixel ``col``: the start's Lambertian score, then the lobe
     fit on the pixel's usable observations (gathered first) where it has enough of them; writes its outputs."""
-    y, usable, uc, hc, ec, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, sq = ws
+    y, usable, uc, hc, ec, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, V = ws
     k, a = i.shape[0], tp.shape[0]
     shadow, sat, thr, spread, per = opts[1], opts[3], opts[4], opts[12], opts[13]
     iters[col], share[col], fitted[col] = 0, 0.0, False
@@ -391,7 +408,7 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, w
         if usable[j]:  # gathered: the fit runs on the usable observations only
             y[m], ec[m] = yj, e[j]
             for d in range(3):
-                uc[m, d], hc[m, d] = u[j, d], h[j, d]
+                uc[d, m], hc[d, m] = u[d, j], h[d, j]
             m += 1
             rj = yj - (l[j, 0] * gx + l[j, 1] * gy + l[j, 2] * gz) * isc  # the start, scored as a Lambertian fit
             inl += abs(rj) <= thr
@@ -405,8 +422,8 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, w
     if has_amb and m >= per * (a + 2) and _ambient_spread(uc, m) >= spread:
         amb = 1.0
     ns[0, 0], ns[0, 1], ns[0, 2] = gx / rho, gy / rho, gz / rho  # the start
-    cur, cost, its, done = _fit(y, uc, hc, ec, m, tp, tc, ip, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c,
-                                act, bad, z, L, C, X, cv, sq)
+    cur, cost, its, done = _fit(y, uc, hc, ec, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w,
+                                c, act, bad, z, L, C, X, cv, V)
     inl, wsum = 0, 0.0
     for j in range(m):
         inl += abs(rs[cur, j]) <= thr
@@ -417,7 +434,7 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, w
         out_g[col, d] = ns[cur, d] * scale
     conf[col], resid[col] = inl / k, math.sqrt(cost / max(wsum, 1.0)) * sc
     iters[col], conv[col], fitted[col] = its, done, True
-    _basis(ns[cur], u, h, e, k, tp, tc, ip, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], sq)  # every observation
+    _basis(ns[cur], u, h, e, k, tp, tc, ip, lg, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], V)  # every observation
     b0sum, total = 0.0, 0.0
     for j in range(k):
         b0sum += Bs[1 - cur, 0, j]
@@ -427,37 +444,40 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, w
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def refit_distant(i, s, g0, valid, lv, tp, tc, ip, has_amb, opts, out_g, conf, resid, iters, conv, share, fitted):
+def refit_distant(i, s, g0, valid, lv, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid, iters, conv, share, fitted):
     """The refit of a block under distant lights ``lv (k, 3)`` (shared by its pixels): ``i (k, n)`` intensities,
     ``s (n,)`` their RMS, ``g0 (3, n)`` the start's scaled normals, ``valid (n,)``; the outputs are ``(n, ...)``."""
     k, a = i.shape[0], tp.shape[0]
     l = lv.astype(np.float64)
-    u, h, e = np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    u, h, e = np.empty((3, k)), np.empty((3, k)), np.empty(k)
     _directions(l, u, h, e)
     ws = _scratch(k, a)
     for col in range(i.shape[1]):
-        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
-                      conv, share, fitted)
+        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
+                      iters, conv, share, fitted)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, has_amb, opts, out_g, conf, resid,
+def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid,
                iters, conv, share, fitted):
     """The refit of a block under near-field LEDs (positions ``pos (k, 3)`` mm from the optical centre, ``scale``
     = intensity x working distance^2, ``mu``, ``axes``): pixel ``col`` sees the part point ``(px[col], py[col],
     -wd)`` mm and gets its own light vectors; otherwise as :func:`refit_distant`."""
     k, a = i.shape[0], tp.shape[0]
-    l, u, h, e = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    l, u, h, e = np.empty((k, 3)), np.empty((3, k)), np.empty((3, k)), np.empty(k)
     ws = _scratch(k, a)
     for col in range(i.shape[1]):
         _near_lights(pos, scale, mu, axes, px[col], py[col], wd, l)
         _directions(l, u, h, e)
-        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, has_amb, opts, ws, out_g, conf, resid, iters,
-                      conv, share, fitted)
+        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
+                      iters, conv, share, fitted)
 
 
-def integer_powers(p: np.ndarray) -> np.ndarray:
+def integer_powers(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(a,)`` int64 exponents for the kernels' lobe powers ``x^p``: ``p`` where it is an integer up to 4096 (a
-    product of squarings of ``x``), else -1 (``exp(p log x)``)."""
+    product of squarings of ``x``), else -1 (``exp(p log x)``); and their log2 where they are powers of two (one
+    squaring), else -1."""
     p = np.asarray(p, np.float64)
-    return np.where((p == np.round(p)) & (p >= 0) & (p <= 4096), np.round(p), -1).astype(np.int64)
+    ip = np.where((p == np.round(p)) & (p >= 0) & (p <= 4096), np.round(p), -1).astype(np.int64)
+    pow2 = (ip > 0) & ((ip & (ip - 1)) == 0)
+    return ip, np.where(pow2, np.log2(np.maximum(ip, 1)).round(), -1).astype(np.int64)

@@ -330,7 +330,7 @@ def refine(
     share, fitted = np.empty(npx), np.empty(npx, bool)
     args = (i, np.ascontiguousarray(s, np.float32), np.ascontiguousarray(g0, np.float32),
             np.ascontiguousarray(valid, bool))
-    basis = (np.ascontiguousarray(terms[:, 0]), np.ascontiguousarray(terms[:, 1]), kernel.integer_powers(terms[:, 0]),
+    basis = (np.ascontiguousarray(terms[:, 0]), np.ascontiguousarray(terms[:, 1]), *kernel.integer_powers(terms[:, 0]),
              ambient, opts, g, conf, resid, iters, conv, share, fitted)
     if lights.near is None:
         if lights.matrix.shape != (k, 3):

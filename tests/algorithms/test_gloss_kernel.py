@@ -150,7 +150,7 @@ def test_ambient_term_only_where_the_usable_lights_spread():
     ring[:, 2] = np.sin(np.radians(55))
     for u in (dome, ring, dome[:4]):
         cov = np.cov(u.T, bias=True)
-        assert _ambient_spread(np.vstack([u, dome]), len(u)) == pytest.approx(np.linalg.eigvalsh(cov)[0], abs=1e-9)
+        assert _ambient_spread(np.ascontiguousarray(np.vstack([u, dome]).T), len(u)) == pytest.approx(np.linalg.eigvalsh(cov)[0], abs=1e-9)
     n = np.array([0.15, -0.1, 1.0]) / np.linalg.norm([0.15, -0.1, 1.0])
     i = (_render(dome, n) + 0.05)[:, None]
     terms = lobe_terms(DEFAULT_EXPONENTS, ambient=True)
