@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from algorithms.normals._kernels import angle_deg, entry, jit, nnls, sym3_apply, sym3_inverse, vjit
+from algorithms.normals._kernels import angle_deg, entry, jit, nnls, outer_sums, sym3_apply, sym3_inverse, vjit
 
 #: stands in for shadowed observations in the trimmed passes: it fails every inlier test
 DARK = 1e30
@@ -88,18 +88,13 @@ def _light_terms(P):
     half-vector factors ``al``, ``be`` with ``n.h_j = al_j (n . l_j) + be_j n_z`` (view ``+z``). Returns ``(ok,
     inverse of sum l l^T (6-tuple), mean length)``."""
     x, y, z, e, al, be = P[0], P[1], P[2], P[3], P[4], P[5]
-    a0 = a1 = a2 = a3 = a4 = a5 = tot = 0.0
+    tot = 0.0
     for j in range(x.size):
         ej = math.sqrt(x[j] * x[j] + y[j] * y[j] + z[j] * z[j])
         h = 1.0 / math.sqrt(max(2.0 + 2.0 * z[j] / max(ej, 1e-30), 1e-30))
         e[j], be[j], al[j] = ej, h, h / max(ej, 1e-30)
         tot += ej
-        a0 += x[j] * x[j]
-        a1 += x[j] * y[j]
-        a2 += x[j] * z[j]
-        a3 += y[j] * y[j]
-        a4 += y[j] * z[j]
-        a5 += z[j] * z[j]
+    a0, a1, a2, a3, a4, a5 = outer_sums(x, y, z, x.size)
     r = sym3_inverse(a0, a1, a2, a3, a4, a5)
     return r[0], (r[1], r[2], r[3], r[4], r[5], r[6]), tot / x.size
 

@@ -183,6 +183,21 @@ def nnls_from(G, c, x, act, bad, z, L):
 
 
 @vjit
+def outer_sums(x, y, z, m):
+    """``(sum xx, sum xy, sum xz, sum yy, sum yz, sum zz)`` over the first ``m`` entries of three ``(k,)`` rows: the
+    upper triangle of ``sum_j v_j v_j^T`` for the vectors ``v_j = (x_j, y_j, z_j)``."""
+    a0 = a1 = a2 = a3 = a4 = a5 = 0.0
+    for j in range(m):
+        a0 += x[j] * x[j]
+        a1 += x[j] * y[j]
+        a2 += x[j] * z[j]
+        a3 += y[j] * y[j]
+        a4 += y[j] * z[j]
+        a5 += z[j] * z[j]
+    return a0, a1, a2, a3, a4, a5
+
+
+@vjit
 def sym3_min_eigenvalue(a00, a01, a02, a11, a12, a22):
     """The smallest eigenvalue of a symmetric 3 x 3 matrix, in closed form (trigonometric solution of the
     characteristic cubic; O. K. Smith, "Eigenvalues of a symmetric 3 x 3 matrix", CACM 4(4), 1961)."""

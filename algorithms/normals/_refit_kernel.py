@@ -34,7 +34,14 @@ import math
 import numpy as np
 from numba import njit
 
-from algorithms.normals._kernels import _solve_support, nnls_from, sym3_apply, sym3_inverse, sym3_min_eigenvalue
+from algorithms.normals._kernels import (
+    _solve_support,
+    nnls_from,
+    outer_sums,
+    sym3_apply,
+    sym3_inverse,
+    sym3_min_eigenvalue,
+)
 
 #: basis values below this are 0: ``(n.h)^256`` of a light far from the normal would otherwise reach the
 #: subnormal range, where every product costs a microcode assist (the basis took 2.8 us per pixel and evaluation
@@ -210,14 +217,9 @@ def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv
         j0[j] = av * u[0, j] + bv * h[0, j]
         j1[j] = av * u[1, j] + bv * h[1, j]
         j2[j] = av * u[2, j] + bv * h[2, j]
-    A00 = A01 = A02 = A11 = A12 = A22 = g0 = g1 = g2 = 0.0
+    A00, A01, A02, A11, A12, A22 = outer_sums(j0, j1, j2, m)
+    g0 = g1 = g2 = 0.0
     for j in range(m):
-        A00 += j0[j] * j0[j]
-        A01 += j0[j] * j1[j]
-        A02 += j0[j] * j2[j]
-        A11 += j1[j] * j1[j]
-        A12 += j1[j] * j2[j]
-        A22 += j2[j] * j2[j]
         g0 += r[j] * j0[j]
         g1 += r[j] * j1[j]
         g2 += r[j] * j2[j]
@@ -331,17 +333,11 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
 def _ambient_spread(u, m):
     """The smallest eigenvalue of the covariance of the planar unit light directions ``u[:, :m]`` (the usable ones)."""
     m0 = m1 = m2 = 0.0
-    s00 = s01 = s02 = s11 = s12 = s22 = 0.0
     for j in range(m):
         m0 += u[0, j]
         m1 += u[1, j]
         m2 += u[2, j]
-        s00 += u[0, j] * u[0, j]
-        s01 += u[0, j] * u[1, j]
-        s02 += u[0, j] * u[2, j]
-        s11 += u[1, j] * u[1, j]
-        s12 += u[1, j] * u[2, j]
-        s22 += u[2, j] * u[2, j]
+    s00, s01, s02, s11, s12, s22 = outer_sums(u[0], u[1], u[2], m)
     cnt = max(float(m), 1.0)
     m0, m1, m2 = m0 / cnt, m1 / cnt, m2 / cnt
     return sym3_min_eigenvalue(s00 / cnt - m0 * m0, s01 / cnt - m0 * m1, s02 / cnt - m0 * m2,
