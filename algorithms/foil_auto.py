@@ -119,36 +119,19 @@ def _evidence(f: np.ndarray, rows: np.ndarray, cols: np.ndarray, tables: dict | 
     """Brightest value, its frame, robust body level, Lambertian prediction and level of pixels ``f``.
 
     ``f`` is ``(k, n)`` float32 (one column per pixel at full-resolution
-    ``rows``, ``cols``; modified in place). The body level is the mean without
-    the ``drop`` brightest frames. With ``tables`` (:func:`_light_tables`) the
-    brightest frame ``a`` is predicted from the others: ``b = inv_a (V^T I -
-    v_a I_a)``, ``P = v_a . b``, level ``|b|``; without, ``P`` and the level
-    are the body level.
+    ``rows``, ``cols``). The body level is the mean without the ``drop``
+    brightest frames. With ``tables`` (:func:`_light_tables`) the brightest
+    frame ``a`` is predicted from the others: ``b = inv_a (V^T I - v_a I_a)``,
+    ``P = v_a . b``, level ``|b|``; without, ``P`` and the level are the body
+    level. One compiled pass per pixel (:mod:`algorithms._foil_evidence_kernel`,
+    imported here: numba loads when the auto method first runs, not with this module).
     """
-    k, n = f.shape
-    idx = np.arange(n)
-    arg = f.argmax(axis=0)
-    mx = f[arg, idx]
-    total = f.sum(axis=0)
-    if tables is not None:
-        if tables["distant"]:
-            cell = np.zeros(n, np.intp)
-            s = f.T @ tables["v"][0]
-        else:
-            cell = (rows // tables["block"]) * tables["ncol"] + cols // tables["block"]
-            s = np.einsum("nkc,kn->nc", tables["v"][cell], f)
-        va = tables["v"][cell, arg]
-        b = np.einsum("nij,nj->ni", tables["inv"][cell, arg], s - va * mx[:, None])
-        pred = np.einsum("ni,ni->n", va, b)
-        level = np.sqrt(np.einsum("ni,ni->n", b, b))
-    total -= mx
-    if drop == 2:
-        f[arg, idx] = -np.inf
-        total -= f.max(axis=0)
-    body = total / np.float32(k - drop)
-    if tables is None:
-        pred, level = body, body
-    return mx, arg.astype(np.uint8 if k < 256 else np.int32), body, pred, level
+    from algorithms._foil_evidence_kernel import evidence
+
+    cell = None
+    if tables is not None and not tables["distant"]:
+        cell = (rows // tables["block"]) * tables["ncol"] + cols // tables["block"]
+    return evidence(f, cell, tables, drop)
 
 
 def _pixels(frames: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
