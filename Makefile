@@ -22,11 +22,11 @@ $(STAMP): pyproject.toml
 bytecode:  ## byte-compile the project's modules (make run and make test do it first)
 	$(BIN)/python -m compileall -q -j 0 algorithms server drivers bench >/dev/null
 
-# Compile the solvers' numba kernels into numba's cache once, before any test or daemon needs them: the
+# Compile the numba kernels (algorithms.kernels.warm_up) into numba's cache once, before any test or daemon needs them: the
 # first compile after a change of a kernel costs tens of CPU-seconds, and processes that found no cache
 # at once (the test run, a daemon's workers) would each compile them. Afterwards this loads the cache (~1 s).
-kernels: $(STAMP)  ## compile the solvers' numba kernels into their cache (make run and make test do it first)
-	$(BIN)/python -c "from algorithms.normals import warm_up; print(f'numba kernels ready in {warm_up():.1f} s')"
+kernels: $(STAMP)  ## compile the numba kernels (solvers, foil) into their cache (make run and make test do it first)
+	$(BIN)/python -c "from algorithms.kernels import warm_up; print(f'numba kernels ready in {warm_up():.1f} s')"
 
 run: $(STAMP) bytecode kernels  ## start the daemon on 127.0.0.1 with the simulated ring24 station
 	$(BIN)/relief serve

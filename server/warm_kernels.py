@@ -1,6 +1,6 @@
 """Imported once by the worker pool's fork server (:data:`server.workers.PRELOAD`), never by the daemon itself.
 
-Importing it runs :func:`algorithms.normals.warm_up`: the solvers' compiled (numba) kernels are loaded from
+Importing it runs :func:`algorithms.kernels.warm_up`: the solvers' and the foil detector's compiled (numba) kernels are loaded from
 numba's cache, or compiled and cached on the first start of a fresh install, in the fork server, before it
 forks the first worker. Every worker is a fork of that process, so it inherits the compiled code: no worker
 imports numba or loads a kernel itself, and the first inspection after boot pays neither. The daemon's main
@@ -19,14 +19,14 @@ log = logging.getLogger("relief.workers")
 
 
 def _warm() -> float | None:
-    """Seconds :func:`algorithms.normals.warm_up` took in this process, or None when it failed."""
+    """Seconds :func:`algorithms.kernels.warm_up` took in this process, or None when it failed."""
     t0 = time.perf_counter()
     try:
-        from algorithms.normals import warm_up
+        from algorithms.kernels import warm_up
 
         warm_up()
     except Exception as exc:  # noqa: BLE001 - see the module docstring
-        log.warning("preparing the solvers' compiled kernels failed (the first solve that needs one compiles it): %s",
+        log.warning("preparing the compiled kernels failed (the first solve that needs one compiles it): %s",
                     exc)
         return None
     return time.perf_counter() - t0
