@@ -330,8 +330,9 @@ def _mean_curvature(n: np.ndarray, m: np.ndarray, px: float, sigma: float) -> np
     if not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be >= 0 (pixels), got {sigma!r}")
     full = bool(m.all())
-    # OpenCV's float Gaussian kernel has radius round(4 sigma) (ksize (0, 0)); the derivative reads 1 row more
-    halo = (int(round(4 * sigma)) if sigma > 0 else 0) + 1
+    # OpenCV's float Gaussian kernel (ksize (0, 0)) is round(8 sigma + 1) | 1 wide: radius at most ceil(4 sigma) + 1;
+    # the derivative reads 1 row more
+    halo = (math.ceil(4 * sigma) + 1 if sigma > 0 else 0) + 1
 
     def strip(s0: int, s1: int) -> np.ndarray:
         ms = m[s0:s1]

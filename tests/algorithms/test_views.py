@@ -175,8 +175,8 @@ def test_stencil_views_by_strips_equal_the_whole_frame(monkeypatch, sphere, mask
     z = rng.normal(0, 1, (77, 61)).cumsum(0).cumsum(1).astype(np.float32)
 
     def all_views():
-        return [views.sobel_view(n, mask=m), views.mean_curvature(n, mask=m, sigma=0),
-                views.mean_curvature(n, mask=m, sigma=1.3), views.curvature_view(n, mask=m, pixel_size_mm=0.05),
+        curvatures = [views.mean_curvature(n, mask=m, sigma=sigma) for sigma in (0, 0.3, 0.6, 1.1, 1.3, 2.1)]
+        return [views.sobel_view(n, mask=m), *curvatures, views.curvature_view(n, mask=m, pixel_size_mm=0.05),
                 views.shaded_relief(z, mask=m, pixel_size_mm=0.05)]
 
     monkeypatch.setattr(views, "_STRIP_PX", 10**9)  # one strip: the frame
