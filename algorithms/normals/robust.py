@@ -1,7 +1,7 @@
 """Fast robust photometric stereo: trimmed start, annealed inlier trimming ("robust").
 
 A few least-squares solves, each on the observations that the previous
-solution explains, all pixels of a block at once:
+solution explains, per pixel (a compiled kernel over the pixels of a block):
 
 1. **Trimmed start.** Per pixel, observations darker than
    ``shadow_threshold * s`` (shadows) or brighter than
