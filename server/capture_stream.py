@@ -59,8 +59,12 @@ class CaptureAbandoned(RuntimeError):
 def write_status(folder: Path, text: str) -> None:
     """Write the status ``text`` into ``folder/landed`` atomically (raises ``OSError``)."""
     tmp = folder / f".{LANDED}.tmp"
-    tmp.write_text(text)
-    os.replace(tmp, folder / LANDED)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, folder / LANDED)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a full disk: leave no partial temporary file behind
+        raise
 
 
 def _status(job: Path) -> tuple[str | None, Path | None]:
@@ -190,5 +194,8 @@ class CaptureStream:
             if folder.is_dir():
                 try:
                     write_status(folder, "abandoned")
-                except OSError:
-                    pass  # the worker stops at its timeout
+                except OSError:  # a full disk: no status file reads as abandoned too, and unlinking needs no space
+                    try:
+                        (folder / LANDED).unlink(missing_ok=True)
+                    except OSError as exc:  # the worker stops at its timeout
+                        log.warning("%s: stream not abandoned: %s", folder.parent.name, exc)

@@ -7,17 +7,20 @@ stored capture), and a capture that fails midway ends its worker without touchin
 
 from __future__ import annotations
 
+import errno
 import io
 import shutil
 import threading
 import time
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
 
 from drivers.lights.simulated import FaultPlan
 from server.archive import RAW_FRAMES, raw_buffer
-from server.capture_stream import CaptureAbandoned, follow, write_status
+from server import capture_stream
+from server.capture_stream import CaptureAbandoned, CaptureStream, follow, write_status
 from server.workers import WorkerPool, process_job
 from tests.server._runners import wait_for
 from tests.server.test_job_runner import Station
@@ -72,6 +75,34 @@ def test_follow_ends_on_an_abandoned_capture(tmp_path, end):
         return
     with pytest.raises(CaptureAbandoned):
         follow(job, lambda f: None, timeout_s=0.2)
+
+
+def test_a_stream_abandoned_on_a_full_disk_ends_its_worker_at_once(tmp_path, monkeypatch):
+    """No space for the ``abandoned`` status: the status file is removed instead (which reads as
+    abandoned), so the worker lets go of the mapped frames now, not at its timeout (CI: a deleted
+    part's frames then held the full disk's space for a minute)."""
+    job = tmp_path / "job"
+    _capture(job / "raw.tmp")
+    stream = CaptureStream(lambda shape: Future(), job / "raw.tmp")
+    stream.start((3, 4, 5))
+    stream.landed(1)
+
+    def full(folder, text):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(capture_stream, "write_status", full)  # the disk is full from here on
+    stream.abandon(job / "raw")
+    with pytest.raises(CaptureAbandoned, match="not handed over"):  # not "no frame and no hand-off for 60 s"
+        follow(job, lambda f: None, timeout_s=60)
+
+
+def test_a_status_that_cannot_be_written_leaves_no_temporary_file(tmp_path, monkeypatch):
+    folder = tmp_path / "raw.tmp"
+    folder.mkdir()
+    monkeypatch.setattr(capture_stream.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
+    with pytest.raises(OSError):
+        write_status(folder, "3")
+    assert list(folder.iterdir()) == []
 
 
 class _Pool(WorkerPool):

@@ -14,6 +14,7 @@ import os
 import signal
 import shutil
 import time
+from pathlib import Path
 
 import pytest
 
@@ -41,6 +42,20 @@ def _held(folder) -> int:
         except FileNotFoundError:  # removed while we walk
             pass
     return shutil.disk_usage(folder).used - files
+
+
+def _holders(folder) -> list[str]:
+    """``pid: what`` of every open file or mapping under ``folder`` (from /proc), to name a leak."""
+    out = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            out += [f"{proc.name}: fd {os.readlink(fd)}" for fd in (proc / "fd").iterdir() if str(folder) in os.readlink(fd)]
+            out += [f"{proc.name}: map {ln.split()[-1]}" for ln in (proc / "maps").read_text().splitlines() if str(folder) in ln]
+        except OSError:  # gone, or not ours to read
+            continue
+    return sorted(set(out))
 
 
 def _post(srv, part: str) -> str:
@@ -162,6 +177,9 @@ def test_disk_full_while_writing_artifacts(tmp_path):
 
             # a writer that still has the last parts' frames mapped (the archiver, a worker that followed a
             # capture) releases them once it finishes: within seconds, never left behind
-            _until(lambda: _held(data) < 256 * 1024, "deleted inspections still hold space (a mapped raw/frames.npy?)",
-                   timeout=30)
+            try:
+                _until(lambda: _held(data) < 256 * 1024, "deleted inspections still hold space (a mapped raw/frames.npy?)",
+                       timeout=30)
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; open or mapped under the data folder: {_holders(data)}") from None
             assert srv.wait(_post(srv, "after-cleanup"))["state"] == "done"
