@@ -464,7 +464,9 @@ def _rank3_factors(flat: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.nd
     order = np.argsort(evals)[::-1]
     evals, evecs = np.clip(evals[order], 0, None), evecs[:, order]
     sv = np.sqrt(evals)
-    if sv[2] <= 1e-9 * sv[0]:
+    # eigh of the Gram matrix is exact to about k * eps * evals[0] (its rounding: singular values near
+    # sqrt(k * eps) * sv[0] ~ 1e-8 sv[0] on exactly rank-deficient data); below ten times that is no signal
+    if evals[2] <= 10 * k * np.finfo(np.float64).eps * evals[0]:
         raise CalibrationError("the images have rank < 3 (lights coplanar or all the same)")
     l_raw = evecs[:, :3] * np.sqrt(sv[:3])  # U_3 S_3^(1/2)
     # S_3^(1/2) V_3^T = S_3^(-1/2) U_3^T I, float32 like the frames, block by block
