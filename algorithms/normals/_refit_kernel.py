@@ -52,9 +52,14 @@ TINY = 1e-100
 #: fused, so they vectorise (as ``_kernels.jit``); no assumption about NaN or infinities
 FAST = {"reassoc", "contract"}
 
+#: a pixel's ``outcome``: the start kept (too few usable observations for the lobes), the lobe model fitted, or the
+#: fit replaced by a Lambertian normal (the censored-lobe rule of :func:`_refine_pixel`)
+KEPT, FITTED, CENSORED = 0, 1, 2
+
 #: layout of the ``opts`` float64 vector of the kernels
 OPTS = ("max_iter", "shadow_threshold", "outlier_band", "saturation", "inlier_threshold", "tol", "damping_start",
-        "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown")
+        "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown", "misfit",
+        "iso_exponent")
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=FAST)
@@ -373,6 +378,70 @@ def _near_lights(pos, scale, mu, axes, px, py, wd, l):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _censored(col, i, isc, sat, band, B, theta, k, a):
+    """Whether pixel ``col`` has a clipped observation (``i >= sat``) that the fitted model ``theta`` of the basis
+    ``B (a, k)`` (every observation) leaves more than ``band`` (fraction of the RMS) above: a clipped lobe the
+    isotropic model does not reach."""
+    for j in range(k):
+        if i[j, col] >= sat:
+            model = 0.0
+            for q in range(a):
+                model += B[q, j] * theta[q]
+            if i[j, col] * isc - model > band:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _excess_spread(col, i, isc, l, u, h, e, gx, gy, gz, p):
+    """``(E1, E1_iso)``: how one-sided the excess over the start ``g`` is around the optical axis, and the least an
+    isotropic lobe at the start's normal can be.
+
+    ``E1 = |sum_j x_j u_j,xy| / sum_j x_j |u_j,xy|`` for the excess ``x_j = max(y_j - l_j . g / s, 0)`` (1: from
+    one side, as an isotropic lobe of a tilted normal; near 0: spread around the optical axis). ``E1_iso`` is the
+    same for the weights ``e_j [n.u_j > 0] (n.h_j)^p`` of the broadest lobe ``p`` of the dictionary at the start's
+    unit normal ``n``: every non-negative sum of the dictionary's lobes there is at least as one-sided (their
+    planar sums point the same way), so an excess below it is no isotropic lobe.
+    """
+    rho = math.sqrt(gx * gx + gy * gy + gz * gz)
+    n0, n1, n2 = gx / rho, gy / rho, gz / rho
+    sx = sy = den = ix = iy = iden = 0.0
+    for j in range(l.shape[0]):
+        ex = max((i[j, col] - (l[j, 0] * gx + l[j, 1] * gy + l[j, 2] * gz)) * isc, 0.0)
+        rxy = math.sqrt(u[0, j] * u[0, j] + u[1, j] * u[1, j])
+        sx += ex * u[0, j]
+        sy += ex * u[1, j]
+        den += ex * rxy
+        if n0 * u[0, j] + n1 * u[1, j] + n2 * u[2, j] > 0:
+            wv = e[j] * max(n0 * h[0, j] + n1 * h[1, j] + n2 * h[2, j], 0.0) ** p
+            ix += wv * u[0, j]
+            iy += wv * u[1, j]
+            iden += wv * rxy
+    return math.sqrt(sx * sx + sy * sy) / max(den, 1e-30), math.sqrt(ix * ix + iy * iy) / max(iden, 1e-30)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _plain_fit(col, i, l, gx, gy, gz):
+    """The plain least-squares ``g`` of pixel ``col`` over all its observations (``(gx, gy, gz)`` if singular)."""
+    a0 = a1 = a2 = a3 = a4 = a5 = b0 = b1 = b2 = 0.0
+    for j in range(l.shape[0]):
+        l0, l1, l2, yj = l[j, 0], l[j, 1], l[j, 2], np.float64(i[j, col])
+        a0 += l0 * l0
+        a1 += l0 * l1
+        a2 += l0 * l2
+        a3 += l1 * l1
+        a4 += l1 * l2
+        a5 += l2 * l2
+        b0 += l0 * yj
+        b1 += l1 * yj
+        b2 += l2 * yj
+    inv = sym3_inverse(a0, a1, a2, a3, a4, a5)
+    if not inv[0]:
+        return gx, gy, gz
+    return sym3_apply(inv[1:], b0, b1, b2)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _scratch(k, a):
     """The per-pixel scratch arrays of a block call (allocated once, reused for every pixel)."""
     return (np.empty(k), np.empty(k, np.bool_), np.empty((3, k)), np.empty((3, k)), np.empty(k), np.empty((2, 3)),
@@ -383,13 +452,20 @@ def _scratch(k, a):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid, iters,
-                  conv, share, fitted):
+                  conv, share, outcome):
     """:func:`algorithms.normals.gloss.refine` of the pixel ``col``: the start's Lambertian score, then the lobe
-    fit on the pixel's usable observations (gathered first) where it has enough of them; writes its outputs."""
+    fit on the pixel's usable observations (gathered first) where it has enough of them; writes its outputs.
+
+    The censored-lobe rule (``opts`` ``misfit`` > 0): a fit whose kept residuals' RMS exceeds ``misfit`` and that
+    leaves a clipped observation more than ``outlier_band`` above the model (:func:`_censored`) is replaced by a
+    Lambertian normal: the plain fit of every observation (:func:`_plain_fit`) where the excess over the start
+    is spread around the axis beyond what an isotropic lobe could be (:func:`_excess_spread`), else the start;
+    ``outcome`` :data:`CENSORED`.
+    """
     y, usable, uc, hc, ec, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv, V = ws
     k, a = i.shape[0], tp.shape[0]
     shadow, sat, thr, spread, per = opts[1], opts[3], opts[4], opts[12], opts[13]
-    iters[col], share[col], fitted[col] = 0, 0.0, False
+    iters[col], share[col], outcome[col] = 0, 0.0, KEPT
     if not valid[col]:
         out_g[col, :] = 0.0
         conf[col], resid[col], conv[col] = 0.0, 0.0, False
@@ -429,7 +505,7 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
     for d in range(3):
         out_g[col, d] = ns[cur, d] * scale
     conf[col], resid[col] = inl / k, math.sqrt(cost / max(wsum, 1.0)) * sc
-    iters[col], conv[col], fitted[col] = its, done, True
+    iters[col], conv[col], outcome[col] = its, done, FITTED
     _basis(ns[cur], u, h, e, k, tp, tc, ip, lg, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], V)  # every observation
     b0sum, total = 0.0, 0.0
     for j in range(k):
@@ -437,10 +513,25 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
         for q in range(a):
             total += Bs[1 - cur, q, j] * ths[cur, q]
     share[col] = 1 - b0sum * theta0 / max(total, 1e-30) if total > 0 else 0.0
+    misfit = opts[14]
+    if misfit > 0 and math.sqrt(cost / max(wsum, 1.0)) > misfit and _censored(col, i, isc, sat, opts[2],
+                                                                             Bs[1 - cur], ths[cur], k, a):
+        # a clipped lobe the isotropic model neither fits nor reaches: Lambertian, from the start or plain
+        e1, e1_iso = _excess_spread(col, i, isc, l, u, h, e, gx, gy, gz, opts[15])
+        if e1 < e1_iso:  # spread around the axis (an anisotropic lobe): the plain fit of every observation
+            gx, gy, gz = _plain_fit(col, i, l, gx, gy, gz)
+        inl, rr = 0, 0.0
+        for j in range(k):
+            if usable[j]:
+                rj = (i[j, col] - (l[j, 0] * gx + l[j, 1] * gy + l[j, 2] * gz)) * isc
+                inl += abs(rj) <= thr
+                rr += rj * rj
+        out_g[col, 0], out_g[col, 1], out_g[col, 2] = gx, gy, gz
+        conf[col], resid[col], share[col], outcome[col] = inl / k, math.sqrt(rr / max(m, 1)) * sc, 0.0, CENSORED
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def refit_distant(i, s, g0, valid, lv, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid, iters, conv, share, fitted):
+def refit_distant(i, s, g0, valid, lv, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid, iters, conv, share, outcome):
     """The refit of a block under distant lights ``lv (k, 3)`` (shared by its pixels): ``i (k, n)`` intensities,
     ``s (n,)`` their RMS, ``g0 (3, n)`` the start's scaled normals, ``valid (n,)``; the outputs are ``(n, ...)``."""
     k, a = i.shape[0], tp.shape[0]
@@ -450,12 +541,12 @@ def refit_distant(i, s, g0, valid, lv, tp, tc, ip, lg, has_amb, opts, out_g, con
     ws = _scratch(k, a)
     for col in range(i.shape[1]):
         _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
-                      iters, conv, share, fitted)
+                      iters, conv, share, outcome)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid,
-               iters, conv, share, fitted):
+               iters, conv, share, outcome):
     """The refit of a block under near-field LEDs (positions ``pos (k, 3)`` mm from the optical centre, ``scale``
     = intensity x working distance^2, ``mu``, ``axes``): pixel ``col`` sees the part point ``(px[col], py[col],
     -wd)`` mm and gets its own light vectors; otherwise as :func:`refit_distant`."""
@@ -466,7 +557,7 @@ def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, lg
         _near_lights(pos, scale, mu, axes, px[col], py[col], wd, l)
         _directions(l, u, h, e)
         _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
-                      iters, conv, share, fitted)
+                      iters, conv, share, outcome)
 
 
 def integer_powers(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -99,6 +99,12 @@ REFIT_DAMPING = (0.3, 4.0, 0.3)
 #: ``gloss`` goes on to 0.01 deg, which changes the zoo's errors by <= 0.03 deg but costs 2-3 more iterations)
 REFIT_STABLE_STEP = 8.7e-4
 
+#: the refit's censored-lobe rule (:func:`~algorithms.normals.gloss.refine` ``misfit``): refitted pixels whose kept
+#: residuals' RMS exceeds this fraction of their RMS (the residual test's 2 % noise floor, ``EVIDENCE_FLOOR``) and
+#: whose clipped observations the model does not reach take a Lambertian normal. 256 px zoo, ring24:
+#: foil-brushed 2.75 -> 1.95 deg (rpca 2.02), foil-sparkle 4.02 -> 3.92, foil-holographic 2.44 -> 2.47
+REFIT_MISFIT = 0.02
+
 
 
 def auto_block(i: np.ndarray, lights: PixelLights | np.ndarray, *, shadow_threshold: float = 0.05,
@@ -203,8 +209,9 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         RMS inlier residual) on the pixels it kept, those of ``gloss`` on the
         refitted ones; ``stats['gloss_fraction']`` is the share of the
         solved pixels refitted, ``linear_fraction`` the share given the
-        linear sum-of-lobes correction (:func:`auto_block`), ``iterations`` the robust passes plus the
-        refit's Levenberg-Marquardt iterations.
+        linear sum-of-lobes correction (:func:`auto_block`), ``censored_fraction`` the share whose refit
+        ended with a Lambertian normal (the censored-lobe rule, :data:`REFIT_MISFIT`), ``iterations`` the
+        robust passes plus the refit's Levenberg-Marquardt iterations.
     """
     nw = default_workers(p.workers)
     sat = clip_level(stack) if p.saturation is None else p.saturation
@@ -236,6 +243,7 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
         sel = sel[stack.mask.ravel()[sel]]
     if sel.size:
         _refit(stack, res, sel, p, sat, nw, summary, ambient)
+    summary.setdefault("censored_fraction", 0.0)
     solved = int(res.stats.get("valid_pixels", 0))
     res.stats.update(method="auto", params={**p.as_dict(), "chunk_pixels": block, "workers": nw},
                      light_model=stack.lights.kind, saturation=None if not np.isfinite(sat) else float(sat),
@@ -280,22 +288,30 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     The flagged pixels of all blocks are gathered into equal blocks of at
     most :data:`~algorithms.normals.gloss.GLOSS_BLOCK` (a refit's cost is
     then the pixels', not the numpy calls'), as many per worker
-    (:func:`refit_blocks`); ``summary`` gets the refit iterations.
+    (:func:`refit_blocks`); ``summary`` gets the refit iterations and
+    ``censored_fraction``: the share of the solved pixels whose refit the
+    censored-lobe rule (:data:`REFIT_MISFIT`) replaced by a Lambertian normal.
     """
+    from algorithms.normals._refit_kernel import CENSORED  # numba: imported when a solve runs, not at boot
+
     opts = dict(terms=lobe_terms(p.exponents, ambient=ambient), max_iter=p.max_iter, outlier_band=p.outlier_band,
                 shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
-                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True)
+                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True, misfit=REFIT_MISFIT)
     k, (h, w) = stack.k, stack.shape
     flat = stack.grey().reshape(k, h * w)
     normals, albedo = res.normals.reshape(-1, 3), res.albedo.reshape(-1)
     conf, resid = res.confidence.reshape(-1), res.residual.reshape(-1)
     its: list[np.ndarray] = []
+    lambertian: list[int] = []
 
     def run(idx: np.ndarray) -> None:
         i = np.take(flat, idx, axis=1)
         s = np.sqrt(np.einsum("kn,kn->n", i, i) / np.float32(k))
         g0 = np.ascontiguousarray((normals[idx] * albedo[idx, None]).T)
-        out, _, _ = refine(i, s, g0, np.ones(idx.size, bool), RefitLights.of(stack.lights, idx, (h, w)), **opts)
+        outcome = np.empty(idx.size, np.int8)
+        out, _, _ = refine(i, s, g0, np.ones(idx.size, bool), RefitLights.of(stack.lights, idx, (h, w)), **opts,
+                           outcome=outcome)
+        lambertian.append(int(np.count_nonzero(outcome == CENSORED)))
         rho = np.sqrt(np.einsum("nc,nc->n", out.g, out.g))
         normals[idx] = out.g / np.maximum(rho, np.float32(1e-30))[:, None]
         albedo[idx], conf[idx], resid[idx] = rho, out.confidence, out.residual
@@ -306,3 +322,4 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
     summary["iterations"] += int(extra.max(initial=0))
     n_pix = int(res.stats.get("valid_pixels", sel.size)) or 1
     summary["mean_iterations"] += float(extra.sum()) / n_pix
+    summary["censored_fraction"] = sum(lambertian) / n_pix

@@ -281,6 +281,8 @@ def refine(
     tol: float = STABLE_STEP,
     damping: tuple[float, float, float] = DAMPING,
     exact: bool = False,
+    misfit: float = 0.0,
+    outcome: np.ndarray | None = None,
 ) -> tuple[BlockOut, np.ndarray, np.ndarray]:
     """The sum-of-lobes fit of intensities ``i (k, n)`` (RMS ``s``) from scaled normals ``g0 (3, n)``.
 
@@ -300,6 +302,20 @@ def refine(
     fitted only where the pixel's usable light directions spread by
     :data:`AMBIENT_SPREAD` and it has the observations for it.
 
+    ``misfit > 0`` (``auto``) turns on the **censored-lobe rule**: a fitted
+    pixel whose kept residuals' RMS exceeds ``misfit`` (fraction of its RMS)
+    and that has a clipped observation more than ``outlier_band`` above the
+    fitted model (a clipped lobe the isotropic dictionary does not reach:
+    brushed foil's anisotropic lobe) gets a Lambertian normal instead:
+    where its excess over the start ``g0`` is spread around the optical
+    axis more evenly than the broadest lobe of the dictionary at the start's
+    normal could be (``E1 < E1_iso``, :func:`~algorithms.normals._refit_kernel._excess_spread`),
+    the plain least-squares fit of every observation (the anisotropic lobe's
+    excess, on opposite sides of the ring, cancels in it), else ``g0``;
+    it is scored as a Lambertian fit and not counted as ``fitted``. An
+    ``outcome (n,)`` int8 array, if given, receives each pixel's
+    :data:`~algorithms.normals._refit_kernel.KEPT` / ``FITTED`` / ``CENSORED``.
+
     Pixels with fewer usable observations than :data:`OBSERVATIONS_PER_UNKNOWN`
     x the unknowns (2 for the normal + one per basis function: 14 for the
     default dictionary) cannot support the lobes: they keep ``g0``, scored as
@@ -310,7 +326,7 @@ def refine(
     Raises
     ------
     ValueError
-        Inconsistent shapes of ``i``, ``s``, ``g0``, ``valid``, ``terms`` or the lights.
+        Inconsistent shapes of ``i``, ``s``, ``g0``, ``valid``, ``terms``, ``outcome`` or the lights.
     """
     from algorithms.normals import _refit_kernel as kernel
 
@@ -321,17 +337,21 @@ def refine(
         raise ValueError(f"terms must be an (a, 2) basis with the diffuse (0, 1) term first, got {terms.tolist()}")
     if np.shape(s) != (npx,) or np.shape(g0) != (3, npx) or np.shape(valid) != (npx,):
         raise ValueError(f"s {np.shape(s)}, g0 {np.shape(g0)}, valid {np.shape(valid)} do not fit {npx} pixels")
+    if outcome is not None and (outcome.shape != (npx,) or outcome.dtype != np.int8 or not outcome.flags.c_contiguous):
+        raise ValueError(f"outcome must be a contiguous ({npx},) int8 array, got {outcome.dtype} {outcome.shape}")
+    lobes = terms[(terms[:, 0] > 0) & (terms[:, 1] == 0), 0]  # the plain lobes; the broadest spreads the least
     opts = np.array([max_iter, shadow_threshold, outlier_band, saturation, inlier_threshold, tol, *damping,
-                     bool(exact), NNLS_SWEEPS, RIDGE, AMBIENT_SPREAD, OBSERVATIONS_PER_UNKNOWN], np.float64)
+                     bool(exact), NNLS_SWEEPS, RIDGE, AMBIENT_SPREAD, OBSERVATIONS_PER_UNKNOWN,
+                     misfit if lobes.size else 0.0, lobes.min() if lobes.size else 1.0], np.float64)
     ambient = int(bool((terms == 0).all(axis=1).any()))
     g = np.empty((npx, 3), np.float32)
     conf, resid = np.empty(npx, np.float32), np.empty(npx, np.float32)
     iters, conv = np.empty(npx, np.int32), np.empty(npx, bool)
-    share, fitted = np.empty(npx), np.empty(npx, bool)
+    share, code = np.empty(npx), np.empty(npx, np.int8) if outcome is None else outcome
     args = (i, np.ascontiguousarray(s, np.float32), np.ascontiguousarray(g0, np.float32),
             np.ascontiguousarray(valid, bool))
     basis = (np.ascontiguousarray(terms[:, 0]), np.ascontiguousarray(terms[:, 1]), *kernel.integer_powers(terms[:, 0]),
-             ambient, opts, g, conf, resid, iters, conv, share, fitted)
+             ambient, opts, g, conf, resid, iters, conv, share, code)
     if lights.near is None:
         if lights.matrix.shape != (k, 3):
             raise ValueError(f"light matrix {lights.matrix.shape} for {k} observations")
@@ -343,7 +363,7 @@ def refine(
         kernel.refit_near(*args, near.positions_mm, near.intensities * near.working_distance_mm ** 2, near.mu,
                           near.axes, np.ascontiguousarray(lights.x_mm, np.float64),
                           np.ascontiguousarray(lights.y_mm, np.float64), near.working_distance_mm, *basis)
-    return BlockOut(g, conf, resid, iters, conv), share, fitted
+    return BlockOut(g, conf, resid, iters, conv), share, code == kernel.FITTED
 
 
 def warm_up_refit() -> None:

@@ -104,6 +104,24 @@ def test_within_a_quarter_degree_of_gloss(family, rig):
     assert err["auto"] < err["robust"] - 0.2, err
 
 
+def test_brushed_foil_takes_the_plain_fit_where_the_clipped_lobe_is_spread(monkeypatch):
+    """Brushed foil under the ring (anisotropic lobe, clipped on opposite sides of the ring): the isotropic refit
+    neither fits nor reaches it, and the censored-lobe rule gives those pixels the plain least-squares normal
+    (excess spread around the axis) or the robust one. 96 px, seed 0: 2.56 deg with the rule, 3.31 without,
+    rpca 3.57 (at 256 px: 1.95, 2.75, rpca 2.02)."""
+    import algorithms.normals.auto as auto
+
+    sc = render_family("foil-brushed", 96, seed=0)
+    res = solve(sc.stack, "auto")
+    monkeypatch.setattr(auto, "REFIT_MISFIT", 0.0)  # the rule off
+    off = solve(sc.stack, "auto")
+    err = {"rule": mean_err(res, sc), "off": mean_err(off, sc), "rpca": mean_err(solve(sc.stack, "rpca"), sc)}
+    assert err["rule"] < err["off"] - 0.4, err
+    assert err["rule"] < err["rpca"] - 0.5, err
+    assert 0.02 < res.stats["censored_fraction"] < 0.5 * res.stats["gloss_fraction"], res.stats
+    assert off.stats["censored_fraction"] == 0
+
+
 def test_ambient_offset_is_modelled_where_the_lights_separate_it():
     """An ambient offset of 0.03 (camera-ambient, distant24): the refit's constant term takes it (robust 7.2,
     gloss 3.0, auto 1.5 deg at 64 px, seed 0); rings at one elevation cannot tell a constant from the diffuse
