@@ -123,7 +123,12 @@ def test_near_field_factored_path_matches_explicit_light_vectors(mu, weighted, m
         keep = np.ones(h * w, bool) if mask is None else mask.ravel()
         got = res.normals.reshape(-1, 3)[keep] * res.albedo.ravel()[keep, None]
         np.testing.assert_allclose(got, g[keep], rtol=0, atol=2e-5 * np.abs(g).max())
-        np.testing.assert_allclose(res.residual.ravel()[keep], resid[keep], atol=2e-5)
+        # the residual comes from sum w i^2 - b.g in float32: exact to a few hundred eps of mean(w i^2)
+        # (182 eps at most over seeds 0-19 of the weighted case), so compare the squares on that scale
+        i = frames.reshape(12, -1).T.astype(np.float64)
+        ms = ((i * i) if wts is None else (wts * i * i)).sum(1) / (12 if wts is None else wts.sum(1))
+        np.testing.assert_array_less(np.abs(res.residual.ravel().astype(np.float64) ** 2 - resid ** 2)[keep],
+                                     256 * np.finfo(np.float32).eps * ms[keep])
         assert res.stats["path"] == "near" and res.stats["valid_pixels"] == keep.sum()
         assert not res.albedo.ravel()[~keep].any() and not res.confidence.ravel()[~keep].any()
 

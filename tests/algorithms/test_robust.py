@@ -258,10 +258,17 @@ def test_cli_analyze_records_iterations(tmp_path, domes):
 def test_iterations_do_not_depend_on_blocks(domes, method):
     """Pixels iterate independently: results frozen at convergence, compaction only changes the cost."""
     st = domes[24].stack
-    one = solve(st, method, chunk_pixels=st.shape[0] * st.shape[1], workers=1).stats
-    many = solve(st, method, chunk_pixels=777, workers=2).stats
-    for key in ("iterations", "mean_iterations", "converged_fraction"):
-        assert one[key] == pytest.approx(many[key], rel=1e-6), key
+    n = st.shape[0] * st.shape[1]
+    a = solve(st, method, chunk_pixels=n, workers=1)
+    b = solve(st, method, chunk_pixels=777, workers=2)
+    one, many = a.stats, b.stats
+    assert one["iterations"] == many["iterations"]
+    # BLAS may round L g differently for another block width (OpenBLAS's edge kernels; seen on an AMD EPYC:
+    # 4 pixel-iterations of 6400 x ~48), so a pixel at the tolerance may stop one iteration earlier or later
+    for key in ("mean_iterations", "converged_fraction"):
+        assert abs(one[key] - many[key]) * n <= 8, key
+    cos = np.clip((a.normals * b.normals).sum(-1), -1, 1)
+    assert np.degrees(np.arccos(cos)).max() < 0.05  # float32 rounding of unit vectors: ~0.04 deg
 
 
 @pytest.mark.parametrize("k", [24, 50])
