@@ -164,10 +164,11 @@ def _submit_in_background(pool: ProcessPoolExecutor, closing: threading.Event, f
     return out
 
 
-#: Modules the fork server imports once, before it forks the workers (``__main__``: the daemon's own
-#: script, which each worker would otherwise import again; the pipeline: numpy, scipy, OpenCV, the solvers;
-#: :mod:`server.warm_kernels`: the solvers' compiled kernels, loaded or compiled once, inherited by every worker)
-PRELOAD = ["__main__", "algorithms.pipeline", "server.workers", "server.warm_kernels"]
+#: Modules the fork server imports once, before it forks the workers (:mod:`server.fork_preload`: the
+#: pipeline (numpy, scipy, OpenCV, the solvers) and the compiled kernels, loaded or compiled once and inherited
+#: by every worker, while it watches for the daemon's death; ``__main__``: the daemon's own script, which each
+#: worker would otherwise import again)
+PRELOAD = ["server.fork_preload", "__main__"]
 
 
 def _context():
@@ -179,6 +180,7 @@ def _context():
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
+    os.environ["RELIEF_FORK_PARENT"] = str(os.getpid())  # server.fork_preload.PARENT_ENV: whom it watches
     ctx.set_forkserver_preload(PRELOAD)
     return ctx
 

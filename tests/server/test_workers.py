@@ -52,9 +52,41 @@ def test_workers_exit_when_only_the_main_process_is_killed():
         os.killpg(proc.pid, signal.SIGKILL) if _group_alive(proc.pid) else None
 
 
+PRELOAD_OWNER = textwrap.dedent("""
+    import os, subprocess, sys, time
+    code = "import sys, time, server.fork_preload; open(sys.argv[1], 'w').close(); time.sleep(600)"
+    child = subprocess.Popen([sys.executable, "-c", code, sys.argv[1]],
+                             env={**os.environ, "RELIEF_FORK_PARENT": str(os.getpid())})
+    print(child.pid, flush=True)
+    time.sleep(600)
+""")
+
+
+@pytest.mark.timeout(120)
+def test_a_fork_server_orphaned_during_its_preload_exits_at_once(tmp_path):
+    """A daemon killed while its fork server still imports the pipeline and loads the kernels (seconds; minutes
+    when they compile) leaves no orphan working on: the preload watches its parent."""
+    done = tmp_path / "preloaded"
+    proc = subprocess.Popen([sys.executable, "-c", PRELOAD_OWNER, str(done)], stdout=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        child = int(proc.stdout.readline())
+        time.sleep(0.2)  # the child may not have reached its preload yet: it is named its parent all the same
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 5
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not done.exists(), "the preload finished before its parent was killed: the test proves nothing"
+        assert not _alive(child), "the preloading process outlived its parent"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL) if _group_alive(proc.pid) else None
+
+
 @pytest.mark.timeout(900)
 def test_workers_inherit_the_warmed_kernels_and_the_daemon_never_imports_numba():
-    """The fork server runs the solvers' kernel warm-up (server.warm_kernels) before it forks a worker, so a
+    """The fork server runs the solvers' kernel warm-up (server.warm_kernels, from server.fork_preload) before it
+    forks a worker, so a
     worker has it done; the daemon's own process imports neither that module nor numba. (900 s: on a fresh
     install the warm-up compiles the kernels; later it loads numba's cache.)"""
     code = "import sys, server.app; print('numba' in sys.modules, 'server.warm_kernels' in sys.modules)"
