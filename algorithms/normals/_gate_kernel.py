@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from algorithms.normals._kernels import angle_deg, entry, jit, nnls, outer_sums, sym3_apply, sym3_inverse, vjit
+from algorithms.normals._kernels import cjit, cos_angle, entry, jit, nnls_from, outer_sums, sym3_apply, sym3_inverse, vjit
 
 #: stands in for shadowed observations in the trimmed passes: it fails every inlier test
 DARK = 1e30
@@ -58,11 +58,15 @@ EVIDENCE_FLOOR = 0.02
 #: Tikhonov weight of the linear correction's lobe coefficients, relative to each lobe's energy (as ``gloss.RIDGE``)
 RIDGE = 1e-6
 
-#: the per-pixel outcome codes of :func:`auto_block`
+#: the per-pixel outcome codes of :func:`gate_block`
 ROBUST, MILD, LINEAR, REFIT = 0, 1, 2, 3
 
 #: pixels per tile of the (TILE, k) copy
 TILE = 64
+
+#: the linear correction's lobe values below this are 0 (as the refit's ``TINY``): ``(n.h)^256`` would otherwise reach
+#: the subnormal range, where every product costs a microcode assist
+TINY = 1e-100
 
 
 @jit
@@ -111,70 +115,43 @@ def _lsq_terms(m, wt, x, u, z, v):
             m[6] + wv * x, m[7] + wv * u, m[8] + wv * z)
 
 
-@vjit
-def _lsq_solve(m):
-    """``ok, g0, g1, g2, A^-1 (6-tuple)`` of the nine sums ``m`` (zero where singular)."""
+@jit
+def _lsq_solve(m, wii, cnt):
+    """``ok, g0, g1, g2, count, rsq, A^-1 (6-tuple)`` of weighted sums ``m`` (zero where singular): ``rsq = sum w (y
+    - l.g)^2 = sum w y^2 - g.b`` (at least 0)."""
     r = sym3_inverse(m[0], m[1], m[2], m[3], m[4], m[5])
     inv = (r[1], r[2], r[3], r[4], r[5], r[6])
-    g = sym3_apply(inv, m[6], m[7], m[8])
-    return r[0], g[0], g[1], g[2], inv
+    g0, g1, g2 = sym3_apply(inv, m[6], m[7], m[8])
+    return r[0], g0, g1, g2, cnt, max(wii - (g0 * m[6] + g1 * m[7] + g2 * m[8]), 0.0), inv
 
 
 @vjit
-def _solved(m, wii, cnt):
-    """``ok, g0, g1, g2, count, rsq`` of weighted sums: ``rsq = sum w (y - l.g)^2 = sum w y^2 - g.b`` (at least 0)."""
-    ok, g0, g1, g2, _ = _lsq_solve(m)
-    return ok, g0, g1, g2, cnt, max(wii - (g0 * m[6] + g1 * m[7] + g2 * m[8]), 0.0)
+def _pass(y, l, g0, g1, g2, band, lo, hi, iz):
+    """One least-squares pass of a pixel's trimmed fit (:func:`_lsq_solve`'s tuple).
 
-
-@vjit
-def _band_fit(iz, l, g0, g1, g2, band):
-    """Least squares of one pixel on its observations within ``band`` of ``l . g`` (:func:`_solved`'s tuple)."""
+    ``band < 0``: the trimmed start, ``iz`` = ``y`` with the shadows (``<=
+    lo``) at :data:`DARK`, on the observations below ``hi``; otherwise the
+    observations ``iz`` within ``band`` of ``l . g``. (One signature: a
+    literal ``True`` / ``False`` flag would compile it twice.)
+    """
     x, u, z = l[0], l[1], l[2]
     m, wii, cnt = _ZERO9, 0.0, 0.0
-    for j in range(iz.size):
-        v = iz[j]
-        wt = 1.0 if abs(v - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band else 0.0
-        m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
-        wii += wt * v * v  # (0 x the shadows' stand-in is 0)
-        cnt += wt
-    return _solved(m, wii, cnt)
-
-
-@vjit
-def _start_fit(y, l, lo, hi, iz):
-    """The trimmed start of one pixel: ``iz`` = ``y`` with the shadows (``<= lo``) at :data:`DARK`, and the least
-    squares on the observations below ``hi`` (:func:`_solved`'s tuple)."""
-    x, u, z = l[0], l[1], l[2]
-    m, wii, cnt = _ZERO9, 0.0, 0.0
-    for j in range(y.size):
-        v = DARK if y[j] <= lo else y[j]
-        iz[j] = v
-        wt = 1.0 if v < hi else 0.0
-        m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
-        wii += wt * v * v
-        cnt += wt
-    return _solved(m, wii, cnt)
-
-
-@jit
-def _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz):
-    """The trimmed start and annealed passes of one pixel: ``ok, g0, g1, g2, count, rsq, stable``."""
-    ok, g0, g1, g2, cnt, rsq = _start_fit(y, l, shadow * s, highlight * s, iz)
-    if cnt < min_obs:  # too few observations in the band: start from all of them
-        ok, g0, g1, g2, cnt, rsq = _band_fit(y, l, 0.0, 0.0, 0.0, np.inf)
-    stable = False
-    for t in range(sched.size):
-        ok2, h0, h1, h2, cnt2, rsq2 = _band_fit(iz, l, g0, g1, g2, sched[t] * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-                                                * lbar)
-        bad = not ok2 or cnt2 < min_obs
-        if t == sched.size - 1:
-            d0, d1, d2 = h0 - g0, h1 - g1, h2 - g2
-            step = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2) / max(h0 * h0 + h1 * h1 + h2 * h2, 1e-30))
-            stable = bad or step < STABLE_STEP
-        if not bad:
-            ok, g0, g1, g2, cnt, rsq = ok2, h0, h1, h2, cnt2, rsq2
-    return ok, g0, g1, g2, cnt, rsq, stable
+    if band < 0:
+        for j in range(y.size):
+            v = DARK if y[j] <= lo else y[j]
+            iz[j] = v
+            wt = 1.0 if v < hi else 0.0
+            m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
+            wii += wt * v * v  # (0 x the shadows' stand-in is 0)
+            cnt += wt
+    else:
+        for j in range(iz.size):
+            v = iz[j]
+            wt = 1.0 if abs(v - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band else 0.0
+            m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
+            wii += wt * v * v
+            cnt += wt
+    return _lsq_solve(m, wii, cnt)
 
 
 @vjit
@@ -183,7 +160,10 @@ def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
 
     ``inv`` (the upper triangle of ``(L^T L)^-1``, ``inv_ok``) is the
     block's for distant lights, the pixel's for near-field ones; ``easy``:
-    the gate kept the plain fit, whose ``b = L^T y`` is returned.
+    the gate kept the plain fit, whose ``b = L^T y`` is returned. Otherwise
+    the trimmed start and the annealed passes (a pass left with fewer than
+    ``min_obs`` inliers, or singular, keeps the previous fit; a start on
+    too few observations starts from the plain fit).
     """
     x, u, z = l[0], l[1], l[2]
     b0 = b1 = b2 = 0.0
@@ -191,27 +171,32 @@ def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
         b0 += y[j] * x[j]
         b1 += y[j] * u[j]
         b2 += y[j] * z[j]
-    g0, g1, g2 = sym3_apply(inv, b0, b1, b2)
+    p0, p1, p2 = sym3_apply(inv, b0, b1, b2)
     rabs, imin, rr = 0.0, np.inf, 0.0
     for j in range(y.size):
-        r = y[j] - (x[j] * g0 + u[j] * g1 + z[j] * g2)
+        r = y[j] - (x[j] * p0 + u[j] * p1 + z[j] * p2)
         rabs = max(rabs, abs(r))
         imin = min(imin, y[j])
         rr += r * r
-    rho = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * lbar
-    if inv_ok and imin > shadow * s and rabs <= sched[sched.size - 1] * rho:
+    b = (b0, b1, b2)
+    if inv_ok and imin > shadow * s and rabs <= sched[sched.size - 1] * math.sqrt(p0 * p0 + p1 * p1 + p2 * p2) * lbar:
         # the gate: every pass would keep every observation
-        return True, g0, g1, g2, float(y.size), rr, True, True, (b0, b1, b2)
-    ok, g0, g1, g2, cnt, rsq, stable = _trimmed(y, l, s, lbar, sched, shadow, highlight, min_obs, iz)
-    return ok, g0, g1, g2, cnt, rsq, stable, False, (b0, b1, b2)
-
-
-@vjit
-def _rms(y):
-    ss = 0.0
-    for j in range(y.size):
-        ss += y[j] * y[j]
-    return math.sqrt(ss / y.size)
+        return True, p0, p1, p2, float(y.size), rr, True, True, b
+    ok, g0, g1, g2, cnt, rsq, _ = _pass(y, l, 0.0, 0.0, 0.0, -1.0, shadow * s, highlight * s, iz)
+    if cnt < min_obs:  # too few observations in the band: start from all of them (the plain fit)
+        ok, g0, g1, g2, cnt, rsq = inv_ok, p0, p1, p2, float(y.size), rr
+    stable = False
+    for t in range(sched.size):
+        band = sched[t] * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * lbar
+        ok2, h0, h1, h2, cnt2, rsq2, _ = _pass(y, l, g0, g1, g2, band, 0.0, 0.0, iz)
+        bad = not ok2 or cnt2 < min_obs
+        if t == sched.size - 1:
+            d0, d1, d2 = h0 - g0, h1 - g1, h2 - g2
+            step = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2) / max(h0 * h0 + h1 * h1 + h2 * h2, 1e-30))
+            stable = bad or step < STABLE_STEP
+        if not bad:
+            ok, g0, g1, g2, cnt, rsq = ok2, h0, h1, h2, cnt2, rsq2
+    return ok, g0, g1, g2, cnt, rsq, stable, False, b
 
 
 @jit
@@ -238,35 +223,10 @@ def _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar):
     if not shared:
         l = LT[t]
         inv_ok, inv, lbar = _light_terms(l)
-    return y, l, inv_ok, inv, lbar, _rms(y)
-
-
-#: the entry points' signatures: one compilation each, for contiguous blocks and strided views of the stack alike
-_ROBUST_SIG = "void(f4[:, :], f4[:, :, ::1], b1, f8[::1], f8, f8, f8, f4[:, ::1], f4[::1], f4[::1], b1[::1])"
-_AUTO_SIG = ("void(f4[:, :], f4[:, :, ::1], b1, f8, f8, f8, f8, f8, f8, f8[::1], b1, f8[::1], f4[:, ::1], f4[::1], "
-             "f4[::1], i1[::1], f4[:, ::1])")
-
-
-@entry(_ROBUST_SIG)
-def robust_block(i, planes, shared, sched, shadow, highlight, min_obs, g_out, conf, resid, stable_out):
-    """``robust`` on one block: ``i (k, n)`` float32 intensities, ``planes (3, k, 1 or n)`` lights (``shared``: 1).
-
-    Writes ``g_out (n, 3)`` (zero where the pixel is dark or its fit
-    singular), ``conf`` (inlier fraction), ``resid`` (RMS inlier residual)
-    and ``stable_out`` (the last pass moved ``g`` by less than
-    :data:`STABLE_STEP`, or the gate kept the plain fit).
-    """
-    k, n = i.shape
-    Y, LT, l, iz, inv_ok, inv, lbar = _buffers(planes, k, n)
-    for p in range(n):
-        y, l, inv_ok, inv, lbar, s = _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar)
-        ok, g0, g1, g2, cnt, rsq, stable, _, _ = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs,
-                                                      iz)
-        valid = s > 0 and ok
-        g_out[p, 0], g_out[p, 1], g_out[p, 2] = (g0, g1, g2) if valid else (0.0, 0.0, 0.0)
-        conf[p] = cnt / k if valid else 0.0
-        resid[p] = math.sqrt(rsq / max(cnt, 1.0)) if valid else 0.0
-        stable_out[p] = stable and valid
+    ss = 0.0
+    for j in range(y.size):
+        ss += y[j] * y[j]
+    return y, l, inv_ok, inv, lbar, math.sqrt(ss / y.size)
 
 
 @vjit
@@ -279,25 +239,51 @@ def _lobe(al, be, e, f, irho, nz):
     return nh * e
 
 
-@jit
-def _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs):
-    """``auto``'s tests at the robust fit ``g`` of one pixel (light pack ``l``): ``lobe, clip, evidence, c0, c1, c2``.
+@vjit
+def _tests(y, l, s, g0, g1, g2, easy, inv, b, shadow, sat, band, z_min, min_count, lobe_obs):
+    """``auto``'s tests at the robust fit ``g`` of one pixel (light pack ``l``): ``lobe, clip, evidence, c0, c1, c2``
+    (:func:`_shifts`: the shifts as cosines).
 
     The weights keep the lit (at least ``shadow`` x ``s``), unclipped (below
     ``sat``) observations within ``band`` x ``s`` of the fit and predicted
-    lit; the lobe image is ``B_j = e_j max(n.h_j, 0)^8``; then
-    :func:`_shifts`.
+    lit; the lobe image is ``B_j = e_j max(n.h_j, 0)^8``. The short form
+    first where the gate kept the plain fit (``easy``: ``b = L^T y``, ``inv
+    = (L^T L)^-1``): where in addition every observation is within the band,
+    predicted lit and unclipped, every weight is 1, so ``A`` and ``b`` are
+    the plain fit's, ``A^-1 b = g``, and only the lobe's moments are summed.
     """
     x, u, z, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
     rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
     nz, irho = g2 / rho, 1.0 / rho
     lo, floor, wide = shadow * s, EVIDENCE_FLOOR * s, band * s
+    g = (g0, g1, g2)
+    if easy:
+        c0 = c1 = c2 = d = ee = wii = num = den = above = out = 0.0
+        for j in range(y.size):
+            v = y[j]
+            f = x[j] * g0 + u[j] * g1 + z[j] * g2
+            r = v - f
+            out += 1.0 if (abs(r) > wide) | (f <= 0) | (v >= sat) else 0.0  # (| not or: no branch, it vectorises)
+            top = max(r - floor, 0.0)
+            num += top
+            above += 1.0 if top > 0 else 0.0
+            den += v
+            B = _lobe(al[j], be[j], e[j], f, irho, nz)
+            c0 += B * x[j]
+            c1 += B * u[j]
+            c2 += B * z[j]
+            d += B * B
+            ee += B * v
+            wii += v * v
+        if out == 0:
+            return _shifts(easy, inv, b, g, (c0, c1, c2), d, ee, wii, float(y.size), 0.0, num, den, above, g,
+                           z_min, min_count, lobe_obs)  # (easy, not a literal True: one signature)
     m, c0, c1, c2 = _ZERO9, 0.0, 0.0, 0.0
     d = ee = wii = cnt = clipped = num = den = above = 0.0
     for j in range(y.size):
         v = y[j]
         f = x[j] * g0 + u[j] * g1 + z[j] * g2
-        lit = 1.0 if (v >= lo) & (v < sat) else 0.0  # (& not and: no branch, the loop vectorises)
+        lit = 1.0 if (v >= lo) & (v < sat) else 0.0
         r = v - f
         top = max(r - floor, 0.0) * lit
         clipped += 1.0 if v >= sat else 0.0
@@ -314,49 +300,14 @@ def _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_ob
         ee += B * v
         wii += wt * v * v
         cnt += wt
-    ok, h0, h1, h2, inv = _lsq_solve(m)  # the Lambertian fit on the test's observations
-    return _shifts(ok, inv, (m[6], m[7], m[8]), (h0, h1, h2), (c0, c1, c2), d, ee, wii, cnt, clipped, num, den,
-                   above, (g0, g1, g2), z_min, min_count, lobe_obs)
+    ok, h0, h1, h2, _, _, inv_w = _lsq_solve(m, wii, cnt)  # the Lambertian fit on the test's observations
+    return _shifts(ok, inv_w, (m[6], m[7], m[8]), (h0, h1, h2), (c0, c1, c2), d, ee, wii, cnt, clipped, num, den,
+                   above, g, z_min, min_count, lobe_obs)
 
 
-@vjit
-def _unit_test(y, l, s, g0, g1, g2, inv, b, sat, band, z_min, min_count, lobe_obs):
-    """:func:`_lobe_test` of a pixel the gate kept (``b = L^T y``, ``inv = (L^T L)^-1``), or None.
-
-    Where in addition every observation is within ``band`` x ``s`` of the
-    fit, predicted lit and unclipped, every weight of the test is 1: its
-    ``A`` and ``b`` are the plain fit's, ``A^-1 b = g``, and only the lobe's
-    moments are summed. Returns ``(False, ...)`` where a weight is not 1.
-    """
-    x, u, z, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
-    rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
-    nz, irho = g2 / rho, 1.0 / rho
-    floor, wide = EVIDENCE_FLOOR * s, band * s
-    c0 = c1 = c2 = d = ee = wii = num = den = above = out = 0.0
-    for j in range(y.size):
-        v = y[j]
-        f = x[j] * g0 + u[j] * g1 + z[j] * g2
-        r = v - f
-        out += 1.0 if (abs(r) > wide) | (f <= 0) | (v >= sat) else 0.0
-        top = max(r - floor, 0.0)
-        num += top
-        above += 1.0 if top > 0 else 0.0
-        den += v
-        B = _lobe(al[j], be[j], e[j], f, irho, nz)
-        c0 += B * x[j]
-        c1 += B * u[j]
-        c2 += B * z[j]
-        d += B * B
-        ee += B * v
-        wii += v * v
-    tests = _shifts(True, inv, b, (g0, g1, g2), (c0, c1, c2), d, ee, wii, float(y.size), 0.0, num, den, above,
-                    (g0, g1, g2), z_min, min_count, lobe_obs)
-    return out == 0, tests
-
-
-@vjit
+@jit
 def _shifts(ok, inv, b, h, c, d, ee, wii, cnt, clipped, num, den, above, g, z_min, min_count, lobe_obs):
-    """The tests' closed form from the moments: ``lobe, clip, evidence, c0, c1, c2``.
+    """The tests' closed form from the moments: ``lobe, clip, evidence, c0, c1, c2``, the shifts as cosines.
 
     ``inv = A^-1``, ``h = A^-1 b``, ``c = C = sum w B l``, ``d = sum w B^2``,
     ``ee = sum w B i``: the least-squares fit of ``i_j = l_j . g' + c B_j``
@@ -364,10 +315,11 @@ def _shifts(ok, inv, b, h, c, d, ee, wii, cnt, clipped, num, den, above, g, z_mi
     The lobe shift is the angle between ``g'`` and ``h`` where ``c > 0``
     exceeds ``z_min`` standard errors (``sigma^2`` from the pixel's own
     residuals) on at least ``min_count`` observations; the clipping shift
-    the angle between ``g`` and ``h`` on pixels with clipped observations;
-    the evidence ``num / den`` on pixels with at least ``lobe_obs``
-    observations above the floor. The corrected ``c`` is ``g'`` where the
-    lobe is significant, else ``g``.
+    the angle between ``g`` and ``h`` on pixels with clipped observations
+    (both as the cosine of the angle: 1 where there is none); the evidence
+    ``num / den`` on pixels with at least ``lobe_obs`` observations above
+    the floor. The corrected ``c`` is ``g'`` where the lobe is significant,
+    else ``g``.
     """
     q0, q1, q2 = sym3_apply(inv, c[0], c[1], c[2])
     schur = d - (c[0] * q0 + c[1] * q1 + c[2] * q2)
@@ -379,42 +331,63 @@ def _shifts(ok, inv, b, h, c, d, ee, wii, cnt, clipped, num, den, above, g, z_mi
     rss = max(wii - (k0 * b[0] + k1 * b[1] + k2 * b[2]) - coef * ee, 0.0)
     se = math.sqrt(rss / max(cnt - 4.0, 1.0) / schur)
     good = good and coef > 0 and coef > z_min * se
-    lobe = angle_deg(h[0], h[1], h[2], k0, k1, k2) if good else 0.0
-    clip = angle_deg(g[0], g[1], g[2], h[0], h[1], h[2]) if ok and cnt >= min_count and clipped > 0 else 0.0
+    lobe = cos_angle(h[0], h[1], h[2], k0, k1, k2) if good else 1.0
+    clip = cos_angle(g[0], g[1], g[2], h[0], h[1], h[2]) if ok and cnt >= min_count and clipped > 0 else 1.0
     evidence = num / max(den, 1e-30) if above >= lobe_obs else 0.0
     if good:
         return lobe, clip, evidence, k0, k1, k2
     return lobe, clip, evidence, g[0], g[1], g[2]
 
 
-@jit
-def _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, B, G, c, x, act, bad, z, L, Q, C):
+@cjit
+def _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, bits, B, G, c, x, act, bad, z, L, Q, C, V):
     """The linear dictionary correction of one pixel (light pack ``l``): ``ok, g'0, g'1, g'2``.
 
     The least-squares fit of ``i_j = l_j . g' + sum_q c_q B_qj``, ``c >= 0``,
     with the lobe images ``B_q = e_j [n.u_j > 0] (n.h_j)^p_q`` (``p_q =
-    exps``) at the robust normal ``n = g / |g|``, on the test's observations
-    (:func:`_lobe_test`'s weights). ``g'`` is solved out (Schur complement
-    of the 3 x 3 Lambertian system), the coefficients by :func:`nnls` on the
-    Schur complement (a tiny ridge of :data:`RIDGE` x each lobe's energy).
-    ``B (m, k)``, ``G (m, m)``, ``c``, ``x``, ``act``, ``bad``, ``z`` ``(m,)``,
-    ``L (m, m)``, ``Q`` and ``C`` ``(m, 3)`` are scratch.
+    exps``, ``n.h`` clipped to ``[1e-6, 1]``) at the robust normal ``n = g /
+    |g|``, on the test's observations (:func:`_tests`' weights). The powers
+    of integer exponents (``bits[q] >= 0``: the highest bit of ``p_q``) are
+    products of the squarings ``(n.h)^(2^b)`` (rows of ``V``, values below
+    :data:`TINY` 0), others ``exp(p log n.h)``. ``g'`` is solved out (Schur
+    complement of the 3 x 3 Lambertian system), the coefficients by
+    Lawson-Hanson NNLS (:func:`nnls_from` from the full support) on the Schur
+    complement (a tiny ridge of :data:`RIDGE` x each lobe's energy). ``B (m,
+    k)``, ``G (m, m)``, ``c``, ``x``, ``act``, ``bad``, ``z`` ``(m,)``, ``L
+    (m, m)``, ``Q`` and ``C`` ``(m, 3)``, ``V (13, k)`` are scratch.
     """
     k, m = y.size, exps.size
     lx, ly, lz, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
     rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
     nz, irho = g2 / rho, 1.0 / rho
     lo, wide = shadow * s, band * s
+    top = 0
+    for q in range(m):
+        top = max(top, bits[q])
     mm = _ZERO9
-    for j in range(k):
+    for j in range(k):  # the squarings (n.h)^(2^b) and the weights
         v = y[j]
         f = lx[j] * g0 + ly[j] * g1 + lz[j] * g2
         wt = 1.0 if (v >= lo) & (v < sat) & (f > 0) & (abs(v - f) <= wide) else 0.0
-        lnh = math.log(min(max(al[j] * f * irho + be[j] * nz, 1e-6), 1.0))
-        for q in range(m):
-            B[q, j] = e[j] * math.exp(exps[q] * lnh) * wt
+        V[0, j] = min(max(al[j] * f * irho + be[j] * nz, 1e-6), 1.0)
+        for b in range(top):
+            sq = V[b, j] * V[b, j]
+            V[b + 1, j] = sq if sq >= TINY else 0.0
         mm = _lsq_terms(mm, wt, lx[j], ly[j], lz[j], v)
-    ok, h0, h1, h2, inv = _lsq_solve(mm)
+        for q in range(m):
+            B[q, j] = e[j] * wt
+    for q in range(m):
+        bq, p = B[q], exps[q]
+        if bits[q] < 0:
+            for j in range(k):
+                bq[j] *= math.exp(p * math.log(V[0, j]))
+            continue
+        ip = int(p)
+        for b in range(bits[q] + 1):
+            if (ip >> b) & 1:
+                for j in range(k):
+                    bq[j] *= V[b, j]
+    ok, h0, h1, h2, _, _, inv = _lsq_solve(mm, 0.0, 0.0)
     for q in range(m):
         bq = B[q]
         s0 = s1 = s2 = t = 0.0
@@ -437,7 +410,10 @@ def _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, B, G, c, x, act, bad, 
             if q == p_:
                 G[q, q] = max(G[q, q], 0.0) + RIDGE * t + 1e-30
             G[q, p_] = G[p_, q]
-    nnls(G, c, x, act, bad, z, L)
+    for q in range(m):  # Lawson-Hanson from the full support and x = 0
+        act[q] = True
+        x[q] = 0.0
+    nnls_from(G, c, x, act, bad, z, L)
     for q in range(m):
         h0 -= Q[q, 0] * x[q]
         h1 -= Q[q, 1] * x[q]
@@ -446,68 +422,103 @@ def _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, B, G, c, x, act, bad, 
     return good, h0, h1, h2
 
 
-@vjit
-def _flag(lobe, clip, ev, thresholds, linear):
-    """The outcome code of a pixel from its tests (:func:`auto_block`'s ``thresholds``, ``linear``)."""
-    shift_t, refit_t, lin_t, clip_t, gloss_t = thresholds[0], thresholds[1], thresholds[2], thresholds[3], thresholds[4]
-    residual_hit = gloss_t < 1 and ev > gloss_t
-    if not (lobe > max(shift_t, refit_t) or clip > clip_t or residual_hit):
-        return MILD if lobe > shift_t else ROBUST  # MILD: the one-lobe fit's correction suffices
-    if linear and lobe <= lin_t and not residual_hit:
-        return LINEAR
-    return REFIT
+def exponent_bits(exps: np.ndarray) -> np.ndarray:
+    """``(m,)`` int64: the highest bit of each integer exponent up to 4096 (:func:`_linear`'s squarings), -1 for
+    the others (``exp(p log x)``)."""
+    bits = np.full(exps.size, -1, np.int64)
+    whole = (exps == np.round(exps)) & (exps >= 1) & (exps <= 4096)
+    bits[whole] = np.floor(np.log2(exps[whole])).astype(np.int64)
+    return bits
 
 
-@entry(_AUTO_SIG)
-def auto_block(i, planes, shared, shadow, sat, band, z_min, min_count, lobe_obs, thresholds, linear, exps,
-               g_out, conf, resid, code, tests):
-    """``auto``'s robust fit, tests, flags and linear correction on one block.
+#: the entry point's signature: one compilation, for contiguous blocks and strided views of the stack alike
+_GATE_SIG = ("void(f4[:, :], f4[:, :, ::1], b1, f8[::1], f8[::1], f8[::1], b1, f8[::1], i8[::1], f4[:, ::1], f4[::1], "
+             "f4[::1], b1[::1], i1[::1], f4[:, ::1])")
 
-    ``i (k, n)``, ``planes (3, k, 1 or n)`` as :func:`robust_block` (the
-    robust fit uses the default schedule (0.2, 0.05), highlight level 1.3,
-    4 observations). ``thresholds = (shift, refit, linear, clip, gloss)``
-    (deg, deg, deg, deg, evidence; ``gloss >= 1``: the residual test is
+
+@entry(_GATE_SIG)
+def gate_block(i, planes, shared, sched, fit, opts, linear, exps, bits, g_out, conf, resid, stable_out, code, tests):
+    """``robust``, or ``auto``'s robust fit, tests, flags and linear correction, on one block.
+
+    ``i (k, n)`` float32 intensities, ``planes (3, k, 1 or n)`` lights
+    (``shared``: 1), ``sched`` the robust passes' bands and ``fit =
+    (shadow, highlight, min_observations)``. Writes ``g_out (n, 3)`` (zero
+    where the pixel is dark or its fit singular), ``conf`` (inlier fraction)
+    and ``resid`` (RMS inlier residual) of the robust fit, and where
+    ``stable_out`` has rows, whether its last pass moved ``g`` by less than
+    :data:`STABLE_STEP` (or the gate kept the plain fit).
+
+    ``auto`` where ``code`` has rows: ``opts = (sat, band, z_min,
+    min_count, lobe_obs, shift, refit, linear, clip, gloss)`` (the last five
+    in deg, deg, deg, deg, evidence; ``gloss >= 1``: the residual test is
     off); ``linear``: the linear correction is on (the lights separate the
-    lobes). Writes ``g_out (n, 3)`` (the robust fit, the one-lobe corrected
-    fit of the pixels coded :data:`MILD`, the linear correction of those
-    coded :data:`LINEAR`; zero where invalid), ``conf``, ``resid`` (the
-    robust fit's), ``code (n,)`` (:data:`ROBUST`, :data:`MILD`,
-    :data:`LINEAR`, or :data:`REFIT`: the pixel needs the sum-of-lobes
-    refit) and ``tests (n, 3)`` (lobe shift, clipping shift, evidence).
+    lobes); ``exps`` and ``bits`` (:func:`exponent_bits`): its lobes. Then
+    ``g_out`` holds the one-lobe corrected fit of the pixels coded
+    :data:`MILD` and the linear correction of those coded :data:`LINEAR`;
+    ``code (n,)`` is :data:`ROBUST`, :data:`MILD`, :data:`LINEAR` or
+    :data:`REFIT` (the pixel needs the sum-of-lobes refit) and, unless it
+    has no rows, ``tests (n, 3)`` the lobe shift, clipping shift (deg) and
+    evidence.
+
+    A pixel's code: a hit is a lobe shift above ``max(shift, refit)``, a
+    clipping shift above ``clip`` or (``gloss < 1``) evidence above
+    ``gloss``; a hit is :data:`LINEAR` where ``linear``, without evidence,
+    with a lobe shift of at most ``linear``, else :data:`REFIT`; no hit but
+    a lobe shift above ``shift``: :data:`MILD`. The shifts are compared as
+    cosines (``angle > t`` is ``cos < cos t``): no arccos unless ``tests``
+    are written. (One entry for both solvers: each compiled kernel costs
+    seconds of CPU on a fresh cache.)
     """
     k, n = i.shape
-    sched = np.array([0.2, 0.05])
+    shadow, highlight, min_obs = fit[0], fit[1], fit[2]
+    is_auto, want, want_stable = code.shape[0] > 0, tests.shape[0] > 0, stable_out.shape[0] > 0
+    sat = band = z_min = min_count = lobe_obs = gloss_t = 0.0
+    shift_c = hit_c = lin_c = clip_c = 1.0
+    if is_auto:
+        sat, band, z_min, min_count, lobe_obs = opts[0], opts[1], opts[2], opts[3], opts[4]
+        rad = math.pi / 180.0
+        shift_c = math.cos(opts[5] * rad)
+        hit_c = math.cos(max(opts[5], opts[6]) * rad)
+        lin_c = math.cos(opts[7] * rad)
+        clip_c = math.cos(opts[8] * rad)
+        gloss_t = opts[9]
     Y, LT, l, iz, inv_ok, inv, lbar = _buffers(planes, k, n)
     nq = exps.size
     B, G, L, Q, C = np.empty((nq, k)), np.empty((nq, nq)), np.empty((nq, nq)), np.empty((nq, 3)), np.empty((nq, 3))
     cq, xq, zq, act, bad = np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq, np.bool_), np.empty(nq, np.bool_)
+    V = np.empty((13, k))
     for p in range(n):
         y, l, inv_ok, inv, lbar, s = _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar)
-        lit = s > 0
-        if not lit:
-            s = 1.0
-        ok, g0, g1, g2, cnt, rsq, _, easy, b = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, 1.3, 4.0, iz)
-        code[p] = ROBUST
-        tests[p, 0] = tests[p, 1] = tests[p, 2] = 0.0
-        if not (lit and ok and g0 * g0 + g1 * g1 + g2 * g2 > 0):
+        if is_auto:
+            code[p] = ROBUST
+        if want:
+            tests[p, 0] = tests[p, 1] = tests[p, 2] = 0.0
+        ok, g0, g1, g2, cnt, rsq, stable, easy, b = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight,
+                                                         min_obs, iz)
+        valid = s > 0 and ok and (g0 * g0 + g1 * g1 + g2 * g2 > 0 or not is_auto)
+        if want_stable:
+            stable_out[p] = stable and valid
+        if not valid:
             g_out[p, 0] = g_out[p, 1] = g_out[p, 2] = conf[p] = resid[p] = 0.0
             continue
         conf[p] = cnt / k
         resid[p] = math.sqrt(rsq / max(cnt, 1.0))
-        if easy:  # every weight of the test may be 1: the short form
-            unit, found = _unit_test(y, l, s, g0, g1, g2, inv, b, sat, band, z_min, min_count, lobe_obs)
-            if not unit:
-                found = _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs)
-        else:
-            found = _lobe_test(y, l, s, g0, g1, g2, shadow, sat, band, z_min, min_count, lobe_obs)
-        lobe, clip, ev, k0, k1, k2 = found
-        tests[p, 0], tests[p, 1], tests[p, 2] = lobe, clip, ev
-        code[p] = _flag(lobe, clip, ev, thresholds, linear)
-        if code[p] == MILD:
-            g0, g1, g2 = k0, k1, k2
-        elif code[p] == LINEAR:
-            good, h0, h1, h2 = _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, B, G, cq, xq, act, bad, zq, L,
-                                       Q, C)
-            if good:
-                g0, g1, g2 = h0, h1, h2
+        if is_auto:
+            lobe, clip, ev, k0, k1, k2 = _tests(y, l, s, g0, g1, g2, easy, inv, b, shadow, sat, band, z_min,
+                                                min_count, lobe_obs)
+            if want:
+                tests[p, 0] = math.degrees(math.acos(lobe)) if lobe < 1.0 else 0.0
+                tests[p, 1] = math.degrees(math.acos(clip)) if clip < 1.0 else 0.0
+                tests[p, 2] = ev
+            residual_hit = gloss_t < 1 and ev > gloss_t
+            if lobe < hit_c or clip < clip_c or residual_hit:
+                code[p] = LINEAR if linear and lobe >= lin_c and not residual_hit else REFIT
+            elif lobe < shift_c:
+                code[p] = MILD  # the one-lobe fit's correction suffices
+                g0, g1, g2 = k0, k1, k2
+            if code[p] == LINEAR:
+                good, h0, h1, h2 = _linear(y, l, s, g0, g1, g2, shadow, sat, band, exps, bits, B, G, cq, xq, act,
+                                           bad, zq, L, Q, C, V)
+                if good:
+                    g0, g1, g2 = h0, h1, h2
         g_out[p, 0], g_out[p, 1], g_out[p, 2] = g0, g1, g2

@@ -34,20 +34,27 @@ SINGULAR = 1e-12
 NNLS_KKT = 1e-6
 
 #: the kernels' entry points (called from Python on a block: the GIL is released) and their larger helpers
-jit = nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+jit = nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+
+#: helpers off the hot loops: strict floating point, so LLVM builds no vectorised versions of their loops (fewer
+#: seconds of a fresh compile)
+cjit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 
 
 def entry(signature: str):
     """A kernel's entry point compiled for one explicit ``signature`` (``2-D f4[:, :]`` takes contiguous blocks and
     strided views alike: one compilation, at import or from numba's cache)."""
-    return nb.njit(signature, cache=True, nogil=True, fastmath={"reassoc", "contract"})
+    return nb.njit(signature, cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 
 
-#: their per-pixel helpers, inlined into the caller (a call with array arguments costs about 40 ns of reference
-#: counting, more than most of these loops). Sums may be reassociated and multiply-adds fused, so loops over a
-#: pixel's observations vectorise; no assumption about NaN, infinities or signed zeros
-vjit = nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}, inline="always")
+#: the per-pixel helpers on every pixel's path, inlined into the caller by numba (a call with array arguments costs
+#: about 40 ns of reference counting, more than most of these loops, and LLVM does not inline across numba's
+#: functions). Each inlined call site is typed and compiled again (a fresh cache's compile time grows with them), so
+#: helpers off that path (the linear correction, the NNLS, the tests' closed form) are plain calls. Sums may be
+#: reassociated and multiply-adds fused, so loops over a pixel's observations vectorise; no assumption about NaN,
+#: infinities or signed zeros
+vjit = nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"}, inline="always")
 
 
 _cofactors = nb.njit(inline="always")(sym3_cofactors)
@@ -73,11 +80,11 @@ def sym3_apply(m, b0, b1, b2):
 
 
 @vjit
-def angle_deg(a0, a1, a2, b0, b1, b2):
-    """The angle (deg) between two 3-vectors (0 when either is zero)."""
+def cos_angle(a0, a1, a2, b0, b1, b2):
+    """The cosine of the angle between two 3-vectors, clipped to ``[-1, 1]`` (0 when either is zero)."""
     num = a0 * b0 + a1 * b1 + a2 * b2
     den = math.sqrt(max((a0 * a0 + a1 * a1 + a2 * a2) * (b0 * b0 + b1 * b1 + b2 * b2), 1e-300))
-    return math.degrees(math.acos(min(max(num / den, -1.0), 1.0)))
+    return min(max(num / den, -1.0), 1.0)
 
 
 @jit
@@ -115,20 +122,6 @@ def _solve_support(G, c, act, z, L):
                 if act[p]:
                     v -= L[p, i] * z[p]
             z[i] = v * L[i, i]
-
-
-@jit
-def nnls(G, c, x, act, bad, z, L):
-    """Exact ``min x^T G x - 2 c^T x, x >= 0`` for one pixel's ``G (m, m)`` (positive definite), in place on ``x``.
-
-    Lawson & Hanson's active-set method from the full support and ``x = 0``
-    (:func:`nnls_from`). ``act``, ``bad`` (bool), ``z`` ``(m,)`` and ``L (m,
-    m)`` are scratch.
-    """
-    for q in range(c.size):
-        act[q] = True
-        x[q] = 0.0
-    nnls_from(G, c, x, act, bad, z, L)
 
 
 @jit

@@ -80,7 +80,7 @@ def solve_blocks(
         ``iterations`` (max over pixels), ``mean_iterations`` and
         ``converged_fraction`` over the solved pixels.
     """
-    out = ResultBuilder(stack.shape)
+    out = ResultBuilder(stack.shape, mask=stack.mask, eager=True)
     gather = stack.mask is not None and stack.mask.mean() < 0.6
     grey = stack.grey()
     mask = stack.mask.ravel() if stack.mask is not None else None

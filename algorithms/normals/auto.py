@@ -39,7 +39,7 @@ linear NNLS solve; on a ring the lobes and the diffuse term trade against
 each other and the refit is needed).
 
 The robust fit, the tests, the flags and the linear correction are one
-compiled per-pixel kernel (:func:`algorithms.normals._gate_kernel.auto_block`,
+compiled per-pixel kernel (:func:`algorithms.normals._gate_kernel.gate_block`,
 numba; wrapper :func:`auto_block`): each pixel's observations are read once
 and the gated robust fit, the one-lobe closed form and the correction run on
 them in cache.
@@ -69,7 +69,7 @@ from algorithms.normals.gloss import (
     lobe_terms,
     refine,
 )
-from algorithms.normals.robust import NEAR_FIELD_BLOCK, ROBUST_BLOCK, light_planes
+from algorithms.normals.robust import DEFAULT_SCHEDULE, NEAR_FIELD_BLOCK, ROBUST_BLOCK, light_planes
 from algorithms.stack import ImageStack
 
 #: default refit threshold: predicted normal shift (deg) of the lobe test
@@ -112,12 +112,12 @@ def auto_block(i: np.ndarray, lights: PixelLights | np.ndarray, *, shadow_thresh
                lobe_observations: int = 5, shift_threshold: float = SHIFT_THRESHOLD,
                refit_threshold: float = REFIT_THRESHOLD, linear_threshold: float = LINEAR_THRESHOLD,
                clip_threshold: float = CLIP_THRESHOLD, gloss_threshold: float = 0.02, linear: bool = False,
-               exponents: tuple[float, ...] = DEFAULT_EXPONENTS) -> tuple[np.ndarray, ...]:
+               exponents: tuple[float, ...] = DEFAULT_EXPONENTS, want_tests: bool = True) -> tuple[np.ndarray, ...]:
     """``auto``'s robust fit, tests and flags of one block of intensities ``i (k, n)`` under ``lights``.
 
     ``lights``: a :class:`PixelLights`, a shared ``(k, 3)`` matrix or
     near-field ``(3, k, n)`` planes. Per pixel (compiled kernel
-    :func:`algorithms.normals._gate_kernel.auto_block`): ``robust``'s gated
+    :func:`algorithms.normals._gate_kernel.gate_block`): ``robust``'s gated
     fit; at it the **lobe shift** (the one-lobe ``(n.h)^8`` closed form,
     counted where its coefficient exceeds ``z_min`` standard errors on at
     least ``min_count`` observations), the **clipping shift** (observations
@@ -134,21 +134,23 @@ def auto_block(i: np.ndarray, lights: PixelLights | np.ndarray, *, shadow_thresh
     ``confidence``, ``residual`` (the robust fit's), ``code (n,)`` int8
     (:data:`~algorithms.normals._gate_kernel.ROBUST` 0, ``MILD`` 1,
     ``LINEAR`` 2, ``REFIT`` 3) and ``tests (n, 3)`` float32 (lobe shift
-    deg, clipping shift deg, evidence).
+    deg, clipping shift deg, evidence; None unless ``want_tests``: the
+    flags compare the shifts' cosines, only the degrees need an arccos).
     """
     from algorithms.normals import _gate_kernel  # numba: imported when a solve runs, not at boot
 
     planes, shared = light_planes(lights)
     k, n = i.shape
-    g, tests = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    g, tests = np.empty((n, 3), np.float32), np.empty((n if want_tests else 0, 3), np.float32)
     conf, resid, code = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int8)
-    thresholds = np.array([shift_threshold, refit_threshold, linear_threshold, clip_threshold, gloss_threshold],
-                          np.float64)
-    _gate_kernel.auto_block(i if i.dtype == np.float32 else i.astype(np.float32), planes, shared,
-                            float(shadow_threshold), float(saturation), float(band), float(z_min), float(min_count),
-                            float(lobe_observations), thresholds, bool(linear), np.asarray(exponents, np.float64),
-                            g, conf, resid, code, tests)
-    return g, conf, resid, code, tests
+    opts = np.array([saturation, band, z_min, min_count, lobe_observations, shift_threshold, refit_threshold,
+                     linear_threshold, clip_threshold, gloss_threshold], np.float64)
+    exps = np.asarray(exponents, np.float64)
+    _gate_kernel.gate_block(i if i.dtype == np.float32 else i.astype(np.float32), planes, shared,
+                            np.asarray(DEFAULT_SCHEDULE, np.float64), np.array([shadow_threshold, 1.3, 4.0]), opts,
+                            bool(linear), exps, _gate_kernel.exponent_bits(exps), g, conf, resid, np.empty(0, bool),
+                            code, tests)
+    return g, conf, resid, code, tests if want_tests else None
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,8 @@ def solve_auto(stack: ImageStack, p: AutoParams) -> NormalResult:
                 lobe_observations=p.lobe_observations, shift_threshold=p.shift_threshold,
                 refit_threshold=p.refit_threshold, linear_threshold=p.linear_threshold,
                 clip_threshold=p.clip_threshold, gloss_threshold=p.gloss_threshold, exponents=p.exponents,
-                linear=ambient and p.linear_threshold > p.shift_threshold)  # the lights tell the lobes from the diffuse
+                linear=ambient and p.linear_threshold > p.shift_threshold,  # the lights tell the lobes from the diffuse
+                want_tests=False)
 
     def robust_kernel(blk: Block, lights: np.ndarray) -> BlockOut:
         from algorithms.normals._gate_kernel import LINEAR, MILD, REFIT

@@ -30,7 +30,7 @@ This is a hard-redescending (L0-like) M-estimator computed by a fixed number
 of weighted least-squares passes; a pass that would leave a pixel with fewer
 than ``min_observations`` inliers keeps the pixel's previous solution. The
 whole gated fit is one compiled per-pixel kernel
-(:func:`algorithms.normals._gate_kernel.robust_block`, numba): each pixel's
+(:func:`algorithms.normals._gate_kernel.gate_block`, numba): each pixel's
 ``k`` observations are read once and every pass runs on them in cache; the
 residual of the final fit comes from the normal equations (``sum w (i -
 l.g)^2 = sum w i^2 - g.b``).
@@ -91,15 +91,16 @@ def robust_fit(i: np.ndarray, lights: PixelLights | np.ndarray, *, schedule: tup
     last pass moved ``g`` by less than 0.1 deg, or the gate kept the plain
     fit).
     """
-    from algorithms.normals._gate_kernel import robust_block  # numba: imported when a solve runs, not at boot
+    from algorithms.normals._gate_kernel import gate_block  # numba: imported when a solve runs, not at boot
 
     planes, shared = light_planes(lights)
     k, n = i.shape
     g = np.empty((n, 3), np.float32)
     conf, resid, stable = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, bool)
-    robust_block(i if i.dtype == np.float32 else i.astype(np.float32), planes, shared,
-                 np.asarray(schedule, np.float64), float(shadow_threshold), float(highlight_threshold),
-                 float(min_observations), g, conf, resid, stable)
+    none = np.empty(0, np.float64)
+    gate_block(i if i.dtype == np.float32 else i.astype(np.float32), planes, shared, np.asarray(schedule, np.float64),
+               np.array([shadow_threshold, highlight_threshold, min_observations], np.float64), none, False, none,
+               np.empty(0, np.int64), g, conf, resid, stable, np.empty(0, np.int8), np.empty((0, 3), np.float32))
     return g, conf, resid, stable
 
 
