@@ -90,7 +90,14 @@ def cos_angle(a0, a1, a2, b0, b1, b2):
 @jit
 def _solve_support(G, c, act, z, L):
     """``z`` = the solution of ``G z = c`` on the support ``act`` (0 elsewhere), by a Cholesky factorisation ``L``."""
-    m = c.size
+    factor_support(G, act, L)
+    solve_factored(L, c, act, z)
+
+
+@jit
+def factor_support(G, act, L):
+    """The Cholesky factor ``L`` of ``G`` restricted to the support ``act`` (diagonal stored inverted)."""
+    m = act.size
     for j in range(m):
         if not act[j]:
             continue
@@ -106,6 +113,13 @@ def _solve_support(G, c, act, z, L):
                     if act[p]:
                         v -= L[i, p] * L[j, p]
                 L[i, j] = v * L[j, j]
+
+
+@jit
+def solve_factored(L, c, act, z):
+    """``z`` = the solution of ``G z = c`` on the support ``act`` (0 elsewhere) from the factor of
+    :func:`factor_support`."""
+    m = c.size
     for i in range(m):  # forward: L y = c
         if act[i]:
             v = c[i]

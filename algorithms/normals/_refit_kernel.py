@@ -36,8 +36,10 @@ from numba import njit
 
 from algorithms.normals._kernels import (
     _solve_support,
+    factor_support,
     nnls_from,
     outer_sums,
+    solve_factored,
     sym3_apply,
     sym3_inverse,
     sym3_min_eigenvalue,
@@ -59,7 +61,7 @@ KEPT, FITTED, CENSORED = 0, 1, 2
 #: layout of the ``opts`` float64 vector of the kernels
 OPTS = ("max_iter", "shadow_threshold", "outlier_band", "saturation", "inlier_threshold", "tol", "damping_start",
         "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown", "misfit",
-        "iso_exponent")
+        "iso_exponent", "share")
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=FAST)
@@ -239,10 +241,11 @@ def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv
         act[q] = theta[q] > 0 or q == 0
         if not act[q]:
             C[0, q] = C[1, q] = C[2, q] = 0.0
+    factor_support(Gs[st], act, L)
     for d in range(3):  # X = G^-1 C^T on the support
         for q in range(a):
             cv[q] = C[d, q]
-        _solve_support(Gs[st], cv, act, z, L)
+        solve_factored(L, cv, act, z)
         for q in range(a):
             X[q, d] = z[q]
     for q in range(a):  # A -= C G^-1 C^T
@@ -293,9 +296,10 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
     w[:m] = 1.0
     ths[0, :] = 0.0
     ths[0, 0] = 1.0
-    cur = 0
-    cost = _evaluate(0, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact, 4 * sweeps,
-                     True, c, act, bad, z, L, V)
+    # no literal arguments: numba would compile every callee once for the literal and once for the plain type
+    cur, cold, warm = np.int64(0), np.bool_(True), np.bool_(False)
+    cost = _evaluate(cur, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
+                     4 * sweeps, cold, c, act, bad, z, L, V)
     its, conv, fresh = 0, False, False  # fresh: sys[cur] holds the current state's step system
     for it in range(max_iter):
         if it == 2 and band > 0:  # from here on, gross outliers of the model leave the fit
@@ -309,9 +313,16 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
             _step_system(cur, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv, z, L, sys, V)
             fresh = True
         _damped_step(cur, nxt, ns, sys, lam)
+        if exact:  # the exact NNLS stops on any step below tol: take it without evaluating it
+            dot = ns[nxt, 0] * ns[cur, 0] + ns[nxt, 1] * ns[cur, 1] + ns[nxt, 2] * ns[cur, 2]
+            if 1 - dot * dot < tol * tol:
+                ns[cur, :] = ns[nxt]  # the coefficients and residuals stay the current state's
+                its += 1
+                conv = True
+                break
         ths[nxt, :] = ths[cur]
         cand = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
-                         sweeps, False, c, act, bad, z, L, V)
+                         sweeps, warm, c, act, bad, z, L, V)
         better = cand < cost
         dot = ns[nxt, 0] * ns[cur, 0] + ns[nxt, 1] * ns[cur, 1] + ns[nxt, 2] * ns[cur, 2]
         step = math.sqrt(max(1 - dot * dot, 0.0))
@@ -329,7 +340,7 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
         ns[nxt, :] = ns[cur]
         ths[nxt, :] = ths[cur]
         cost = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
-                         sweeps, False, c, act, bad, z, L, V)
+                         sweeps, warm, c, act, bad, z, L, V)
         cur = nxt
     return cur, cost, its, conv
 
@@ -473,7 +484,7 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
     sc = np.float64(s[col])
     isc = 1.0 / sc
     gx, gy, gz = np.float64(g0[0, col]), np.float64(g0[1, col]), np.float64(g0[2, col])
-    m, inl, rr = 0, 0, 0.0
+    m, inl, rr = np.int64(0), 0, 0.0  # m not a literal 0 (see _fit)
     for j in range(k):
         yj = i[j, col] * isc
         usable[j] = yj >= shadow and i[j, col] < sat
@@ -506,16 +517,19 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
         out_g[col, d] = ns[cur, d] * scale
     conf[col], resid[col] = inl / k, math.sqrt(cost / max(wsum, 1.0)) * sc
     iters[col], conv[col], outcome[col] = its, done, FITTED
-    _basis(ns[cur], u, h, e, k, tp, tc, ip, lg, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], V)  # every observation
-    b0sum, total = 0.0, 0.0
-    for j in range(k):
-        b0sum += Bs[1 - cur, 0, j]
-        for q in range(a):
-            total += Bs[1 - cur, q, j] * ths[cur, q]
-    share[col] = 1 - b0sum * theta0 / max(total, 1e-30) if total > 0 else 0.0
     misfit = opts[14]
-    if misfit > 0 and math.sqrt(cost / max(wsum, 1.0)) > misfit and _censored(col, i, isc, sat, opts[2],
-                                                                             Bs[1 - cur], ths[cur], k, a):
+    rule = misfit > 0 and math.sqrt(cost / max(wsum, 1.0)) > misfit
+    if not (rule or opts[16] != 0):  # neither the lobe share nor the rule asked for: done
+        return
+    _basis(ns[cur], u, h, e, k, tp, tc, ip, lg, amb, Bs[1 - cur], cls[1 - cur], xs[1 - cur], V)  # every observation
+    if opts[16] != 0:
+        b0sum, total = 0.0, 0.0
+        for j in range(k):
+            b0sum += Bs[1 - cur, 0, j]
+            for q in range(a):
+                total += Bs[1 - cur, q, j] * ths[cur, q]
+        share[col] = 1 - b0sum * theta0 / max(total, 1e-30) if total > 0 else 0.0
+    if rule and _censored(col, i, isc, sat, opts[2], Bs[1 - cur], ths[cur], k, a):
         # a clipped lobe the isotropic model neither fits nor reaches: Lambertian, from the start or plain
         e1, e1_iso = _excess_spread(col, i, isc, l, u, h, e, gx, gy, gz, opts[15])
         if e1 < e1_iso:  # spread around the axis (an anisotropic lobe): the plain fit of every observation

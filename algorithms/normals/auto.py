@@ -299,7 +299,7 @@ def _refit(stack: ImageStack, res: NormalResult, sel: np.ndarray, p: AutoParams,
 
     opts = dict(terms=lobe_terms(p.exponents, ambient=ambient), max_iter=p.max_iter, outlier_band=p.outlier_band,
                 shadow_threshold=p.shadow_threshold, saturation=sat, inlier_threshold=p.inlier_threshold,
-                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True, misfit=REFIT_MISFIT)
+                tol=REFIT_STABLE_STEP, damping=REFIT_DAMPING, exact=True, misfit=REFIT_MISFIT, share=False)
     k, (h, w) = stack.k, stack.shape
     flat = stack.grey().reshape(k, h * w)
     normals, albedo = res.normals.reshape(-1, 3), res.albedo.reshape(-1)

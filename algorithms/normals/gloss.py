@@ -283,6 +283,7 @@ def refine(
     exact: bool = False,
     misfit: float = 0.0,
     outcome: np.ndarray | None = None,
+    share: bool = True,
 ) -> tuple[BlockOut, np.ndarray, np.ndarray]:
     """The sum-of-lobes fit of intensities ``i (k, n)`` (RMS ``s``) from scaled normals ``g0 (3, n)``.
 
@@ -315,6 +316,8 @@ def refine(
     it is scored as a Lambertian fit and not counted as ``fitted``. An
     ``outcome (n,)`` int8 array, if given, receives each pixel's
     :data:`~algorithms.normals._refit_kernel.KEPT` / ``FITTED`` / ``CENSORED``.
+    Without ``share`` the lobe share is not computed (0: it costs a basis
+    evaluation over every observation).
 
     Pixels with fewer usable observations than :data:`OBSERVATIONS_PER_UNKNOWN`
     x the unknowns (2 for the normal + one per basis function: 14 for the
@@ -342,16 +345,16 @@ def refine(
     lobes = terms[(terms[:, 0] > 0) & (terms[:, 1] == 0), 0]  # the plain lobes; the broadest spreads the least
     opts = np.array([max_iter, shadow_threshold, outlier_band, saturation, inlier_threshold, tol, *damping,
                      bool(exact), NNLS_SWEEPS, RIDGE, AMBIENT_SPREAD, OBSERVATIONS_PER_UNKNOWN,
-                     misfit if lobes.size else 0.0, lobes.min() if lobes.size else 1.0], np.float64)
+                     misfit if lobes.size else 0.0, lobes.min() if lobes.size else 1.0, bool(share)], np.float64)
     ambient = int(bool((terms == 0).all(axis=1).any()))
     g = np.empty((npx, 3), np.float32)
     conf, resid = np.empty(npx, np.float32), np.empty(npx, np.float32)
     iters, conv = np.empty(npx, np.int32), np.empty(npx, bool)
-    share, code = np.empty(npx), np.empty(npx, np.int8) if outcome is None else outcome
+    lobe_share, code = np.empty(npx), np.empty(npx, np.int8) if outcome is None else outcome
     args = (i, np.ascontiguousarray(s, np.float32), np.ascontiguousarray(g0, np.float32),
             np.ascontiguousarray(valid, bool))
     basis = (np.ascontiguousarray(terms[:, 0]), np.ascontiguousarray(terms[:, 1]), *kernel.integer_powers(terms[:, 0]),
-             ambient, opts, g, conf, resid, iters, conv, share, code)
+             ambient, opts, g, conf, resid, iters, conv, lobe_share, code)
     if lights.near is None:
         if lights.matrix.shape != (k, 3):
             raise ValueError(f"light matrix {lights.matrix.shape} for {k} observations")
@@ -363,7 +366,7 @@ def refine(
         kernel.refit_near(*args, near.positions_mm, near.intensities * near.working_distance_mm ** 2, near.mu,
                           near.axes, np.ascontiguousarray(lights.x_mm, np.float64),
                           np.ascontiguousarray(lights.y_mm, np.float64), near.working_distance_mm, *basis)
-    return BlockOut(g, conf, resid, iters, conv), share, code == kernel.FITTED
+    return BlockOut(g, conf, resid, iters, conv), lobe_share, code == kernel.FITTED
 
 
 def warm_up_refit() -> None:
