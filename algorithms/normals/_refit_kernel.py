@@ -58,6 +58,12 @@ FAST = {"reassoc", "contract"}
 #: fit replaced by a Lambertian normal (the censored-lobe rule of :func:`_refine_pixel`)
 KEPT, FITTED, CENSORED = 0, 1, 2
 
+#: the per-pixel steps called from one place (the fit, its rules, the light vectors): inlined into the block kernel
+#: at numba's IR level, so they are neither compiled alone nor their code generated again at every level of calls
+#: (a compiled callee's code is linked into, optimised and generated again with, every caller); the vectorised
+#: loops (``_evaluate``, ``_basis``, ``_step_system``, with their ``FAST`` flags) stay functions
+inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
 #: layout of the ``opts`` float64 vector of the kernels
 OPTS = ("max_iter", "shadow_threshold", "outlier_band", "saturation", "inlier_threshold", "tol", "damping_start",
         "damping_grow", "damping_shrink", "exact", "sweeps", "ridge", "ambient_spread", "per_unknown", "misfit",
@@ -259,7 +265,7 @@ def _step_system(st, ths, Bs, cls, xs, Gs, rs, w, u, h, m, tp, tc, C, X, act, cv
     sys[st, 6], sys[st, 7], sys[st, 8] = g0, g1, g2
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _damped_step(st, nxt, ns, sys, lam):
     """The damped step from the normal ``ns[st]`` on the system ``sys[st]``: the new unit normal into ``ns[nxt]``.
 
@@ -279,7 +285,7 @@ def _damped_step(st, nxt, ns, sys, lam):
     ns[nxt, 0], ns[nxt, 1], ns[nxt, 2] = o0 / norm, o1 / norm, o2 / norm
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs, sys, w, c, act, bad, z, L, C, X, cv,
          V):
     """Levenberg-Marquardt over one pixel's ``m`` usable observations from the unit normal in ``ns[0]``.
@@ -293,8 +299,10 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
     max_iter, band, tol = int(opts[0]), opts[2], opts[5]
     lam, grow, shrink = opts[6], opts[7], opts[8]
     exact, sweeps, ridge = opts[9] != 0, int(opts[10]), opts[11]
-    w[:m] = 1.0
-    ths[0, :] = 0.0
+    for j in range(m):  # (loops, not slice assignments: those compile shape checks with string formatting)
+        w[j] = 1.0
+    for q in range(a):
+        ths[0, q] = 0.0
     ths[0, 0] = 1.0
     # no literal arguments: numba would compile every callee once for the literal and once for the plain type
     cur, cold, warm = np.int64(0), np.bool_(True), np.bool_(False)
@@ -316,11 +324,13 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
         if exact:  # the exact NNLS stops on any step below tol: take it without evaluating it
             dot = ns[nxt, 0] * ns[cur, 0] + ns[nxt, 1] * ns[cur, 1] + ns[nxt, 2] * ns[cur, 2]
             if 1 - dot * dot < tol * tol:
-                ns[cur, :] = ns[nxt]  # the coefficients and residuals stay the current state's
+                for d in range(3):  # the coefficients and residuals stay the current state's
+                    ns[cur, d] = ns[nxt, d]
                 its += 1
                 conv = True
                 break
-        ths[nxt, :] = ths[cur]
+        for q in range(a):
+            ths[nxt, q] = ths[cur, q]
         cand = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
                          sweeps, warm, c, act, bad, z, L, V)
         better = cand < cost
@@ -337,15 +347,17 @@ def _fit(y, u, h, e, m, tp, tc, ip, lg, amb, opts, ns, ths, Bs, cls, xs, Gs, rs,
             break
     if not exact:  # the coefficients' sweeps are inexact: the summary comes from one more evaluation
         nxt = 1 - cur
-        ns[nxt, :] = ns[cur]
-        ths[nxt, :] = ths[cur]
+        for d in range(3):
+            ns[nxt, d] = ns[cur, d]
+        for q in range(a):
+            ths[nxt, q] = ths[cur, q]
         cost = _evaluate(nxt, ns, ths, Bs, cls, xs, Gs, rs, w, y, u, h, e, m, tp, tc, ip, lg, amb, ridge, exact,
                          sweeps, warm, c, act, bad, z, L, V)
         cur = nxt
     return cur, cost, its, conv
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _ambient_spread(u, m):
     """The smallest eigenvalue of the covariance of the planar unit light directions ``u[:, :m]`` (the usable ones)."""
     m0 = m1 = m2 = 0.0
@@ -360,7 +372,7 @@ def _ambient_spread(u, m):
                                s11 / cnt - m1 * m1, s12 / cnt - m1 * m2, s22 / cnt - m2 * m2)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _directions(l, u, h, e):
     """Planar ``(3, k)`` unit directions ``u``, half vectors ``h`` (view ``+z``) and lengths ``e`` of light vectors
     ``l (k, 3)``."""
@@ -374,7 +386,7 @@ def _directions(l, u, h, e):
         h[0, j], h[1, j], h[2, j] = u0 * hn, u1 * hn, (u2 + 1) * hn
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _near_lights(pos, scale, mu, axes, px, py, wd, l):
     """Near-field light vectors ``l (k, 3)`` of the part point ``(px, py, -wd)`` (mm): ``scale_j (q_j - p) /
     |q_j - p|^3`` times ``max(0, cos)^mu_j`` of the LED's axis."""
@@ -388,7 +400,7 @@ def _near_lights(pos, scale, mu, axes, px, py, wd, l):
         l[j, 0], l[j, 1], l[j, 2] = v0 * f, v1 * f, v2 * f
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _censored(col, i, isc, sat, band, B, theta, k, a):
     """Whether pixel ``col`` has a clipped observation (``i >= sat``) that the fitted model ``theta`` of the basis
     ``B (a, k)`` (every observation) leaves more than ``band`` (fraction of the RMS) above: a clipped lobe the
@@ -403,7 +415,7 @@ def _censored(col, i, isc, sat, band, B, theta, k, a):
     return False
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _excess_spread(col, i, isc, l, u, h, e, gx, gy, gz, p):
     """``(E1, E1_iso)``: how one-sided the excess over the start ``g`` is around the optical axis, and the least an
     isotropic lobe at the start's normal can be.
@@ -431,7 +443,7 @@ def _excess_spread(col, i, isc, l, u, h, e, gx, gy, gz, p):
     return math.sqrt(sx * sx + sy * sy) / max(den, 1e-30), math.sqrt(ix * ix + iy * iy) / max(iden, 1e-30)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _plain_fit(col, i, l, gx, gy, gz):
     """The plain least-squares ``g`` of pixel ``col`` over all its observations (``(gx, gy, gz)`` if singular)."""
     a0 = a1 = a2 = a3 = a4 = a5 = b0 = b1 = b2 = 0.0
@@ -452,7 +464,7 @@ def _plain_fit(col, i, l, gx, gy, gz):
     return sym3_apply(inv[1:], b0, b1, b2)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _scratch(k, a):
     """The per-pixel scratch arrays of a block call (allocated once, reused for every pixel)."""
     return (np.empty(k), np.empty(k, np.bool_), np.empty((3, k)), np.empty((3, k)), np.empty(k), np.empty((2, 3)),
@@ -461,7 +473,7 @@ def _scratch(k, a):
             np.empty(a), np.zeros((a, a)), np.empty((3, a)), np.empty((a, 3)), np.empty(a), np.empty((14, k)))
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@inline
 def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid, iters,
                   conv, share, outcome):
     """:func:`algorithms.normals.gloss.refine` of the pixel ``col``: the start's Lambertian score, then the lobe
@@ -478,7 +490,7 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
     shadow, sat, thr, spread, per = opts[1], opts[3], opts[4], opts[12], opts[13]
     iters[col], share[col], outcome[col] = 0, 0.0, KEPT
     if not valid[col]:
-        out_g[col, :] = 0.0
+        out_g[col, 0] = out_g[col, 1] = out_g[col, 2] = 0.0
         conf[col], resid[col], conv[col] = 0.0, 0.0, False
         return
     sc = np.float64(s[col])
@@ -545,31 +557,29 @@ def _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opt
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def refit_distant(i, s, g0, valid, lv, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid, iters, conv, share, outcome):
-    """The refit of a block under distant lights ``lv (k, 3)`` (shared by its pixels): ``i (k, n)`` intensities,
-    ``s (n,)`` their RMS, ``g0 (3, n)`` the start's scaled normals, ``valid (n,)``; the outputs are ``(n, ...)``."""
-    k, a = i.shape[0], tp.shape[0]
-    l = lv.astype(np.float64)
-    u, h, e = np.empty((3, k)), np.empty((3, k)), np.empty(k)
-    _directions(l, u, h, e)
-    ws = _scratch(k, a)
-    for col in range(i.shape[1]):
-        _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
-                      iters, conv, share, outcome)
+def refit_block(i, s, g0, valid, lv, pos, scale, mu, axes, px, py, wd, tp, tc, ip, lg, has_amb, opts, out_g, conf,
+                resid, iters, conv, share, outcome):
+    """The refit of a block: ``i (k, n)`` intensities, ``s (n,)`` their RMS, ``g0 (3, n)`` the start's scaled normals,
+    ``valid (n,)``; the outputs are ``(n, ...)``.
 
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def refit_near(i, s, g0, valid, pos, scale, mu, axes, px, py, wd, tp, tc, ip, lg, has_amb, opts, out_g, conf, resid,
-               iters, conv, share, outcome):
-    """The refit of a block under near-field LEDs (positions ``pos (k, 3)`` mm from the optical centre, ``scale``
-    = intensity x working distance^2, ``mu``, ``axes``): pixel ``col`` sees the part point ``(px[col], py[col],
-    -wd)`` mm and gets its own light vectors; otherwise as :func:`refit_distant`."""
+    Distant lights (``pos`` empty): ``lv (k, 3)``, shared by the pixels. Near-field LEDs (``lv`` empty): positions
+    ``pos (k, 3)`` mm from the optical centre, ``scale`` = intensity x working distance^2, ``mu``, ``axes``; pixel
+    ``col`` sees the part point ``(px[col], py[col], -wd)`` mm and gets its own light vectors. One entry point for
+    both (one compilation of the per-pixel fit, not two).
+    """
     k, a = i.shape[0], tp.shape[0]
+    near = pos.shape[0] > 0
     l, u, h, e = np.empty((k, 3)), np.empty((3, k)), np.empty((3, k)), np.empty(k)
+    if not near:
+        for j in range(k):
+            for d in range(3):
+                l[j, d] = lv[j, d]
+        _directions(l, u, h, e)
     ws = _scratch(k, a)
     for col in range(i.shape[1]):
-        _near_lights(pos, scale, mu, axes, px[col], py[col], wd, l)
-        _directions(l, u, h, e)
+        if near:
+            _near_lights(pos, scale, mu, axes, px[col], py[col], wd, l)
+            _directions(l, u, h, e)
         _refine_pixel(col, i, s, g0, valid, l, u, h, e, tp, tc, ip, lg, has_amb, opts, ws, out_g, conf, resid,
                       iters, conv, share, outcome)
 

@@ -355,17 +355,20 @@ def refine(
             np.ascontiguousarray(valid, bool))
     basis = (np.ascontiguousarray(terms[:, 0]), np.ascontiguousarray(terms[:, 1]), *kernel.integer_powers(terms[:, 0]),
              ambient, opts, g, conf, resid, iters, conv, lobe_share, code)
+    none2, none1 = np.zeros((0, 3)), np.zeros(0)
     if lights.near is None:
         if lights.matrix.shape != (k, 3):
             raise ValueError(f"light matrix {lights.matrix.shape} for {k} observations")
-        kernel.refit_distant(*args, lights.matrix, *basis)
+        geometry = (np.ascontiguousarray(lights.matrix, np.float32), none2, none1, none1, none2, none1, none1, 0.0)
     else:
         near = lights.near
         if near.k != k or lights.x_mm.shape != (npx,) or lights.y_mm.shape != (npx,):
             raise ValueError(f"{near.k} LEDs and {lights.x_mm.shape} pixel coordinates for {k} x {npx} intensities")
-        kernel.refit_near(*args, near.positions_mm, near.intensities * near.working_distance_mm ** 2, near.mu,
-                          near.axes, np.ascontiguousarray(lights.x_mm, np.float64),
-                          np.ascontiguousarray(lights.y_mm, np.float64), near.working_distance_mm, *basis)
+        f64 = lambda v: np.ascontiguousarray(v, np.float64)  # noqa: E731 (one type per argument: one compilation)
+        geometry = (np.zeros((0, 3), np.float32), f64(near.positions_mm),
+                    f64(near.intensities * near.working_distance_mm ** 2), f64(near.mu), f64(near.axes),
+                    f64(lights.x_mm), f64(lights.y_mm), float(near.working_distance_mm))
+    kernel.refit_block(*args, *geometry, *basis)
     return BlockOut(g, conf, resid, iters, conv), lobe_share, code == kernel.FITTED
 
 
