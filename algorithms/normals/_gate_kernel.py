@@ -74,7 +74,13 @@ def _load_tile(i, planes, shared, p0, m, Y, LT):
     """Pixels ``p0 .. p0 + m`` of ``i (k, n)`` into ``Y (TILE, k)``; near-field, their lights into rows 0-2 of the light
     packs ``LT (TILE, 6, k)``."""
     k = Y.shape[1]
-    for j in range(k):
+    j = 0
+    while j + 4 <= k:  # four rows at a time: four neighbouring stores per pixel (a plain row at a time: 1.3x slower)
+        s0, s1, s2, s3 = i[j, p0:p0 + m], i[j + 1, p0:p0 + m], i[j + 2, p0:p0 + m], i[j + 3, p0:p0 + m]
+        for t in range(m):
+            Y[t, j], Y[t, j + 1], Y[t, j + 2], Y[t, j + 3] = s0[t], s1[t], s2[t], s3[t]
+        j += 4
+    for j in range(j, k):
         src = i[j, p0:p0 + m]
         for t in range(m):
             Y[t, j] = src[t]
@@ -126,37 +132,29 @@ def _lsq_solve(m, wii, cnt):
 
 
 @vjit
-def _pass(y, l, g0, g1, g2, band, lo, hi, iz):
-    """One least-squares pass of a pixel's trimmed fit (:func:`_lsq_solve`'s tuple).
+def _pass(y, l, g0, g1, g2, band, lo, hi):
+    """One least-squares pass of a pixel's trimmed fit (:func:`_lsq_solve`'s tuple): on the observations ``v_j``
+    (``y_j``, or :data:`DARK` for the shadows ``y_j <= lo``) below ``hi`` and within ``band`` of ``l_j . g``.
 
-    ``band < 0``: the trimmed start, ``iz`` = ``y`` with the shadows (``<=
-    lo``) at :data:`DARK`, on the observations below ``hi``; otherwise the
-    observations ``iz`` within ``band`` of ``l . g``. (One signature: a
-    literal ``True`` / ``False`` flag would compile it twice.)
+    The trimmed start is ``g = 0``, ``band = inf``, ``hi`` the highlight
+    level; the annealed passes have ``hi = inf`` (the shadows' stand-in
+    fails every band).
     """
     x, u, z = l[0], l[1], l[2]
     m, wii, cnt = _ZERO9, 0.0, 0.0
-    if band < 0:
-        for j in range(y.size):
-            v = DARK if y[j] <= lo else y[j]
-            iz[j] = v
-            wt = 1.0 if v < hi else 0.0
-            m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
-            wii += wt * v * v  # (0 x the shadows' stand-in is 0)
-            cnt += wt
-    else:
-        for j in range(iz.size):
-            v = iz[j]
-            wt = 1.0 if abs(v - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band else 0.0
-            m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
-            wii += wt * v * v
-            cnt += wt
+    for j in range(y.size):
+        v = DARK if y[j] <= lo else y[j]
+        wt = 1.0 if (abs(v - (x[j] * g0 + u[j] * g1 + z[j] * g2)) <= band) & (v < hi) else 0.0
+        m = _lsq_terms(m, wt, x[j], u[j], z[j], v)
+        wii += wt * v * v  # (0 x the shadows' stand-in is 0)
+        cnt += wt
     return _lsq_solve(m, wii, cnt)
 
 
 @vjit
-def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
-    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable, easy, (b0, b1, b2)``.
+def _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight, min_obs):
+    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable, easy, (b0, b1, b2), s`` (``s``:
+    the RMS of its observations ``y``).
 
     ``inv`` (the upper triangle of ``(L^T L)^-1``, ``inv_ok``) is the
     block's for distant lights, the pixel's for near-field ones; ``easy``:
@@ -166,29 +164,33 @@ def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
     too few observations starts from the plain fit).
     """
     x, u, z = l[0], l[1], l[2]
-    b0 = b1 = b2 = 0.0
+    b0 = b1 = b2 = ss = 0.0
+    imin = np.inf
     for j in range(y.size):
         b0 += y[j] * x[j]
         b1 += y[j] * u[j]
         b2 += y[j] * z[j]
+        ss += y[j] * y[j]
+        imin = min(imin, y[j])
+    s = math.sqrt(ss / y.size)
     p0, p1, p2 = sym3_apply(inv, b0, b1, b2)
-    rabs, imin, rr = 0.0, np.inf, 0.0
+    rabs, rr = 0.0, 0.0
     for j in range(y.size):
         r = y[j] - (x[j] * p0 + u[j] * p1 + z[j] * p2)
         rabs = max(rabs, abs(r))
-        imin = min(imin, y[j])
         rr += r * r
     b = (b0, b1, b2)
     if inv_ok and imin > shadow * s and rabs <= sched[sched.size - 1] * math.sqrt(p0 * p0 + p1 * p1 + p2 * p2) * lbar:
         # the gate: every pass would keep every observation
-        return True, p0, p1, p2, float(y.size), rr, True, True, b
-    ok, g0, g1, g2, cnt, rsq, _ = _pass(y, l, 0.0, 0.0, 0.0, -1.0, shadow * s, highlight * s, iz)
+        return True, p0, p1, p2, float(y.size), rr, True, True, b, s
+    lo = shadow * s
+    ok, g0, g1, g2, cnt, rsq, _ = _pass(y, l, 0.0, 0.0, 0.0, np.inf, lo, highlight * s)
     if cnt < min_obs:  # too few observations in the band: start from all of them (the plain fit)
         ok, g0, g1, g2, cnt, rsq = inv_ok, p0, p1, p2, float(y.size), rr
     stable = False
     for t in range(sched.size):
         band = sched[t] * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * lbar
-        ok2, h0, h1, h2, cnt2, rsq2, _ = _pass(y, l, g0, g1, g2, band, 0.0, 0.0, iz)
+        ok2, h0, h1, h2, cnt2, rsq2, _ = _pass(y, l, g0, g1, g2, band, lo, np.inf)
         bad = not ok2 or cnt2 < min_obs
         if t == sched.size - 1:
             d0, d1, d2 = h0 - g0, h1 - g1, h2 - g2
@@ -196,26 +198,26 @@ def _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, iz):
             stable = bad or step < STABLE_STEP
         if not bad:
             ok, g0, g1, g2, cnt, rsq = ok2, h0, h1, h2, cnt2, rsq2
-    return ok, g0, g1, g2, cnt, rsq, stable, False, b
+    return ok, g0, g1, g2, cnt, rsq, stable, False, b, s
 
 
 @jit
 def _buffers(planes, k, n):
     """Per-block scratch: the tiles ``Y (TILE, k)`` and ``LT (TILE, 6, k)``, the shared lights' pack ``P (6, k)``
-    (rows ``x, y, z, e, al, be``: :func:`_light_terms`) with its inverse and mean length, and ``iz``."""
+    (rows ``x, y, z, e, al, be``: :func:`_light_terms`) with its inverse and mean length."""
     m = max(1, min(n, TILE))
     Y, LT, P = np.empty((m, k)), np.empty((m, 6, k)), np.empty((6, k))
     for c in range(3):
         for j in range(k):
             P[c, j] = planes[c, j, 0]
     inv_ok, inv, lbar = _light_terms(P)
-    return Y, LT, P, np.empty(k), inv_ok, inv, lbar
+    return Y, LT, P, inv_ok, inv, lbar
 
 
 @vjit
 def _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar):
-    """Pixel ``p`` of the block (a new tile is loaded at every :data:`TILE`-th): its observations ``y``, its light
-    pack ``l`` with ``inv_ok``, ``inv``, ``lbar`` (near-field: its own; distant: those given) and its RMS ``s``."""
+    """Pixel ``p`` of the block (a new tile is loaded at every :data:`TILE`-th): its observations ``y`` and its light
+    pack ``l`` with ``inv_ok``, ``inv``, ``lbar`` (near-field: its own; distant: those given)."""
     t = p % TILE
     if t == 0:
         _load_tile(i, planes, shared, p, min(TILE, i.shape[1] - p), Y, LT)
@@ -223,10 +225,7 @@ def _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar):
     if not shared:
         l = LT[t]
         inv_ok, inv, lbar = _light_terms(l)
-    ss = 0.0
-    for j in range(y.size):
-        ss += y[j] * y[j]
-    return y, l, inv_ok, inv, lbar, math.sqrt(ss / y.size)
+    return y, l, inv_ok, inv, lbar
 
 
 @vjit
@@ -482,19 +481,19 @@ def gate_block(i, planes, shared, sched, fit, opts, linear, exps, bits, g_out, c
         lin_c = math.cos(opts[7] * rad)
         clip_c = math.cos(opts[8] * rad)
         gloss_t = opts[9]
-    Y, LT, l, iz, inv_ok, inv, lbar = _buffers(planes, k, n)
+    Y, LT, l, inv_ok, inv, lbar = _buffers(planes, k, n)
     nq = exps.size
     B, G, L, Q, C = np.empty((nq, k)), np.empty((nq, nq)), np.empty((nq, nq)), np.empty((nq, 3)), np.empty((nq, 3))
     cq, xq, zq, act, bad = np.empty(nq), np.empty(nq), np.empty(nq), np.empty(nq, np.bool_), np.empty(nq, np.bool_)
     V = np.empty((13, k))
     for p in range(n):
-        y, l, inv_ok, inv, lbar, s = _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar)
+        y, l, inv_ok, inv, lbar = _next(i, planes, shared, p, Y, LT, l, inv_ok, inv, lbar)
         if is_auto:
             code[p] = ROBUST
         if want:
             tests[p, 0] = tests[p, 1] = tests[p, 2] = 0.0
-        ok, g0, g1, g2, cnt, rsq, stable, easy, b = _fit(y, l, s, lbar, inv, inv_ok, sched, shadow, highlight,
-                                                         min_obs, iz)
+        ok, g0, g1, g2, cnt, rsq, stable, easy, b, s = _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight,
+                                                            min_obs)
         valid = s > 0 and ok and (g0 * g0 + g1 * g1 + g2 * g2 > 0 or not is_auto)
         if want_stable:
             stable_out[p] = stable and valid
