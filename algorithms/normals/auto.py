@@ -102,7 +102,7 @@ REFIT_STABLE_STEP = 8.7e-4
 #: the refit's censored-lobe rule (:func:`~algorithms.normals.gloss.refine` ``misfit``): refitted pixels whose kept
 #: residuals' RMS exceeds this fraction of their RMS (the residual test's 2 % noise floor, ``EVIDENCE_FLOOR``) and
 #: whose clipped observations the model does not reach take a Lambertian normal. 256 px zoo, ring24:
-#: foil-brushed 2.75 -> 1.95 deg (rpca 2.02), foil-sparkle 4.02 -> 3.92, foil-holographic 2.44 -> 2.47
+#: foil-brushed 2.75 -> 1.95 deg (rpca 2.02), foil-sparkle 4.02 -> 3.82, foil-holographic 2.44 -> 2.48
 REFIT_MISFIT = 0.02
 
 
