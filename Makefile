@@ -25,8 +25,16 @@ bytecode:  ## byte-compile the project's modules (make run and make test do it f
 # Compile the numba kernels (algorithms.kernels.warm_up) into numba's cache once, before any test or daemon needs them: the
 # first compile after a change of a kernel costs tens of CPU-seconds, and processes that found no cache
 # at once (the test run, a daemon's workers) would each compile them. Afterwards this loads the cache (~1 s).
+# numba checks only a kernel's own file: one that calls another module's kernel (algorithms/normals/_kernels.py) keeps
+# its old compiled code after that module changed, so a change of any kernel source since the last run empties the
+# cache next to the modules first (a cache under NUMBA_CACHE_DIR is left to its owner).
+KERNEL_SOURCES := $(wildcard algorithms/*kernel*.py algorithms/normals/*kernel*.py)
+KERNELS_STAMP := $(VENV)/.kernels
 kernels: $(STAMP)  ## compile the numba kernels (solvers, foil) into their cache (make run and make test do it first)
+	@if [ ! -e $(KERNELS_STAMP) ] || [ -n "$$(find $(KERNEL_SOURCES) -newer $(KERNELS_STAMP))" ]; then \
+	  find algorithms -path '*/__pycache__/*' -name '*.nb[ic]' -delete; fi
 	$(BIN)/python -c "from algorithms.kernels import warm_up; print(f'numba kernels ready in {warm_up():.1f} s')"
+	@touch $(KERNELS_STAMP)
 
 run: $(STAMP) bytecode kernels  ## start the daemon on 127.0.0.1 with the simulated ring24 station
 	$(BIN)/relief serve
