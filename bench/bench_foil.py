@@ -15,17 +15,19 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   foil x print x contrast x rig matrix of the scene zoo (``foil-<type>`` families,
   silver; gold and colour on ring24 text): IoU of ``auto`` (the default), ``stack``
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
-  sub-pixel outline (``FoilResult.coverage``) against the L2 normal map (mm, None
-  without a mask) and whether that match is ``uncertain`` (``mis_uncertain``, ``mis_reason``;
+  sub-pixel outline (``FoilResult.coverage``) against the relief the pipeline measures it on
+  (:func:`pipeline_relief`: the default normal method's normals and their depth over the solved pixels; mm,
+  None without a mask) and whether that match is ``uncertain`` (``mis_uncertain``, ``mis_reason``;
   an uncertain match never counts as within 0.05 mm), its jackknife standard error over the outline's sides
   (``mis_stderr_mm``), its ``mis_confidence``, uniform outline
-  offset ``mis_offset_px``, the same
+  offset ``mis_offset_px``, the same error against the L2 normal map integrated over the frame (the matrix's
+  relief before session 9: ``mis_err_l2_mm``, ``mis_uncertain_l2``), the same
   error measured from the binary mask (``mis_err_mask_mm``, for comparison), how far the shift moves
   when the outline support is not used (``mis_move_support_mm``) and when the binary mask replaces the
   coverage (``mis_move_mask_mm``: two candidate signals of an untrustworthy outline, recorded so that
   their separation of right and wrong cells can be read off the matrix; docs/foil.md), which part of the
   measurement fails (``mis_err_true_relief_mm``: the same coverage and support against the true height map,
-  so only the outline errs; ``mis_err_true_outline_mm``: the true foil mask against the L2 normal map, so only
+  so only the outline errs; ``mis_err_true_outline_mm``: the true foil mask against the pipeline's relief, so only
   the relief errs, plus the binary mask's quantisation of ~0.01 mm), the confidence,
   verdict and seconds of ``auto``; then one ``WORST`` row per rig.
 
@@ -85,31 +87,49 @@ def _cell(spec: tuple) -> dict:
     seed = extract_foil(sc.stack, method="seed")
     err, unsure, err_mask, mis_conf, offset, reason, stderr = (None,) * 7
     moves = parts = (None, None)
+    l2_err = l2_unsure = None
     if auto.mask.any():
-        normals = solve(sc.stack, "l2").normals
-        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support)
+        normals, depth = pipeline_relief(sc.stack)
+        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support,
+                                depth=depth)
+        l2 = foil_misalignment(auto.coverage, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm,
+                               support=auto.support)  # the matrix's relief before session 9
+        l2_err, l2_unsure = _offset_error(l2, sc.foil_offset_mm), bool(l2.uncertain)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
         reason, stderr = mis.reason, round(mis.stderr_mm, 3)
         err = _offset_error(mis, sc.foil_offset_mm)
-        by_mask = foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm)
+        by_mask = foil_misalignment(auto.mask, normals, pixel_size_mm=sc.pixel_size_mm, depth=depth)
         err_mask = _offset_error(by_mask, sc.foil_offset_mm)
-        unsupported = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm)
+        unsupported = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, depth=depth)
         moves = (_shift_gap(mis, unsupported), _shift_gap(mis, by_mask))
-        # which part fails (session 8): the outline against the true relief, the true outline against the L2 relief
+        # which part fails (session 8): the outline against the true relief, the true outline against the pipeline's
         parts = (_offset_error(foil_misalignment(auto.coverage, sc.depth_mm.astype(np.float32), pixel_size_mm=sc.pixel_size_mm,
                                                  support=auto.support), sc.foil_offset_mm),
-                 _offset_error(foil_misalignment(truth, normals, pixel_size_mm=sc.pixel_size_mm), sc.foil_offset_mm))
+                 _offset_error(foil_misalignment(truth, normals, pixel_size_mm=sc.pixel_size_mm, depth=depth),
+                               sc.foil_offset_mm))
     candidate = auto.mask if auto.candidate is None else auto.candidate
     return {"family": f"foil-{foil}", "rig": rig, "print": print_name, "contrast": contrast, "metal": metal,
             "size": size, "iou": round(iou(auto.mask, truth), 3), "iou_stack": round(iou(stack.mask, truth), 3),
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
-            "mis_reason": reason, "mis_stderr_mm": stderr,
+            "mis_reason": reason, "mis_stderr_mm": stderr, "mis_err_l2_mm": l2_err, "mis_uncertain_l2": l2_unsure,
             "mis_move_support_mm": moves[0], "mis_move_mask_mm": moves[1],
             "mis_err_true_relief_mm": parts[0], "mis_err_true_outline_mm": parts[1],
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
+
+
+def pipeline_relief(stack) -> tuple[np.ndarray, np.ndarray]:
+    """The normals and depth the pipeline measures the misalignment against (``algorithms.pipeline``'s solve and
+    depth stages): the default method's normals of the grey stack and their depth over the solved pixels (mm)."""
+    from algorithms.integrate import depth_from_normals
+    from algorithms.pipeline import Options
+
+    grey = stack.as_grey()
+    res = solve(grey, Options().methods[0])
+    valid = grey.solve_mask() & (res.albedo > 0)
+    return res.normals, depth_from_normals(res.normals, mask=valid, pixel_size_mm=grey.pixel_size_mm)
 
 
 def _count_within(rows: list[dict], col: str, bound: float = 0.05) -> int:
@@ -119,9 +139,18 @@ def _count_within(rows: list[dict], col: str, bound: float = 0.05) -> int:
     sub-pixel outline's; the binary mask's flag is not recorded, so ``mis_err_mask_mm`` counts
     every run).
     """
-    unsure = "mis_uncertain" if col == "mis_err_mm" else None
+    unsure = UNSURE.get(col)
     return int(sum(r.get(col) is not None and r[col] <= bound and not (unsure and r.get(unsure))
                    for r in rows if r["iou"] >= 0.85))
+
+
+#: the uncertain flag of each misalignment error column that records one
+UNSURE = {"mis_err_mm": "mis_uncertain", "mis_err_l2_mm": "mis_uncertain_l2"}
+
+
+def _confident_wrong(rows: list[dict], col: str = "mis_err_mm") -> int:
+    """Cells with IoU >= 0.85 whose misalignment error ``col`` exceeds 0.05 mm although the match is trusted."""
+    return int(sum(r.get(col) is not None and r[col] > 0.05 and not r.get(UNSURE[col]) for r in rows if r["iou"] >= 0.85))
 
 
 #: IoU bound of the auto method per rig (issue #10): ring24 0.85, the 4-light rigs 0.7
@@ -146,8 +175,9 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "cells_mis_ok": _count_within(own, "mis_err_mm"),
             "cells_mis_mask_ok": _count_within(own, "mis_err_mask_mm"),
             "cells_mis_uncertain": int(sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85)),
-            "cells_mis_confident_wrong": int(sum(r["mis_err_mm"] is not None and r["mis_err_mm"] > 0.05
-                                                 and not r.get("mis_uncertain") for r in own if r["iou"] >= 0.85)),
+            "cells_mis_confident_wrong": _confident_wrong(own),
+            "cells_mis_l2_ok": _count_within(own, "mis_err_l2_mm"),
+            "cells_mis_l2_confident_wrong": _confident_wrong(own, "mis_err_l2_mm"),
             "cells_mis_true_relief_ok": _count_within(own, "mis_err_true_relief_mm"),
             "cells_mis_true_outline_ok": _count_within(own, "mis_err_true_outline_mm"),
             "cells_area_ok": int(sum(r["candidate_area_ratio"] <= 2.0 for r in own)),
@@ -351,8 +381,9 @@ def markdown(doc: dict) -> str:
     rows = doc["rows"]
     lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm, not uncertain (of IoU >= 0.85) "
              "| worst mis. err mm | worst not uncertain | match uncertain | confidently wrong | from the binary mask "
-             "| true relief / true outline | largest area / truth (candidate) | uncertain |",
-             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| true relief / true outline | L2 relief: ok / confidently wrong | largest area / truth (candidate) "
+             "| uncertain |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
         lines.append(f"| {w['rig']} (bound {IOU_BOUND[w['rig']]}) | {w['cells']} | {w['cells_iou_ok']} | {w['iou']:.3f} "
                      f"({w['worst_cell']}) | {w['cells_mis_ok']} / {w['cells_iou_085']} | {w['mis_err_mm']} | "
@@ -360,9 +391,11 @@ def markdown(doc: dict) -> str:
                      f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_confident_wrong', '')} | "
                      f"{w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w.get('cells_mis_true_relief_ok', '')} / {w.get('cells_mis_true_outline_ok', '')} | "
+                     f"{w.get('cells_mis_l2_ok', '')} / {w.get('cells_mis_l2_confident_wrong', '')} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "mis_stderr_mm", "mis_offset_px", "mis_confidence", "mis_err_mask_mm", "mis_move_support_mm",
+            "mis_uncertain", "mis_err_l2_mm", "mis_uncertain_l2", "mis_stderr_mm", "mis_offset_px", "mis_confidence",
+            "mis_err_mask_mm", "mis_move_support_mm",
             "mis_move_mask_mm", "mis_err_true_relief_mm", "mis_err_true_outline_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
