@@ -463,9 +463,21 @@ def _depth_views(col: _Collector, options: Options, method: str, normals: np.nda
     return {"depth_range": span, "depth_unit": "mm" if pixel_size else "px"}, depth
 
 
+def foil_relief(stack: ImageStack) -> np.ndarray:
+    """The normal map (h, w, 3) the foil's misalignment is measured against: the L2 normals of ``stack``.
+
+    Not the primary method's: a method that models the gloss (``auto``, ``gloss``) fits the foil's own lobes, and
+    the emboss relief integrated from them moves with the foil. Over the 195 cells of the foil matrix (IoU >= 0.85,
+    ``bench accuracy --section foil``, session 9) the L2 relief gives 172 right and trusted / 7 confidently wrong /
+    16 uncertain, the default ``auto``'s (with its depth) 169 / 10 / 16; on the 4-light rigs the two are the same.
+    """
+    return solve(stack, "l2").normals
+
+
 def _start_foil(col: _Collector, stack: ImageStack, options: Options,
-                frame_stats: tuple | None = None) -> "Future[foil.FoilResult]":
-    """Start the foil extraction on a thread of its own, to run while the normals are solved.
+                frame_stats: tuple | None = None) -> "Future[tuple[foil.FoilResult, np.ndarray]]":
+    """Start the foil extraction and its relief (:func:`foil_relief`) on a thread of their own, to run while the
+    normals are solved.
 
     None of the foil methods reads a normal map with the parameters the pipeline calls them with
     (``stack``'s default light-geometry check refits each glint's normal from its own frames;
@@ -474,22 +486,22 @@ def _start_foil(col: _Collector, stack: ImageStack, options: Options,
     as the frames landed (:class:`StackFeed`).
     """
     params = {} if frame_stats is None else {"frame_stats": frame_stats}
-    return col.on_thread("foil_extract", lambda: foil.extract_foil(stack, method=options.foil_method, **params))
+    return col.on_thread("foil_extract", lambda: (foil.extract_foil(stack, method=options.foil_method, **params),
+                                                  foil_relief(stack)))
 
 
-def _foil_stage(col: _Collector, pending: "Future[foil.FoilResult]", options: Options, primary,
+def _foil_stage(col: _Collector, pending: "Future[tuple[foil.FoilResult, np.ndarray]]", options: Options, primary,
                 valid: np.ndarray, pixel_size: float | None,
                 depth: np.ndarray | None) -> tuple[dict, dict | None]:
-    """Wait for the foil extraction (:func:`_start_foil`), measure its misalignment with the primary
-    normals (on the primary ``depth`` when there is one: the normals are not integrated twice) and,
-    with that ``depth`` and a pixel size, the deepest dent of the embossing under
-    the foil (on a thread beside the misalignment: both only read), add the mask and overlay views;
-    return ``report["foil"]`` and ``report["dent"]`` (None without depth or pixel size)."""
+    """Wait for the foil extraction and its relief (:func:`_start_foil`), measure its misalignment against that
+    relief (:func:`foil_relief`) and, with the primary ``depth`` and a pixel size, the deepest dent of the
+    embossing under the foil (on a thread beside the misalignment: both only read), add the mask and overlay
+    views; return ``report["foil"]`` and ``report["dent"]`` (None without depth or pixel size)."""
     with col.timed("foil"):
-        fres = pending.result()
+        fres, relief = pending.result()
         dent = _start_dent(col, depth, fres.mask & valid, pixel_size) if depth is not None and pixel_size else None
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
-        mis = foil.foil_misalignment(outline, primary.normals, pixel_size_mm=pixel_size, depth=depth,
+        mis = foil.foil_misalignment(outline, relief, pixel_size_mm=pixel_size,
                                      support=fres.support)  # the outline pixels no edge locates are left out
     col.later("foil-mask.png", lambda: _png(fres.mask))  # bool -> 0/255
     col.later("foil-overlay.png",
@@ -575,7 +587,7 @@ def run(
         ``report["timings"]`` has ``solve`` (normal solves only, s), the
         ``depth`` and ``foil`` stage times (``foil``: the wait for the
         extraction plus the misalignment; ``foil_extract``: the extraction's
-        own time, on its thread) and ``pipeline`` (the run up to the
+        and its L2 relief's own time, on their thread) and ``pipeline`` (the run up to the
         verdict's inputs, s); the views' encode time comes after and is not in
         the report (``bench resolution`` measures it). With depth, foil and a
         pixel size, ``report["dent"]`` is the deepest dent of the primary

@@ -16,12 +16,13 @@ ring24 and quad4 renders (IoU of the seed method reported); misalignment of a
   silver; gold and colour on ring24 text): IoU of ``auto`` (the default), ``stack``
   and ``seed``, the area ratio mask / truth, the misalignment error of the ``auto``
   sub-pixel outline (``FoilResult.coverage``) against the relief the pipeline measures it on
-  (:func:`pipeline_relief`: the default normal method's normals and their depth over the solved pixels; mm,
+  (:func:`algorithms.pipeline.foil_relief`: the L2 normals, since session 9; mm,
   None without a mask) and whether that match is ``uncertain`` (``mis_uncertain``, ``mis_reason``;
   an uncertain match never counts as within 0.05 mm), its jackknife standard error over the outline's sides
   (``mis_stderr_mm``), its ``mis_confidence``, uniform outline
-  offset ``mis_offset_px``, the same error against the L2 normal map integrated over the frame (the matrix's
-  relief before session 9: ``mis_err_l2_mm``, ``mis_uncertain_l2``), the same
+  offset ``mis_offset_px``, the same error against the default method's normals and their depth
+  (:func:`primary_relief`, the pipeline's relief early in session 9: ``mis_err_primary_mm``,
+  ``mis_uncertain_primary``), the same
   error measured from the binary mask (``mis_err_mask_mm``, for comparison), how far the shift moves
   when the outline support is not used (``mis_move_support_mm``) and when the binary mask replaces the
   coverage (``mis_move_mask_mm``: two candidate signals of an untrustworthy outline, recorded so that
@@ -54,6 +55,7 @@ import numpy as np
 
 from algorithms.foil import extract_foil, foil_misalignment, iou
 from algorithms.normals import solve
+from algorithms.pipeline import foil_relief
 from algorithms.render import carton
 from algorithms.render.foils import CONTRASTS, FOIL_TYPES
 from algorithms.render.prints import PRINTS
@@ -89,12 +91,12 @@ def _cell(spec: tuple) -> dict:
     moves = parts = (None, None)
     l2_err = l2_unsure = None
     if auto.mask.any():
-        normals, depth = pipeline_relief(sc.stack)
-        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support,
-                                depth=depth)
-        l2 = foil_misalignment(auto.coverage, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm,
-                               support=auto.support)  # the matrix's relief before session 9
-        l2_err, l2_unsure = _offset_error(l2, sc.foil_offset_mm), bool(l2.uncertain)
+        normals, depth = foil_relief(sc.stack), None  # the pipeline's relief (session 9: L2)
+        mis = foil_misalignment(auto.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support)
+        p_normals, p_depth = primary_relief(sc.stack)
+        prim = foil_misalignment(auto.coverage, p_normals, pixel_size_mm=sc.pixel_size_mm, support=auto.support,
+                                 depth=p_depth)  # the pipeline's relief in session 9 before foil_relief
+        l2_err, l2_unsure = _offset_error(prim, sc.foil_offset_mm), bool(prim.uncertain)
         unsure, mis_conf, offset = bool(mis.uncertain), round(mis.confidence, 3), round(mis.offset_px, 2)
         reason, stderr = mis.reason, round(mis.stderr_mm, 3)
         err = _offset_error(mis, sc.foil_offset_mm)
@@ -113,16 +115,16 @@ def _cell(spec: tuple) -> dict:
             "iou_seed": round(iou(seed.mask, truth), 3), "area_ratio": round(auto.area_px / max(int(truth.sum()), 1), 3),
             "candidate_area_ratio": round(int(candidate.sum()) / max(int(truth.sum()), 1), 3),
             "mis_err_mm": err, "mis_uncertain": unsure, "mis_confidence": mis_conf, "mis_offset_px": offset,
-            "mis_reason": reason, "mis_stderr_mm": stderr, "mis_err_l2_mm": l2_err, "mis_uncertain_l2": l2_unsure,
+            "mis_reason": reason, "mis_stderr_mm": stderr, "mis_err_primary_mm": l2_err, "mis_uncertain_primary": l2_unsure,
             "mis_move_support_mm": moves[0], "mis_move_mask_mm": moves[1],
             "mis_err_true_relief_mm": parts[0], "mis_err_true_outline_mm": parts[1],
             "mis_err_mask_mm": err_mask, "confidence": None if auto.confidence is None else round(auto.confidence, 3),
             "verdict": auto.verdict, "seconds": round(seconds, 3)}
 
 
-def pipeline_relief(stack) -> tuple[np.ndarray, np.ndarray]:
-    """The normals and depth the pipeline measures the misalignment against (``algorithms.pipeline``'s solve and
-    depth stages): the default method's normals of the grey stack and their depth over the solved pixels (mm)."""
+def primary_relief(stack) -> tuple[np.ndarray, np.ndarray]:
+    """The default method's normals of the grey stack and their depth over the solved pixels (mm): the relief the
+    pipeline measured the misalignment against in session 9 until :func:`algorithms.pipeline.foil_relief`."""
     from algorithms.integrate import depth_from_normals
     from algorithms.pipeline import Options
 
@@ -145,7 +147,7 @@ def _count_within(rows: list[dict], col: str, bound: float = 0.05) -> int:
 
 
 #: the uncertain flag of each misalignment error column that records one
-UNSURE = {"mis_err_mm": "mis_uncertain", "mis_err_l2_mm": "mis_uncertain_l2"}
+UNSURE = {"mis_err_mm": "mis_uncertain", "mis_err_primary_mm": "mis_uncertain_primary"}
 
 
 def _confident_wrong(rows: list[dict], col: str = "mis_err_mm") -> int:
@@ -176,8 +178,8 @@ def _worst(rows: list[dict], rig: str) -> dict:
             "cells_mis_mask_ok": _count_within(own, "mis_err_mask_mm"),
             "cells_mis_uncertain": int(sum(bool(r.get("mis_uncertain")) for r in own if r["iou"] >= 0.85)),
             "cells_mis_confident_wrong": _confident_wrong(own),
-            "cells_mis_l2_ok": _count_within(own, "mis_err_l2_mm"),
-            "cells_mis_l2_confident_wrong": _confident_wrong(own, "mis_err_l2_mm"),
+            "cells_mis_primary_ok": _count_within(own, "mis_err_primary_mm"),
+            "cells_mis_primary_confident_wrong": _confident_wrong(own, "mis_err_primary_mm"),
             "cells_mis_true_relief_ok": _count_within(own, "mis_err_true_relief_mm"),
             "cells_mis_true_outline_ok": _count_within(own, "mis_err_true_outline_mm"),
             "cells_area_ok": int(sum(r["candidate_area_ratio"] <= 2.0 for r in own)),
@@ -381,7 +383,7 @@ def markdown(doc: dict) -> str:
     rows = doc["rows"]
     lines = ["| rig | cells | IoU >= bound | worst IoU (cell) | mis. err <= 0.05 mm, not uncertain (of IoU >= 0.85) "
              "| worst mis. err mm | worst not uncertain | match uncertain | confidently wrong | from the binary mask "
-             "| true relief / true outline | L2 relief: ok / confidently wrong | largest area / truth (candidate) "
+             "| true relief / true outline | primary (auto) relief: ok / confidently wrong | largest area / truth (candidate) "
              "| uncertain |",
              "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for w in (r for r in rows if r["family"] == "WORST"):
@@ -391,10 +393,10 @@ def markdown(doc: dict) -> str:
                      f"{w.get('cells_mis_uncertain', '')} | {w.get('cells_mis_confident_wrong', '')} | "
                      f"{w.get('cells_mis_mask_ok', '')} / {w['cells_iou_085']} | "
                      f"{w.get('cells_mis_true_relief_ok', '')} / {w.get('cells_mis_true_outline_ok', '')} | "
-                     f"{w.get('cells_mis_l2_ok', '')} / {w.get('cells_mis_l2_confident_wrong', '')} | "
+                     f"{w.get('cells_mis_primary_ok', '')} / {w.get('cells_mis_primary_confident_wrong', '')} | "
                      f"{w['candidate_area_ratio']:.2f} | {w['uncertain']} |")
     cols = ("rig", "family", "print", "contrast", "metal", "iou", "iou_stack", "iou_seed", "area_ratio", "mis_err_mm",
-            "mis_uncertain", "mis_err_l2_mm", "mis_uncertain_l2", "mis_stderr_mm", "mis_offset_px", "mis_confidence",
+            "mis_uncertain", "mis_err_primary_mm", "mis_uncertain_primary", "mis_stderr_mm", "mis_offset_px", "mis_confidence",
             "mis_err_mask_mm", "mis_move_support_mm",
             "mis_move_mask_mm", "mis_err_true_relief_mm", "mis_err_true_outline_mm", "confidence", "verdict", "seconds")
     lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]

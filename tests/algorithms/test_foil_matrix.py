@@ -1,9 +1,9 @@
 """The foil matrix (``bench.bench_foil.accuracy_rows``) measures the misalignment as the pipeline does (session 9).
 
-``algorithms.pipeline`` measures the foil's misalignment against its primary method's normals (the default,
-``auto``) and the depth it integrated from them over the solved pixels; until session 9 the matrix used L2
-normals integrated over the whole frame, which differ on ring24 (the cell below: 0.065 mm from L2, 0.043 mm as
-the pipeline measured it at the start of session 9; the figure follows the solver's code).
+``algorithms.pipeline`` measures the foil's misalignment against the L2 normals (``foil_relief``), not its primary
+method's: ``auto`` fits the foil's lobes and the relief integrated from them moves with the foil (matrix: 172 right
+and trusted / 7 confidently wrong of 195 cells with L2, 169 / 10 with ``auto``'s normals and depth). The matrix keeps
+the primary method's measurement as ``mis_err_primary_mm``; on the cell below the two differ.
 """
 
 from __future__ import annotations
@@ -11,10 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from algorithms.foil import extract_foil, foil_misalignment
-from algorithms.normals import solve
 from algorithms.pipeline import Options, run
 from algorithms.render.zoo import render_family
-from bench.bench_foil import _cell
+from bench.bench_foil import _cell, primary_relief
 
 
 def _error(dx_mm, dy_mm, truth):
@@ -27,10 +26,10 @@ def test_matrix_cell_measures_what_the_pipeline_reports():
     mis = run(sc.stack, Options(foil=True, gif=False, outputs=("foil", "depth"))).report["foil"]["misalignment"]
     assert abs(row["mis_err_mm"] - _error(mis["dx_mm"], mis["dy_mm"], sc.foil_offset_mm)) <= 0.001
     assert row["mis_uncertain"] == mis["uncertain"]
-    # the L2 column keeps the previous measurement, which is not the pipeline's on this cell
+    # the primary-method column keeps the other measurement, which is not the pipeline's on this cell
     res = extract_foil(sc.stack)
-    l2 = foil_misalignment(res.coverage, solve(sc.stack, "l2").normals, pixel_size_mm=sc.pixel_size_mm,
-                           support=res.support)
-    assert abs(row["mis_err_l2_mm"] - _error(l2.dx_mm, l2.dy_mm, sc.foil_offset_mm)) <= 0.001
-    assert row["mis_uncertain_l2"] == l2.uncertain
-    assert abs(row["mis_err_mm"] - row["mis_err_l2_mm"]) >= 0.005
+    normals, depth = primary_relief(sc.stack)
+    prim = foil_misalignment(res.coverage, normals, pixel_size_mm=sc.pixel_size_mm, support=res.support, depth=depth)
+    assert abs(row["mis_err_primary_mm"] - _error(prim.dx_mm, prim.dy_mm, sc.foil_offset_mm)) <= 0.001
+    assert row["mis_uncertain_primary"] == prim.uncertain
+    assert abs(row["mis_err_mm"] - row["mis_err_primary_mm"]) >= 0.005
