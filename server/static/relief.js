@@ -6,16 +6,21 @@
   const pending = new Set();
   const generation = {};  // per fragment: only the newest request's answer is applied
   const capturing = new Map();  // part id -> its latest capture step or processing stage event
+  let handovers = 0;  // progress events that re-render the panel (a part handed to the workers, or final)
   let timer = null;
 
   function swap(id, url) {
     const el = document.getElementById(id);
     if (!el) return Promise.resolve();
     const gen = (generation[id] = (generation[id] || 0) + 1);
+    const seen = handovers;
     return fetch(url, { credentials: "same-origin" })
       .then((r) => (r.ok ? r.text() : Promise.reject(r.status)))
       .then((html) => {
         if (generation[id] !== gen) return;
+        // a part was handed over or ended while this panel was rendered: it would show it as it was (its bar
+        // moved back to an earlier stage after the part was done); the refresh that event asked for follows
+        if (id === "progress" && handovers !== seen) return;
         el.innerHTML = html;
         if (id === "progress") capturing.forEach(moveBar);  // steps that arrived while it was in flight
       })
@@ -90,7 +95,7 @@
     let d;
     try { d = JSON.parse(ev.data); } catch (e) { return; }
     if (moves(d)) capturing.set(d.id, d); else capturing.delete(d.id);
-    if (!moves(d)) { refresh("progress"); return; }
+    if (!moves(d)) { handovers += 1; refresh("progress"); return; }
     const box = document.getElementById("progress");
     const known = box && box.querySelector('[data-id="' + CSS.escape(d.id) + '"]');
     if (!(known ? moveBar(d) : addBar(d))) refresh("progress");
