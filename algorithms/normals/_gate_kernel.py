@@ -8,9 +8,10 @@ each observation missed the caches); then each pixel's steps run on its
 ``k`` contiguous observations, in cache:
 
 1. **plain least squares** ``g = (L^T L)^-1 L^T i`` (the pixel's 3 x 3
-   normal equations; one inverse per block for distant lights), its
-   residuals' largest magnitude, the darkest observation and the exact
-   residual sum of squares;
+   normal equations; one inverse per block for distant lights), the count
+   of its observations in shadow or beyond the narrowest band, the exact
+   residual sum of squares and (``auto``) the tests' sums at the plain fit,
+   in the same loop;
 2. **the gate**: where every observation is lit (above ``shadow_threshold``
    x the pixel's RMS ``s``) and within the narrowest band of the schedule
    (``tau_last |g| mean|l|``), no trimmed pass would drop one: the plain fit
@@ -152,38 +153,65 @@ def _pass(y, l, g0, g1, g2, band, lo, hi):
 
 
 @vjit
-def _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight, min_obs):
-    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable, easy, (b0, b1, b2), s`` (``s``:
-    the RMS of its observations ``y``).
+def _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight, min_obs, tests, sat, band):
+    """``robust``'s gated fit of one pixel: ``ok, g0, g1, g2, count, rsq, stable, easy, (b0, b1, b2), s, ss, mo``
+    (``s``: the RMS of its observations ``y``, ``ss = sum y^2``).
 
     ``inv`` (the upper triangle of ``(L^T L)^-1``, ``inv_ok``) is the
     block's for distant lights, the pixel's for near-field ones; ``easy``:
     the gate kept the plain fit, whose ``b = L^T y`` is returned. Otherwise
     the trimmed start and the annealed passes (a pass left with fewer than
     ``min_obs`` inliers, or singular, keeps the previous fit; a start on
-    too few observations starts from the plain fit).
+    too few observations starts from the plain fit). With ``tests``
+    (``auto``), the plain fit's residual loop also sums ``auto``'s tests at
+    the plain fit (:func:`_tests`' short form, saturation ``sat``, ``band``
+    x ``s``): ``mo = (c0, c1, c2, d, ee, num, den, above, out)``.
     """
     x, u, z = l[0], l[1], l[2]
-    b0 = b1 = b2 = ss = 0.0
-    imin = np.inf
+    b0 = b1 = b2 = ss = den = 0.0
     for j in range(y.size):
         b0 += y[j] * x[j]
         b1 += y[j] * u[j]
         b2 += y[j] * z[j]
         ss += y[j] * y[j]
-        imin = min(imin, y[j])
+        den += y[j]
     s = math.sqrt(ss / y.size)
     p0, p1, p2 = sym3_apply(inv, b0, b1, b2)
-    rabs, rr = 0.0, 0.0
-    for j in range(y.size):
-        r = y[j] - (x[j] * p0 + u[j] * p1 + z[j] * p2)
-        rabs = max(rabs, abs(r))
-        rr += r * r
-    b = (b0, b1, b2)
-    if inv_ok and imin > shadow * s and rabs <= sched[sched.size - 1] * math.sqrt(p0 * p0 + p1 * p1 + p2 * p2) * lbar:
+    lo, tau = shadow * s, sched[sched.size - 1] * math.sqrt(p0 * p0 + p1 * p1 + p2 * p2) * lbar
+    # the gate counts the observations in shadow or beyond the narrowest band: a count vectorises, a running min or
+    # max does not (LLVM needs "no NaN" for that; the loops ran 2.8x slower)
+    off, rr = 0.0, 0.0
+    c0 = c1 = c2 = d = ee = num = above = out = 0.0
+    if tests:  # one pass over y: the residuals and the tests' short-form sums (used where the gate keeps this fit)
+        e, al, be = l[3], l[4], l[5]
+        rho = max(math.sqrt(p0 * p0 + p1 * p1 + p2 * p2), 1e-30)
+        nz, irho = p2 / rho, 1.0 / rho
+        floor, wide = EVIDENCE_FLOOR * s, band * s
+        for j in range(y.size):
+            v = y[j]
+            f = x[j] * p0 + u[j] * p1 + z[j] * p2
+            r = v - f
+            off += 1.0 if (abs(r) > tau) | (v <= lo) else 0.0
+            rr += r * r
+            out += 1.0 if (abs(r) > wide) | (f <= 0) | (v >= sat) else 0.0  # (| not or: no branch, it vectorises)
+            top = max(r - floor, 0.0)
+            num += top
+            above += 1.0 if top > 0 else 0.0
+            B = _lobe(al[j], be[j], e[j], f, irho, nz)
+            c0 += B * x[j]
+            c1 += B * u[j]
+            c2 += B * z[j]
+            d += B * B
+            ee += B * v
+    else:
+        for j in range(y.size):
+            r = y[j] - (x[j] * p0 + u[j] * p1 + z[j] * p2)
+            off += 1.0 if (abs(r) > tau) | (y[j] <= lo) else 0.0
+            rr += r * r
+    b, mo = (b0, b1, b2), (c0, c1, c2, d, ee, num, den, above, out)
+    if inv_ok and off == 0:
         # the gate: every pass would keep every observation
-        return True, p0, p1, p2, float(y.size), rr, True, True, b, s
-    lo = shadow * s
+        return True, p0, p1, p2, float(y.size), rr, True, True, b, s, ss, mo
     ok, g0, g1, g2, cnt, rsq, _ = _pass(y, l, 0.0, 0.0, 0.0, np.inf, lo, highlight * s)
     if cnt < min_obs:  # too few observations in the band: start from all of them (the plain fit)
         ok, g0, g1, g2, cnt, rsq = inv_ok, p0, p1, p2, float(y.size), rr
@@ -198,7 +226,7 @@ def _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight, min_obs):
             stable = bad or step < STABLE_STEP
         if not bad:
             ok, g0, g1, g2, cnt, rsq = ok2, h0, h1, h2, cnt2, rsq2
-    return ok, g0, g1, g2, cnt, rsq, stable, False, b, s
+    return ok, g0, g1, g2, cnt, rsq, stable, False, b, s, ss, mo
 
 
 @jit
@@ -239,7 +267,7 @@ def _lobe(al, be, e, f, irho, nz):
 
 
 @vjit
-def _tests(y, l, s, g0, g1, g2, easy, inv, b, shadow, sat, band, z_min, min_count, lobe_obs):
+def _tests(y, l, s, g0, g1, g2, easy, inv, b, ss, mo, shadow, sat, band, z_min, min_count, lobe_obs):
     """``auto``'s tests at the robust fit ``g`` of one pixel (light pack ``l``): ``lobe, clip, evidence, c0, c1, c2``
     (:func:`_shifts`: the shifts as cosines).
 
@@ -249,34 +277,17 @@ def _tests(y, l, s, g0, g1, g2, easy, inv, b, shadow, sat, band, z_min, min_coun
     first where the gate kept the plain fit (``easy``: ``b = L^T y``, ``inv
     = (L^T L)^-1``): where in addition every observation is within the band,
     predicted lit and unclipped, every weight is 1, so ``A`` and ``b`` are
-    the plain fit's, ``A^-1 b = g``, and only the lobe's moments are summed.
+    the plain fit's, ``A^-1 b = g``, and only the lobe's moments are needed:
+    ``mo`` and ``ss = sum y^2``, summed by :func:`_fit` at the plain fit.
     """
     x, u, z, e, al, be = l[0], l[1], l[2], l[3], l[4], l[5]
     rho = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
     nz, irho = g2 / rho, 1.0 / rho
     lo, floor, wide = shadow * s, EVIDENCE_FLOOR * s, band * s
     g = (g0, g1, g2)
-    if easy:
-        c0 = c1 = c2 = d = ee = wii = num = den = above = out = 0.0
-        for j in range(y.size):
-            v = y[j]
-            f = x[j] * g0 + u[j] * g1 + z[j] * g2
-            r = v - f
-            out += 1.0 if (abs(r) > wide) | (f <= 0) | (v >= sat) else 0.0  # (| not or: no branch, it vectorises)
-            top = max(r - floor, 0.0)
-            num += top
-            above += 1.0 if top > 0 else 0.0
-            den += v
-            B = _lobe(al[j], be[j], e[j], f, irho, nz)
-            c0 += B * x[j]
-            c1 += B * u[j]
-            c2 += B * z[j]
-            d += B * B
-            ee += B * v
-            wii += v * v
-        if out == 0:
-            return _shifts(easy, inv, b, g, (c0, c1, c2), d, ee, wii, float(y.size), 0.0, num, den, above, g,
-                           z_min, min_count, lobe_obs)  # (easy, not a literal True: one signature)
+    if easy and mo[8] == 0:
+        return _shifts(easy, inv, b, g, (mo[0], mo[1], mo[2]), mo[3], mo[4], ss, float(y.size), 0.0, mo[5], mo[6],
+                       mo[7], g, z_min, min_count, lobe_obs)  # (easy, not a literal True: one signature)
     m, c0, c1, c2 = _ZERO9, 0.0, 0.0, 0.0
     d = ee = wii = cnt = clipped = num = den = above = 0.0
     for j in range(y.size):
@@ -492,8 +503,8 @@ def gate_block(i, planes, shared, sched, fit, opts, linear, exps, bits, g_out, c
             code[p] = ROBUST
         if want:
             tests[p, 0] = tests[p, 1] = tests[p, 2] = 0.0
-        ok, g0, g1, g2, cnt, rsq, stable, easy, b, s = _fit(y, l, lbar, inv, inv_ok, sched, shadow, highlight,
-                                                            min_obs)
+        ok, g0, g1, g2, cnt, rsq, stable, easy, b, s, ss, mo = _fit(y, l, lbar, inv, inv_ok, sched, shadow,
+                                                                    highlight, min_obs, is_auto, sat, band)
         valid = s > 0 and ok and (g0 * g0 + g1 * g1 + g2 * g2 > 0 or not is_auto)
         if want_stable:
             stable_out[p] = stable and valid
@@ -503,7 +514,7 @@ def gate_block(i, planes, shared, sched, fit, opts, linear, exps, bits, g_out, c
         conf[p] = cnt / k
         resid[p] = math.sqrt(rsq / max(cnt, 1.0))
         if is_auto:
-            lobe, clip, ev, k0, k1, k2 = _tests(y, l, s, g0, g1, g2, easy, inv, b, shadow, sat, band, z_min,
+            lobe, clip, ev, k0, k1, k2 = _tests(y, l, s, g0, g1, g2, easy, inv, b, ss, mo, shadow, sat, band, z_min,
                                                 min_count, lobe_obs)
             if want:
                 tests[p, 0] = math.degrees(math.acos(lobe)) if lobe < 1.0 else 0.0
