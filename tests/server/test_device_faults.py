@@ -162,15 +162,23 @@ def test_disk_full_while_writing_artifacts(tmp_path):
         with LiveServer(data / "d", profile=str(small_profile(tmp_path, size=96)), workers=1,
                         rig_factory=factory) as srv:
             ids, failed = [], None
+            before = shutil.disk_usage(data).used
             for i in range(40):
                 ids.append(_post(srv, f"fill-{i}"))
                 job = srv.wait(ids[-1])
                 if job["state"] == "failed":
                     failed = job
                     break
+                if i == 0:
+                    # leave room for the job store's rows but not for another part's frames and artifacts, so
+                    # the disk fills while a part is written (filling it part by part, the store's own write
+                    # could be the one that finds it full: a 503 at the post, which the API tests cover)
+                    part = shutil.disk_usage(data).used - before
+                    (data / "filler").write_bytes(bytes(max(shutil.disk_usage(data).free - part // 2, 0)))
             assert failed is not None, "the 3 MB disk never filled"
             assert "space" in failed["error"].lower(), failed
             assert not any(board.firmware.applied())
+            (data / "filler").unlink()
             for j in ids[:-1]:
                 srv.client.delete(f"/v1/inspections/{j}")
             _until(lambda: srv.anon.get("/readyz").status_code == 200, "store not writable again")
