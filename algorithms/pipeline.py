@@ -474,10 +474,15 @@ def foil_relief(stack: ImageStack) -> np.ndarray:
     return solve(stack, "l2").normals
 
 
+def _solves_plain_l2(options: Options) -> bool:
+    """Whether the run's own solves include ``l2`` with its default parameters (then it is the foil's relief)."""
+    return "l2" in options.methods and not options.params.get("l2")
+
+
 def _start_foil(col: _Collector, stack: ImageStack, options: Options,
-                frame_stats: tuple | None = None) -> "Future[tuple[foil.FoilResult, np.ndarray]]":
-    """Start the foil extraction and its relief (:func:`foil_relief`) on a thread of their own, to run while the
-    normals are solved.
+                frame_stats: tuple | None = None) -> "Future[tuple[foil.FoilResult, np.ndarray | None]]":
+    """Start the foil extraction and its relief (:func:`foil_relief`; None when the run solves plain ``l2``
+    itself, :func:`_solves_plain_l2`) on a thread of their own, to run while the normals are solved.
 
     None of the foil methods reads a normal map with the parameters the pipeline calls them with
     (``stack``'s default light-geometry check refits each glint's normal from its own frames;
@@ -486,19 +491,22 @@ def _start_foil(col: _Collector, stack: ImageStack, options: Options,
     as the frames landed (:class:`StackFeed`).
     """
     params = {} if frame_stats is None else {"frame_stats": frame_stats}
+    own = _solves_plain_l2(options)
     return col.on_thread("foil_extract", lambda: (foil.extract_foil(stack, method=options.foil_method, **params),
-                                                  foil_relief(stack)))
+                                                  None if own else foil_relief(stack)))
 
 
-def _foil_stage(col: _Collector, pending: "Future[tuple[foil.FoilResult, np.ndarray]]", options: Options, primary,
-                valid: np.ndarray, pixel_size: float | None,
-                depth: np.ndarray | None) -> tuple[dict, dict | None]:
-    """Wait for the foil extraction and its relief (:func:`_start_foil`), measure its misalignment against that
-    relief (:func:`foil_relief`) and, with the primary ``depth`` and a pixel size, the deepest dent of the
+def _foil_stage(col: _Collector, pending: "Future[tuple[foil.FoilResult, np.ndarray | None]]", options: Options,
+                primary, valid: np.ndarray, pixel_size: float | None, depth: np.ndarray | None,
+                l2: np.ndarray | None) -> tuple[dict, dict | None]:
+    """Wait for the foil extraction and its relief (:func:`_start_foil`; ``l2``: the run's own plain L2 normals
+    when it solved them), measure its misalignment against that relief (:func:`foil_relief`) and, with the primary
+    ``depth`` and a pixel size, the deepest dent of the
     embossing under the foil (on a thread beside the misalignment: both only read), add the mask and overlay
     views; return ``report["foil"]`` and ``report["dent"]`` (None without depth or pixel size)."""
     with col.timed("foil"):
         fres, relief = pending.result()
+        relief = l2 if relief is None else relief
         dent = _start_dent(col, depth, fres.mask & valid, pixel_size) if depth is not None and pixel_size else None
         outline = fres.mask if fres.coverage is None else fres.coverage  # sub-pixel where the method gives it
         mis = foil.foil_misalignment(outline, relief, pixel_size_mm=pixel_size,
@@ -670,7 +678,8 @@ def _run(stack: ImageStack, options: Options, col: _Collector, say: Progress, ti
     if wants_foil:
         say("foil")
         report["foil"], dent = _foil_stage(col, foil_job, options, primary, primary_valid, pixel_size,
-                                           depths.get(options.methods[0]))
+                                           depths.get(options.methods[0]),
+                                           results["l2"][0].normals if _solves_plain_l2(options) else None)
         if dent is not None:  # a dent in the embossing the foil sits on (mm)
             report["dent"] = dent
     say("verdict")

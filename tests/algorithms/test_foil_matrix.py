@@ -33,3 +33,13 @@ def test_matrix_cell_measures_what_the_pipeline_reports():
     assert abs(row["mis_err_primary_mm"] - _error(prim.dx_mm, prim.dy_mm, sc.foil_offset_mm)) <= 0.001
     assert row["mis_uncertain_primary"] == prim.uncertain
     assert abs(row["mis_err_mm"] - row["mis_err_primary_mm"]) >= 0.005
+
+
+def test_a_run_that_solves_l2_measures_the_foil_on_its_own_l2():
+    """With ``l2`` among the run's methods the foil is measured on those normals (no second L2 solve): the same
+    misalignment as a run whose foil relief is solved apart."""
+    sc = render_family("foil-sparkle", 96, rig="ring24", seed=1, print="halftone", contrast="dark", metal="silver")
+    apart = run(sc.stack, Options(foil=True, gif=False, outputs=("foil",))).report["foil"]["misalignment"]
+    own = run(sc.stack, Options(methods=("auto", "l2"), foil=True, gif=False, outputs=("foil",))).report
+    mis = own["foil"]["misalignment"]
+    assert abs(mis["dx_mm"] - apart["dx_mm"]) <= 1e-4 and abs(mis["dy_mm"] - apart["dy_mm"]) <= 1e-4
